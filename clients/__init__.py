@@ -1,0 +1,1 @@
+"""Thin client processes that talk to the twin over Zenoh."""

@@ -1,0 +1,1 @@
+"""realissim camera client."""

@@ -1,0 +1,1 @@
+"""realissim follower client."""

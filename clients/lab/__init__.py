@@ -1,0 +1,1 @@
+"""realissim lab client."""

@@ -1,0 +1,1 @@
+"""The wire contract shared by twind and every client: keys, messages, codec, validation."""

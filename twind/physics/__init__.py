@@ -1,0 +1,1 @@
+"""Physics backends (MuJoCo on CPU, mujoco-warp on GPU) behind one interface."""

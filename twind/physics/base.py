@@ -1,0 +1,54 @@
+"""The physics interface shared by every backend, and the arrays it reads and writes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass
+class TwinState:
+    """Everything the tick advances, batched over N worlds (plain arrays).
+
+    Quaternions are (w, x, y, z); velocities and poses are in the world frame;
+    ``angvel`` is the world-frame angular velocity.
+    """
+
+    time: np.ndarray  # (N,)
+    q: np.ndarray  # (N, 7)
+    qd: np.ndarray  # (N, 7)
+    body_pos: np.ndarray  # (N, B, 3)
+    body_quat: np.ndarray  # (N, B, 4)
+    body_linvel: np.ndarray  # (N, B, 3) velocity of the body's centre of mass
+    body_angvel: np.ndarray  # (N, B, 3)
+
+    def world(self, i: int) -> TwinState:
+        """The state of world ``i`` as a batch of one (copies)."""
+        return TwinState(*(np.array(getattr(self, f)[i : i + 1]) for f in self.__dataclass_fields__))
+
+
+class Physics(Protocol):
+    """A physics backend: N worlds of one scene advanced one tick at a time."""
+
+    nworld: int
+    nbody: int
+
+    def step(self, q_des: np.ndarray, wrench: np.ndarray | None = None) -> None:
+        """Advance every world one tick (``substeps`` steps) toward ``q_des`` (N, 7).
+
+        ``wrench`` (N, B, 6) is force and torque per free body, world frame, at
+        the body's centre of mass; it is held for the whole tick.
+        """
+
+    def state(self) -> TwinState:
+        """A copy of the current state of every world."""
+
+    def set_state(self, world: int, q: np.ndarray | None = None,
+                  body_pos: np.ndarray | None = None, body_quat: np.ndarray | None = None
+                  ) -> None:
+        """Teleport world ``world``: robot joints and/or body poses; velocities become zero."""
+
+    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of every model body: positions (N, nbody_model, 3), quats (N, ., 4)."""

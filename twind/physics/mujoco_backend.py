@@ -1,0 +1,108 @@
+"""MuJoCo (C, CPU) backend: one MjData per world, stepped in a loop."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from ..scene import Scene
+from .base import TwinState
+from .model import build_model
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4), (w, x, y, z)."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+class MujocoPhysics:
+    """N worlds of one scene on the CPU with MuJoCo's C engine."""
+
+    name = "mujoco"
+
+    def __init__(self, scene: Scene, nworld: int = 1):
+        self.scene = scene
+        self.model, self.idx = build_model(scene)
+        self.nworld = nworld
+        self.nbody = len(scene.bodies)
+        self.substeps = scene.physics.substeps
+        self.datas = [mujoco.MjData(self.model) for _ in range(nworld)]
+        for w in range(nworld):
+            self.reset(w)
+
+    def reset(self, world: int) -> None:
+        """Put world ``world`` back at the scene's initial robot q and body poses."""
+        d = self.datas[world]
+        mujoco.mj_resetData(self.model, d)
+        q0 = self.scene.robot.q_init
+        d.qpos[self.idx.arm_qpos] = q0
+        d.ctrl[:] = q0
+        for b, adr in zip(self.scene.bodies, self.idx.body_qpos):
+            d.qpos[adr : adr + 3] = b.init.pos
+            d.qpos[adr + 3 : adr + 7] = b.init.quat
+        mujoco.mj_forward(self.model, d)
+
+    def step(self, q_des: np.ndarray, wrench: np.ndarray | None = None) -> None:
+        """Advance every world one tick toward ``q_des`` with ``wrench`` on the free bodies."""
+        q_des = np.broadcast_to(np.asarray(q_des, np.float64), (self.nworld, 7))
+        ids = self.idx.body_ids
+        for w, d in enumerate(self.datas):
+            d.ctrl[:] = q_des[w]
+            d.xfrc_applied[:] = 0.0
+            if wrench is not None:
+                d.xfrc_applied[ids] = wrench[w]
+            for _ in range(self.substeps):
+                mujoco.mj_step(self.model, d)
+
+    def state(self) -> TwinState:
+        """A copy of the state of every world."""
+        n, b = self.nworld, self.nbody
+        s = TwinState(np.zeros(n), np.zeros((n, 7)), np.zeros((n, 7)), np.zeros((n, b, 3)),
+                      np.zeros((n, b, 4)), np.zeros((n, b, 3)), np.zeros((n, b, 3)))
+        idx = self.idx
+        for w, d in enumerate(self.datas):
+            s.time[w] = d.time
+            s.q[w] = d.qpos[idx.arm_qpos]
+            s.qd[w] = d.qvel[idx.arm_qvel]
+            for k, (pa, va) in enumerate(zip(idx.body_qpos, idx.body_qvel)):
+                s.body_pos[w, k] = d.qpos[pa : pa + 3]
+                s.body_quat[w, k] = d.qpos[pa + 3 : pa + 7]
+                # free-joint qvel: origin velocity (world), angular velocity (body frame)
+                s.body_angvel[w, k] = quat_rotate(d.qpos[pa + 3 : pa + 7], d.qvel[va + 3 : va + 6])
+            s.body_linvel[w] = self._com_vel(d)
+        return s
+
+    def _com_vel(self, d: mujoco.MjData) -> np.ndarray:
+        out = np.zeros((self.nbody, 3))
+        v6 = np.zeros(6)
+        for k, bid in enumerate(self.idx.body_ids):
+            mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_XBODY, int(bid), v6, 0)
+            # mj_objectVelocity gives (rot, lin) at the body frame origin; move to the COM
+            r = d.xipos[bid] - d.xpos[bid]
+            out[k] = v6[3:] + np.cross(v6[:3], r)
+        return out
+
+    def set_state(self, world: int, q: np.ndarray | None = None,
+                  body_pos: np.ndarray | None = None, body_quat: np.ndarray | None = None
+                  ) -> None:
+        """Teleport one world; all velocities are zeroed and q' follows q."""
+        d = self.datas[world]
+        if q is not None:
+            d.qpos[self.idx.arm_qpos] = q
+            d.ctrl[:] = q
+        for k, adr in enumerate(self.idx.body_qpos):
+            if body_pos is not None:
+                d.qpos[adr : adr + 3] = body_pos[k]
+            if body_quat is not None:
+                d.qpos[adr + 3 : adr + 7] = body_quat[k] / np.linalg.norm(body_quat[k])
+        d.qvel[:] = 0.0
+        d.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(self.model, d)
+
+    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World positions and quaternions of every model body, per world."""
+        pos = np.stack([d.xpos.copy() for d in self.datas])
+        quat = np.stack([d.xquat.copy() for d in self.datas])
+        return pos, quat

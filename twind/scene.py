@@ -1,0 +1,497 @@
+"""Scene files: YAML parsed into typed, validated dataclasses.
+
+Every error names the offending field (``bodies[0].mass: must be > 0``). A scene
+is found by path, or by name among the shipped scenes (``--scene pusht.yaml``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
+
+
+class SceneError(ValueError):
+    """A scene file that cannot be used; the message names the bad field."""
+
+
+# ---------------------------------------------------------------- helpers
+class _Reader:
+    """Typed access to one YAML mapping that knows its path for error messages."""
+
+    def __init__(self, d: Any, path: str):
+        if not isinstance(d, dict):
+            raise SceneError(f"{path}: must be a mapping, got {type(d).__name__}")
+        self.d, self.path = d, path
+        self.used: set[str] = set()
+
+    def _p(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def has(self, key: str) -> bool:
+        return key in self.d
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        self.used.add(key)
+        if key not in self.d:
+            if default is ...:
+                raise SceneError(f"{self._p(key)}: required field is missing")
+            return default
+        return self.d[key]
+
+    def num(self, key: str, default: Any = ..., lo: float | None = None,
+            hi: float | None = None, strict_lo: bool = False) -> float:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise SceneError(f"{self._p(key)}: must be a finite number, got {v!r}")
+        if lo is not None and (v <= lo if strict_lo else v < lo):
+            raise SceneError(f"{self._p(key)}: must be {'>' if strict_lo else '>='} {lo}, got {v}")
+        if hi is not None and v > hi:
+            raise SceneError(f"{self._p(key)}: must be <= {hi}, got {v}")
+        return float(v)
+
+    def int(self, key: str, default: Any = ..., lo: int | None = None) -> int:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise SceneError(f"{self._p(key)}: must be an integer, got {v!r}")
+        if lo is not None and v < lo:
+            raise SceneError(f"{self._p(key)}: must be >= {lo}, got {v}")
+        return v
+
+    def str(self, key: str, default: Any = ..., choices: tuple | None = None) -> str:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            raise SceneError(f"{self._p(key)}: must be a string, got {v!r}")
+        if choices and v not in choices:
+            raise SceneError(f"{self._p(key)}: must be one of {list(choices)}, got {v!r}")
+        return v
+
+    def bool(self, key: str, default: Any = ...) -> bool:
+        v = self.raw(key, default)
+        if not isinstance(v, bool):
+            raise SceneError(f"{self._p(key)}: must be true or false, got {v!r}")
+        return v
+
+    def vec(self, key: str, n: int, default: Any = ...) -> np.ndarray:
+        v = self.raw(key, default)
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SceneError(f"{self._p(key)}: must be a list of {n} numbers, got {v!r}") from None
+        if a.shape != (n,) or not np.all(np.isfinite(a)):
+            raise SceneError(f"{self._p(key)}: must be a list of {n} finite numbers, got {v!r}")
+        return a
+
+    def sub(self, key: str, default: Any = ...) -> _Reader:
+        return _Reader(self.raw(key, default), self._p(key))
+
+    def done(self) -> None:
+        extra = sorted(set(self.d) - self.used)
+        if extra:
+            raise SceneError(f"{self._p(extra[0])}: unknown field (known: {sorted(self.used)})")
+
+
+def quat_from_yaw(yaw: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw`` rad about world z."""
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def yaw_from_quat(q: np.ndarray) -> float:
+    """Heading about world z of a (w, x, y, z) quaternion."""
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@dataclass
+class Pose:
+    """Position and orientation (w, x, y, z) in the world frame."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+
+    @staticmethod
+    def read(r: _Reader) -> Pose:
+        pos = r.vec("pos", 3)
+        if r.has("quat") and r.has("yaw_deg"):
+            raise SceneError(f"{r.path}: give either 'quat' or 'yaw_deg', not both")
+        if r.has("quat"):
+            q = r.vec("quat", 4)
+            if np.linalg.norm(q) < 1e-9:
+                raise SceneError(f"{r.path}.quat: zero quaternion")
+            q = q / np.linalg.norm(q)
+        else:
+            q = quat_from_yaw(math.radians(r.num("yaw_deg", 0.0)))
+        r.done()
+        return Pose(pos, q)
+
+
+# ---------------------------------------------------------------- sections
+@dataclass
+class PhysicsConfig:
+    """Tick rate and integrator settings."""
+
+    rate: float = 60.0
+    substeps: int = 8
+    gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
+    integrator: str = "implicitfast"
+    cone: str = "elliptic"
+    iterations: int = 50
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / (self.rate * self.substeps)
+
+
+@dataclass
+class GroundConfig:
+    """The table top: a plane at height ``z`` with its friction."""
+
+    z: float = 0.0
+    friction: float = 0.5
+    color: np.ndarray = field(default_factory=lambda: np.array([0.62, 0.58, 0.52]))
+    size: np.ndarray = field(default_factory=lambda: np.array([1.2, 1.2]))
+
+
+@dataclass
+class BodyConfig:
+    """A rigid free body built from fixed-radius spheres (body frame)."""
+
+    name: str
+    spheres: np.ndarray  # (K, 3) centres in the body frame
+    radius: float
+    mass: float
+    friction: float
+    init: Pose
+    goal: Pose | None
+    color: np.ndarray
+    visual_forces: bool = True
+    shape: dict = field(default_factory=dict)  # generator parameters, kept for renderers
+
+    @property
+    def com(self) -> np.ndarray:
+        return self.spheres.mean(axis=0)
+
+
+@dataclass
+class ToolConfig:
+    """A cylindrical pusher rigidly attached to a robot link (along the link's z axis)."""
+
+    link: str = "panda_hand"
+    radius: float = 0.012
+    length: float = 0.10
+    offset: float = 0.0  # start of the cylinder along the link's z axis
+    mass: float = 0.1
+    friction: float = 0.3
+
+    @property
+    def tip_offset(self) -> float:
+        return self.offset + self.length
+
+
+@dataclass
+class RobotConfig:
+    """The Franka Panda and its joint position drives."""
+
+    model: str = "panda"
+    base: Pose = field(default_factory=lambda: Pose(np.zeros(3), np.array([1.0, 0, 0, 0])))
+    q_init: np.ndarray = field(default_factory=lambda: np.zeros(DOF))
+    kp: np.ndarray = field(default_factory=lambda: np.full(DOF, 2000.0))
+    kv: np.ndarray = field(default_factory=lambda: np.full(DOF, 200.0))
+    armature: float = 0.1
+    gravcomp: bool = True
+    tool: ToolConfig = field(default_factory=ToolConfig)
+    color: np.ndarray = field(default_factory=lambda: np.array([0.92, 0.92, 0.92]))
+
+
+@dataclass
+class CameraConfig:
+    """A pinhole camera; ``T`` is camera-to-world (or camera-to-link when attached)."""
+
+    name: str
+    real: bool
+    width: int
+    height: int
+    K: np.ndarray
+    T: np.ndarray  # (4, 4) OpenCV convention: x right, y down, z forward
+    attach: str = ""  # robot link name for a robot-mounted camera
+    rate: float = 10.0  # render publish rate (virtual cameras)
+
+
+@dataclass
+class CorrectionConfig:
+    """Visual-force correction settings (used in online mode)."""
+
+    iterations: int = 3
+    lr: float = 0.5
+    kp_force: float = 40.0
+    kd_force: float = 4.0
+    kp_torque: float = 0.6
+    kd_torque: float = 0.05
+    loss: str = "l1"
+    max_force: float = 20.0
+    max_torque: float = 1.0
+    stale_s: float = 0.5
+
+
+@dataclass
+class Scene:
+    """A whole validated scene; built once, never changed by the tick."""
+
+    name: str
+    physics: PhysicsConfig
+    ground: GroundConfig
+    bodies: list[BodyConfig]
+    robot: RobotConfig
+    cameras: list[CameraConfig]
+    correction: CorrectionConfig
+    source: str = ""  # YAML text, kept so recordings can store the scene
+    path: str = ""
+
+    @property
+    def hash(self) -> str:
+        return hashlib.sha256(self.source.encode()).hexdigest()[:16]
+
+    def body(self, name: str) -> BodyConfig:
+        for b in self.bodies:
+            if b.name == name:
+                return b
+        raise KeyError(name)
+
+    def camera(self, name: str) -> CameraConfig:
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+
+# ---------------------------------------------------------------- generators
+def tblock_spheres(bar: tuple[float, float], stem: tuple[float, float], radius: float
+                   ) -> np.ndarray:
+    """Sphere centres filling a T (bar on top along x, stem below along -y), one layer.
+
+    The body origin is the top-centre of the bar's lower edge, as in the PushT
+    task; spheres sit at z = radius so the block rests on its origin plane.
+    """
+    d = 2 * radius
+    pts = []
+    nbx, nby = max(1, round(bar[0] / d)), max(1, round(bar[1] / d))
+    for i in range(nbx):
+        for j in range(nby):
+            pts.append((-bar[0] / 2 + (i + 0.5) * bar[0] / nbx, (j + 0.5) * bar[1] / nby))
+    nsx, nsy = max(1, round(stem[0] / d)), max(1, round(stem[1] / d))
+    for i in range(nsx):
+        for j in range(nsy):
+            pts.append((-stem[0] / 2 + (i + 0.5) * stem[0] / nsx, -(j + 0.5) * stem[1] / nsy))
+    p = np.array(pts)
+    return np.column_stack([p, np.full(len(p), radius)])
+
+
+def _body(r: _Reader, base_dir: Path) -> BodyConfig:
+    name = r.str("name")
+    radius = r.num("sphere_radius", lo=0.0, strict_lo=True)
+    sources = [k for k in ("shape", "spheres", "spheres_file") if r.has(k)]
+    if len(sources) != 1:
+        raise SceneError(f"{r.path}: give exactly one of 'shape', 'spheres', 'spheres_file'")
+    shape: dict = {}
+    if r.has("shape"):
+        s = r.sub("shape")
+        kind = s.str("kind", choices=("tblock", "box"))
+        if kind == "tblock":
+            bar, stem = s.vec("bar", 2), s.vec("stem", 2)
+            if (bar <= 0).any() or (stem <= 0).any():
+                raise SceneError(f"{s.path}: bar and stem sizes must be > 0")
+            spheres = tblock_spheres(tuple(bar), tuple(stem), radius)
+            shape = {"kind": kind, "bar": bar.tolist(), "stem": stem.tolist()}
+        else:
+            size = s.vec("size", 2)
+            if (size <= 0).any():
+                raise SceneError(f"{s.path}.size: must be > 0")
+            spheres = tblock_spheres((size[0], size[1]), (1e-9, 1e-9), radius)[:-1]
+            spheres[:, 1] -= size[1] / 2
+            shape = {"kind": kind, "size": size.tolist()}
+        s.done()
+    elif r.has("spheres"):
+        try:
+            spheres = np.asarray(r.raw("spheres"), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SceneError(f"{r.path}.spheres: must be a list of [x, y, z]") from None
+        if spheres.ndim != 2 or spheres.shape[1] != 3 or len(spheres) == 0:
+            raise SceneError(f"{r.path}.spheres: must be a non-empty list of [x, y, z]")
+    else:
+        fname = r.str("spheres_file")
+        p = (base_dir / fname) if not Path(fname).is_absolute() else Path(fname)
+        if not p.exists():
+            raise SceneError(f"{r.path}.spheres_file: {p} does not exist")
+        spheres = np.load(p)["centers"] if p.suffix == ".npz" else np.loadtxt(p, ndmin=2)
+        if spheres.ndim != 2 or spheres.shape[1] != 3:
+            raise SceneError(f"{r.path}.spheres_file: expected an (N, 3) array of centres")
+    if not np.all(np.isfinite(spheres)):
+        raise SceneError(f"{r.path}: sphere centres must be finite")
+    init = Pose.read(r.sub("init_pose"))
+    goal = Pose.read(r.sub("goal_pose")) if r.has("goal_pose") else None
+    color = r.vec("color", 3, [0.8, 0.3, 0.2])
+    if (color < 0).any() or (color > 1).any():
+        raise SceneError(f"{r.path}.color: components must lie in [0, 1]")
+    b = BodyConfig(name=name, spheres=spheres, radius=radius,
+                   mass=r.num("mass", lo=0.0, strict_lo=True),
+                   friction=r.num("friction", 0.5, lo=0.0), init=init, goal=goal, color=color,
+                   visual_forces=r.bool("visual_forces", True), shape=shape)
+    r.done()
+    return b
+
+
+def _robot(r: _Reader) -> RobotConfig:
+    q = r.vec("q_init", DOF)
+    bad = np.nonzero((q < Q_MIN) | (q > Q_MAX))[0]
+    if len(bad):
+        j = int(bad[0])
+        raise SceneError(f"{r.path}.q_init: joint {j + 1} = {q[j]} outside [{Q_MIN[j]}, {Q_MAX[j]}]")
+    kp, kv = r.vec("kp", DOF), r.vec("kv", DOF)
+    if (kp <= 0).any() or (kv < 0).any():
+        raise SceneError(f"{r.path}: kp must be > 0 and kv >= 0")
+    tool = ToolConfig()
+    if r.has("tool"):
+        t = r.sub("tool")
+        tool = ToolConfig(link=t.str("link", "panda_hand"),
+                          radius=t.num("radius", 0.012, lo=0, strict_lo=True),
+                          length=t.num("length", 0.10, lo=0, strict_lo=True),
+                          offset=t.num("offset", 0.0), mass=t.num("mass", 0.1, lo=0),
+                          friction=t.num("friction", 0.3, lo=0))
+        t.done()
+    base = Pose.read(r.sub("base")) if r.has("base") else RobotConfig().base
+    cfg = RobotConfig(model=r.str("model", "panda", choices=("panda",)), base=base, q_init=q,
+                      kp=kp, kv=kv, armature=r.num("armature", 0.1, lo=0),
+                      gravcomp=r.bool("gravcomp", True), tool=tool,
+                      color=r.vec("color", 3, [0.92, 0.92, 0.92]))
+    r.done()
+    return cfg
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Camera-to-world transform (OpenCV axes) of a camera at ``eye`` looking at ``target``."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise SceneError("camera look_at: 'up' is parallel to the viewing direction")
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def _camera(r: _Reader) -> CameraConfig:
+    name = r.str("name")
+    w, h = r.int("width", lo=1), r.int("height", lo=1)
+    if r.has("fovy_deg"):
+        fovy = math.radians(r.num("fovy_deg", lo=1.0, hi=179.0))
+        f = 0.5 * h / math.tan(fovy / 2)
+        K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    else:
+        k = r.vec("intrinsics", 4)  # fx, fy, cx, cy
+        if k[0] <= 0 or k[1] <= 0:
+            raise SceneError(f"{r.path}.intrinsics: fx and fy must be > 0")
+        K = np.array([[k[0], 0, k[2]], [0, k[1], k[3]], [0, 0, 1.0]])
+    if r.has("look_at"):
+        la = r.sub("look_at")
+        T = look_at(la.vec("eye", 3), la.vec("target", 3), la.vec("up", 3, [0, 0, 1]))
+        la.done()
+    else:
+        T = np.asarray(r.raw("T"), dtype=np.float64)
+        if T.shape != (4, 4) or np.abs(T[:3, :3] @ T[:3, :3].T - np.eye(3)).max() > 1e-4:
+            raise SceneError(f"{r.path}.T: must be a 4x4 rigid transform")
+    c = CameraConfig(name=name, real=r.bool("real", False), width=w, height=h, K=K, T=T,
+                     attach=r.str("attach", ""), rate=r.num("rate", 10.0, lo=0))
+    r.done()
+    return c
+
+
+def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scene:
+    """Parse and validate scene YAML text."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise SceneError(f"{path or 'scene'}: not valid YAML: {e}") from None
+    r = _Reader(data, "")
+    base_dir = base_dir or Path(".")
+    phys = PhysicsConfig()
+    if r.has("physics"):
+        p = r.sub("physics")
+        phys = PhysicsConfig(rate=p.num("rate", 60.0, lo=1.0, hi=2000.0),
+                             substeps=p.int("substeps", 8, lo=1),
+                             gravity=p.vec("gravity", 3, [0.0, 0.0, -9.81]),
+                             integrator=p.str("integrator", "implicitfast",
+                                              choices=("euler", "implicitfast", "implicit")),
+                             cone=p.str("cone", "elliptic", choices=("elliptic", "pyramidal")),
+                             iterations=p.int("iterations", 50, lo=1))
+        p.done()
+    ground = GroundConfig()
+    if r.has("ground"):
+        g = r.sub("ground")
+        ground = GroundConfig(z=g.num("z", 0.0), friction=g.num("friction", 0.5, lo=0.0),
+                              color=g.vec("color", 3, [0.62, 0.58, 0.52]),
+                              size=g.vec("size", 2, [1.2, 1.2]))
+        g.done()
+    raw_bodies = r.raw("bodies", [])
+    if not isinstance(raw_bodies, list):
+        raise SceneError("bodies: must be a list")
+    bodies = [_body(_Reader(b, f"bodies[{i}]"), base_dir) for i, b in enumerate(raw_bodies)]
+    names = [b.name for b in bodies]
+    if len(set(names)) != len(names):
+        raise SceneError(f"bodies: names must be unique, got {names}")
+    robot = _robot(r.sub("robot"))
+    raw_cams = r.raw("cameras", [])
+    if not isinstance(raw_cams, list):
+        raise SceneError("cameras: must be a list")
+    cams = [_camera(_Reader(c, f"cameras[{i}]")) for i, c in enumerate(raw_cams)]
+    if len({c.name for c in cams}) != len(cams):
+        raise SceneError("cameras: names must be unique")
+    corr = CorrectionConfig()
+    if r.has("correction"):
+        c = r.sub("correction")
+        corr = CorrectionConfig(iterations=c.int("iterations", 3, lo=0), lr=c.num("lr", 0.5, lo=0),
+                                kp_force=c.num("kp_force", 40.0, lo=0),
+                                kd_force=c.num("kd_force", 4.0, lo=0),
+                                kp_torque=c.num("kp_torque", 0.6, lo=0),
+                                kd_torque=c.num("kd_torque", 0.05, lo=0),
+                                loss=c.str("loss", "l1", choices=("l1", "l2", "huber")),
+                                max_force=c.num("max_force", 20.0, lo=0),
+                                max_torque=c.num("max_torque", 1.0, lo=0),
+                                stale_s=c.num("stale_s", 0.5, lo=0))
+        c.done()
+    scene = Scene(name=r.str("name", Path(path).stem or "scene"), physics=phys, ground=ground,
+                  bodies=bodies, robot=robot, cameras=cams, correction=corr, source=text,
+                  path=path)
+    r.done()
+    for cam in cams:
+        if cam.attach and not cam.attach.startswith("panda_"):
+            raise SceneError(f"cameras.{cam.name}.attach: unknown robot link {cam.attach!r}")
+    return scene
+
+
+def shipped_scenes() -> list[str]:
+    """Names of the scenes shipped as package data."""
+    return sorted(p.name for p in resources.files("realissim.twind.scenes").iterdir()
+                  if p.name.endswith(".yaml"))
+
+
+def load_scene(name_or_path: str | Path) -> Scene:
+    """Load a scene from a file path, or by name from the shipped scenes."""
+    p = Path(name_or_path)
+    if p.exists():
+        return parse_scene(p.read_text(), str(p), p.parent)
+    name = p.name if p.suffix else p.name + ".yaml"
+    res = resources.files("realissim.twind.scenes") / name
+    if res.is_file():
+        with resources.as_file(res) as rp:
+            return parse_scene(rp.read_text(), str(rp), rp.parent)
+    raise SceneError(f"scene {str(name_or_path)!r}: no such file, and no shipped scene of that "
+                     f"name (shipped: {', '.join(shipped_scenes())})")

@@ -1,0 +1,1 @@
+"""Shipped scenes, found by name with --scene."""
