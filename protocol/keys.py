@@ -82,6 +82,15 @@ class Keys:
     def lab_truth(self) -> str:
         return f"{self.root}/lab/truth"
 
+    # the lab's robot, driven by the follower's `lab` backend
+    @property
+    def lab_robot_cmd(self) -> str:
+        return f"{self.root}/lab/robot/cmd"
+
+    @property
+    def lab_robot_state(self) -> str:
+        return f"{self.root}/lab/robot/state"
+
     # queryables served by twind
     @property
     def scene(self) -> str:

@@ -520,3 +520,44 @@ class RecordRequest(Message):
 def reply(ok: bool, **fields: Any) -> bytes:
     """Payload of a queryable's answer: ``{v, ok, reason?, ...}``."""
     return encode({"v": SCHEMA_VERSION, "ok": ok, **fields})
+
+
+@dataclass
+class JointState(Message):
+    """``lab/robot/cmd`` and ``lab/robot/state``: joint positions and velocities of a robot."""
+
+    KIND: ClassVar[str] = "joint_state"
+    seq: int
+    stamp: float
+    q: np.ndarray
+    dq: np.ndarray
+
+    def to_wire(self) -> dict:
+        return {"seq": self.seq, "stamp": self.stamp, "q": np.asarray(self.q, np.float64),
+                "dq": np.asarray(self.dq, np.float64)}
+
+    @classmethod
+    def parse(cls, d: dict) -> JointState:
+        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _arr(d, "q", (DOF,)),
+                   _arr(d, "dq", (DOF,)))
+
+
+@dataclass
+class LabTruth(Message):
+    """``lab/truth``: the stand-in world's ground truth (the twin never reads it)."""
+
+    KIND: ClassVar[str] = "lab/truth"
+    seq: int
+    stamp: float
+    sim_time: float
+    q: np.ndarray
+    bodies: BodyState
+
+    def to_wire(self) -> dict:
+        return {"seq": self.seq, "stamp": self.stamp, "sim_time": self.sim_time,
+                "q": np.asarray(self.q, np.float64), "bodies": self.bodies.to_wire()}
+
+    @classmethod
+    def parse(cls, d: dict) -> LabTruth:
+        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _num(d, "sim_time"),
+                   _arr(d, "q", (DOF,)), BodyState.parse(_get(d, "bodies")))
