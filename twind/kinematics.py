@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-
 from realissim.protocol.limits import Q_MAX, Q_MIN
 
 from .physics.model import ModelIndex
@@ -67,3 +66,23 @@ class ToolKinematics:
             dq += yaw_weight * N @ (np.asarray(q0) - q)
             q = np.clip(q + dq, Q_MIN, Q_MAX)
         return q, err
+
+    def solve_path(self, tips: np.ndarray, q0: np.ndarray) -> np.ndarray:
+        """Joint positions for a sequence of tip positions, each solve seeded by the last."""
+        out, q = [], np.asarray(q0, np.float64)
+        for p in np.asarray(tips, np.float64):
+            q, err = self.solve(p, q)
+            if err > 1e-3:
+                raise ValueError(f"tip position {p.round(4).tolist()} is not reachable "
+                                 f"(residual {err * 1e3:.1f} mm)")
+            out.append(q)
+        return np.array(out)
+
+
+def polyline(points: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points evenly spaced by arc length along a polyline through ``points``."""
+    p = np.asarray(points, np.float64)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, p[:, k]) for k in range(p.shape[1])], axis=1)

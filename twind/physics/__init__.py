@@ -1,1 +1,24 @@
 """Physics backends (MuJoCo on CPU, mujoco-warp on GPU) behind one interface."""
+
+from __future__ import annotations
+
+from ..scene import Scene
+from .base import Physics, TwinState
+
+BACKENDS = ("mujoco", "mujoco-warp")
+
+__all__ = ["BACKENDS", "Physics", "TwinState", "make_physics"]
+
+
+def make_physics(scene: Scene, backend: str = "mujoco", nworld: int = 1,
+                 device: str = "cpu") -> Physics:
+    """Build a physics backend by name for ``nworld`` worlds of ``scene``."""
+    if backend == "mujoco":
+        from .mujoco_backend import MujocoPhysics
+
+        return MujocoPhysics(scene, nworld)
+    if backend == "mujoco-warp":
+        from .warp_backend import WarpPhysics
+
+        return WarpPhysics(scene, nworld, device=device)
+    raise ValueError(f"unknown physics backend {backend!r}; choose one of {list(BACKENDS)}")

@@ -10,7 +10,6 @@ from functools import lru_cache
 
 import mujoco
 import numpy as np
-
 from realissim.protocol.limits import DOF, TAU_MAX
 
 from ..scene import Scene

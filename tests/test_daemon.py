@@ -1,0 +1,197 @@
+"""twind as a real subprocess over real Zenoh on 127.0.0.1: rate, commands, rejection, reset."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from realissim.protocol.codec import encode
+from realissim.protocol.keys import SCHEMA_VERSION
+from realissim.protocol.limits import Q_MAX
+from realissim.protocol.messages import (
+    BodyPose,
+    Event,
+    ModeRequest,
+    ResetRequest,
+    State,
+    Sync,
+    Trajectory,
+)
+from realissim.twind.kinematics import ToolKinematics, polyline
+from realissim.twind.physics.model import build_model
+from realissim.twind.scene import load_scene, quat_from_yaw, yaw_from_quat
+from realissim.twind.server import request
+
+from .conftest import Collector
+
+SCENE = load_scene("pusht")
+
+
+@pytest.fixture(scope="module")
+def kin() -> ToolKinematics:
+    m, idx = build_model(SCENE)
+    return ToolKinematics(m, idx, SCENE.robot.tool.tip_offset)
+
+
+@pytest.fixture()
+def twin(daemon):
+    """The module's daemon, reset to the scene's initial state, with collectors."""
+    d, s = daemon
+    ans = request(s, d.keys.ctl_reset, ResetRequest(to_initial=True))
+    assert ans["ok"], ans
+    states = Collector(s, d.keys.state, State.decode)
+    events = Collector(s, d.keys.events, Event.decode)
+    yield d, s, states, events
+    states.close()
+    events.close()
+
+
+def send_traj(s, d, waypoints: np.ndarray, horizon: float) -> None:
+    pub = s.declare_publisher(d.keys.cmd_trajectory)
+    pub.put(Trajectory(waypoints, horizon).encode())
+    pub.undeclare()
+
+
+def waypoints_from(q: np.ndarray, progress: np.ndarray | None = None) -> np.ndarray:
+    p = np.linspace(0, 1, len(q)) if progress is None else progress
+    return np.column_stack([q, p])
+
+
+def test_state_rate_is_60hz(twin):
+    d, s, states, _ = twin
+    states.clear()
+    time.sleep(3.0)
+    items = list(states.items)
+    t = np.array([a for a, _ in items])
+    window = t[(t >= t[0] + 0.5)]  # skip the first half second
+    rate = (len(window) - 1) / (window[-1] - window[0])
+    assert abs(rate - 60.0) / 60.0 < 0.05, f"state rate {rate:.2f} Hz"
+    seqs = [m.seq for _, m in items]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    sims = np.array([m.sim_time for _, m in items])
+    assert np.allclose(np.diff(sims), 1 / 60, atol=1e-6), "sim time must advance 1/60 s per tick"
+    sync = Collector(s, d.keys.sync, Sync.decode).wait_for(lambda m: True, 5)
+    assert sync.period_ms == pytest.approx(1000 / 60)
+    assert {"physics", "publish", "inbox"} <= set(sync.phases_ms)
+
+
+def test_trajectory_reaches_target(twin, kin):
+    d, s, states, _ = twin
+    q0 = states.wait_for(lambda m: True).q
+    q_goal, err = kin.solve([0.5, 0.1, 0.15], q0)
+    assert err < 1e-4
+    path = q0 + np.linspace(0, 1, 33)[1:, None] * (q_goal - q0)
+    send_traj(s, d, waypoints_from(path), 1.0)
+    t_sent = states.latest().sim_time
+    m = states.wait_for(lambda m: m.sim_time > t_sent + 1.3, 10)
+    assert np.abs(m.q - q_goal).max() < 1e-2, f"q error {np.abs(m.q - q_goal).max():.4f} rad"
+    assert np.allclose(m.q_des, q_goal, atol=1e-9)
+    assert m.traj_done and m.traj_index == 31 and m.traj_progress == pytest.approx(1.0)
+
+
+def test_push_moves_block(twin, kin):
+    d, s, states, _ = twin
+    first = states.wait_for(lambda m: True)
+    q0, p0 = first.q, first.bodies.pos[0].copy()
+    tip0 = kin.tip(q0)
+    # behind the stem's end (y = -0.15), down to the block's mid-height, push 8 cm along +y
+    tips = polyline([tip0, [0.55, -0.22, 0.06], [0.55, -0.22, 0.0125], [0.55, -0.07, 0.0125]], 64)
+    q = kin.solve_path(tips, q0)
+    send_traj(s, d, waypoints_from(q), 4.0)
+    t_sent = states.latest().sim_time
+    m = states.wait_for(lambda m: m.sim_time > t_sent + 4.8, 15)
+    dp = m.bodies.pos[0] - p0
+    assert dp[1] > 0.02, f"block moved only {dp.round(4)} m"
+    assert abs(m.bodies.pos[0, 2]) < 0.01, "block left the table surface"
+    hist = [x for x in states.snapshot() if x.sim_time > t_sent]
+    for x in hist:
+        assert np.isfinite(x.q).all() and np.isfinite(x.bodies.pos).all()
+        assert np.isfinite(x.bodies.quat).all()
+
+
+def _rejections(events: Collector) -> list[str]:
+    return [e.reason for e in events.snapshot() if e.kind == "rejected"]
+
+
+@pytest.mark.parametrize("payload, expect", [
+    (b"\xc1\xff not msgpack", "not valid msgpack"),
+    (encode({"v": SCHEMA_VERSION + 7, "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "unsupported schema version"),
+    (encode({"v": SCHEMA_VERSION, "waypoints": np.zeros((32, 5)), "horizon": 1.0}),
+     "shape 32x5"),
+    (encode({"v": SCHEMA_VERSION, "waypoints": np.full((32, 8), np.nan), "horizon": 1.0}),
+     "NaN"),
+    (encode({"v": SCHEMA_VERSION, "horizon": 1.0}), "missing field 'waypoints'"),
+    (encode([1, 2, 3]), "payload must be a map"),
+])
+def test_malformed_trajectory_rejected(twin, payload, expect):
+    d, s, states, events = twin
+    pub = s.declare_publisher(d.keys.cmd_trajectory)
+    pub.put(payload)
+    ev = events.wait_for(lambda e: e.kind == "rejected" and expect in e.reason, 5)
+    assert ev.source == d.keys.cmd_trajectory
+    seq = states.wait_for(lambda m: True).seq
+    states.wait_for(lambda m: m.seq > seq + 10, 5)  # still ticking
+    pub.undeclare()
+
+
+def test_out_of_limit_target_rejected_and_ignored(twin):
+    d, s, states, events = twin
+    q0 = states.wait_for(lambda m: True).q
+    bad = np.tile(q0, (32, 1))
+    bad[20, 3] = Q_MAX[3] + 0.3  # joint 4 beyond its upper limit
+    send_traj(s, d, waypoints_from(bad), 1.0)
+    ev = events.wait_for(lambda e: e.kind == "rejected", 5)
+    assert "joint 4" in ev.reason and "outside the Franka limit" in ev.reason
+    seq = states.wait_for(lambda m: True).seq
+    m = states.wait_for(lambda m: m.seq > seq + 60, 5)
+    assert np.abs(m.q_des - q0).max() < 1e-6, "a rejected trajectory must not move the robot"
+
+
+def test_reset_puts_block_and_robot(twin, kin):
+    d, s, states, _ = twin
+    q_goal, _ = kin.solve([0.45, 0.12, 0.10], SCENE.robot.q_init)
+    pos, yaw = np.array([0.62, -0.08, 0.0]), np.deg2rad(30)
+    ans = request(s, d.keys.ctl_reset,
+                  ResetRequest({"tblock": BodyPose(pos, quat_from_yaw(yaw))}, q_goal))
+    assert ans["ok"], ans
+    seq = ans["seq"]
+    m = states.wait_for(lambda m: m.seq > seq + 30, 5)  # half a second later it stays put
+    assert np.abs(m.bodies.pos[0, :2] - pos[:2]).max() < 2e-3
+    assert abs(yaw_from_quat(m.bodies.quat[0]) - yaw) < np.deg2rad(0.5)
+    assert np.abs(m.q - q_goal).max() < 5e-3
+
+
+def test_reset_unknown_body_and_bad_mode_rejected(twin):
+    d, s, states, events = twin
+    ans = request(s, d.keys.ctl_reset,
+                  ResetRequest({"nosuch": BodyPose(np.zeros(3), np.array([1.0, 0, 0, 0]))}))
+    assert not ans["ok"] and "unknown body 'nosuch'" in ans["reason"]
+    ans = request(s, d.keys.ctl_mode, {"mode": "sideways"})
+    assert not ans["ok"] and "not one of" in ans["reason"]
+    events.wait_for(lambda e: e.kind == "rejected" and "sideways" in e.reason, 5)
+    ans = request(s, d.keys.ctl_mode, ModeRequest("offline"))
+    assert ans["ok"] and ans["mode"] == "offline"
+    states.wait_for(lambda m: m.mode == "offline", 5)
+    assert request(s, d.keys.ctl_mode, ModeRequest("online"))["ok"]
+    states.wait_for(lambda m: m.mode == "online", 5)
+
+
+def test_info_and_scene_queryables(twin):
+    d, s, _, _ = twin
+    info = request(s, d.keys.info)
+    assert info["ok"] and info["scene"] == "pusht" and info["rate"] == 60
+    assert info["versions"]["mujoco"] == "3.17.0"
+    sc = request(s, d.keys.scene)
+    assert sc["hash"] == SCENE.hash and "tblock" in sc["scene_yaml"]
+    b = sc["static"]["bodies"][0]
+    assert b["name"] == "tblock" and np.asarray(b["spheres"]).shape == (len(SCENE.bodies[0].spheres), 3)
+
+
+def test_liveliness_token(twin):
+    d, s, _, _ = twin
+    tokens = [str(r.ok.key_expr) for r in s.liveliness().get(d.keys.alive_all, timeout=3)
+              if r.ok is not None]
+    assert d.keys.alive("twind") in tokens

@@ -1,0 +1,143 @@
+"""The ``twind`` command: serve a twin, run a bare router, list or check scenes."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from realissim.protocol.keys import Keys
+from realissim.protocol.session import DEFAULT_ENDPOINT, add_session_args, make_config
+
+from .scene import SceneError, load_scene, shipped_scenes
+
+log = logging.getLogger("twind")
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _install_signals(stop) -> None:
+    def handler(signum, _frame):
+        log.info("signal %s: shutting down", signal.Signals(signum).name)
+        stop()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _open_router(args):
+    import zenoh
+
+    listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    cfg = make_config("router", listen, args.connect, args.zenoh_config, not args.no_shm)
+    return zenoh.open(cfg), listen
+
+
+def cmd_serve(args) -> int:
+    """Run the twin daemon until SIGINT/SIGTERM (or --duration)."""
+    from .server import TwinServer
+    from .twin import Twin
+
+    try:
+        scene = load_scene(args.scene)
+    except SceneError as e:
+        print(f"twind: {e}", file=sys.stderr)
+        return 2
+    rate = args.rate or scene.physics.rate
+    if abs(rate - scene.physics.rate) > 1e-9:
+        scene.physics.rate = rate  # the physics dt follows the tick rate
+    backend = args.backend or ("mujoco-warp" if args.device == "cuda" else "mujoco")
+    twin = Twin(scene, backend=backend, device=args.device, mode=args.mode)
+    session, listen = _open_router(args)
+    server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device)
+    _install_signals(server.stop)
+    log.info("twind serving scene %s (%s) as rs/%s at %g Hz on %s, backend %s, device %s",
+             scene.name, scene.path, args.twin, rate, listen or "config", backend, args.device)
+    try:
+        server.run(args.duration)
+    finally:
+        server.close()
+        session.close()
+        log.info("twind stopped after %d ticks, %d overruns", server.loop.ticks,
+                 server.loop.overruns)
+    return 0
+
+
+def cmd_router(args) -> int:
+    """Run a bare Zenoh router (a hub for clients when no twind runs)."""
+    import threading
+
+    session, listen = _open_router(args)
+    stop = threading.Event()
+    _install_signals(stop.set)
+    log.info("zenoh router on %s", listen)
+    stop.wait(args.duration)
+    session.close()
+    return 0
+
+
+def cmd_scenes(_args) -> int:
+    """List the shipped scenes."""
+    for name in shipped_scenes():
+        print(name)
+    return 0
+
+
+def cmd_check(args) -> int:
+    """Validate a scene file and print a summary."""
+    try:
+        s = load_scene(args.scene)
+    except SceneError as e:
+        print(f"invalid: {e}", file=sys.stderr)
+        return 2
+    print(f"{s.name}: {len(s.bodies)} bodies "
+          f"({', '.join(f'{b.name}: {len(b.spheres)} spheres' for b in s.bodies)}), "
+          f"{len(s.cameras)} cameras ({sum(c.real for c in s.cameras)} real), "
+          f"{s.physics.rate:g} Hz x {s.physics.substeps} substeps, hash {s.hash}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``twind``."""
+    p = argparse.ArgumentParser(prog="twind", description="Real-is-Sim twin daemon")
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("serve", help="run the twin daemon")
+    s.add_argument("--scene", default="pusht.yaml",
+                   help="scene file, or the name of a shipped scene (default pusht.yaml)")
+    s.add_argument("--rate", type=float, default=None, help="tick rate in Hz (default: scene)")
+    s.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    s.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default=None,
+                   help="physics backend (default mujoco on cpu, mujoco-warp on cuda)")
+    s.add_argument("--mode", choices=("online", "offline"), default="online")
+    s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    add_session_args(s, default_mode="router")
+    s.set_defaults(fn=cmd_serve)
+
+    r = sub.add_parser("router", help="run a bare Zenoh router for clients")
+    add_session_args(r, default_mode="router")
+    r.add_argument("--duration", type=float, default=None)
+    r.set_defaults(fn=cmd_router)
+
+    sc = sub.add_parser("scenes", help="list the shipped scenes")
+    sc.set_defaults(fn=cmd_scenes)
+    ch = sub.add_parser("check-scene", help="validate a scene file")
+    ch.add_argument("scene")
+    ch.set_defaults(fn=cmd_check)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``twind`` console script."""
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.verbose)
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
