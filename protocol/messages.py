@@ -141,7 +141,8 @@ class Message:
             raise ProtocolError(f"{cls.KIND}: missing schema version field 'v'")
         if v != SCHEMA_VERSION:
             raise ProtocolError(
-                f"{cls.KIND}: unsupported schema version v={v!r} (this twin speaks v={SCHEMA_VERSION})"
+                f"{cls.KIND}: unsupported schema version v={v!r} "
+                f"(this twin speaks v={SCHEMA_VERSION})"
             )
         try:
             return cls.parse(d)
@@ -177,7 +178,8 @@ class Trajectory(Message):
     def parse(cls, d: dict) -> Trajectory:
         w = _arr(d, "waypoints", (-1, DOF + 1))
         if not 1 <= w.shape[0] <= MAX_WAYPOINTS:
-            raise ProtocolError(f"field 'waypoints' must have 1..{MAX_WAYPOINTS} rows, got {w.shape[0]}")
+            raise ProtocolError(
+                f"field 'waypoints' must have 1..{MAX_WAYPOINTS} rows, got {w.shape[0]}")
         check_joint_limits(w[:, :DOF], "waypoints")
         p = w[:, DOF]
         if p.min() < -1e-6 or p.max() > 1 + 1e-6:
@@ -361,7 +363,8 @@ class CameraFrame(Message):
         if not isinstance(data, bytes | bytearray):
             raise ProtocolError("field 'data' must be bytes")
         if enc == "rgb8" and len(data) != w * h * 3:
-            raise ProtocolError(f"field 'data' has {len(data)} bytes, rgb8 {w}x{h} needs {w * h * 3}")
+            raise ProtocolError(
+                f"field 'data' has {len(data)} bytes, rgb8 {w}x{h} needs {w * h * 3}")
         return cls(_int(d, "seq", lo=0), _num(d, "stamp"), w, h, bytes(data), enc,
                    _num(d, "sim_time", -1.0), _int(d, "state_seq", -1))
 

@@ -187,7 +187,8 @@ def test_info_and_scene_queryables(twin):
     sc = request(s, d.keys.scene)
     assert sc["hash"] == SCENE.hash and "tblock" in sc["scene_yaml"]
     b = sc["static"]["bodies"][0]
-    assert b["name"] == "tblock" and np.asarray(b["spheres"]).shape == (len(SCENE.bodies[0].spheres), 3)
+    assert b["name"] == "tblock"
+    assert np.asarray(b["spheres"]).shape == (len(SCENE.bodies[0].spheres), 3)
 
 
 def test_liveliness_token(twin):

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
 
 
@@ -352,7 +353,8 @@ def _robot(r: _Reader) -> RobotConfig:
     bad = np.nonzero((q < Q_MIN) | (q > Q_MAX))[0]
     if len(bad):
         j = int(bad[0])
-        raise SceneError(f"{r.path}.q_init: joint {j + 1} = {q[j]} outside [{Q_MIN[j]}, {Q_MAX[j]}]")
+        raise SceneError(
+            f"{r.path}.q_init: joint {j + 1} = {q[j]} outside [{Q_MIN[j]}, {Q_MAX[j]}]")
     kp, kv = r.vec("kp", DOF), r.vec("kv", DOF)
     if (kp <= 0).any() or (kv < 0).any():
         raise SceneError(f"{r.path}: kp must be > 0 and kv >= 0")

@@ -26,7 +26,8 @@ class TwinState:
 
     def world(self, i: int) -> TwinState:
         """The state of world ``i`` as a batch of one (copies)."""
-        return TwinState(*(np.array(getattr(self, f)[i : i + 1]) for f in self.__dataclass_fields__))
+        return TwinState(*(np.array(getattr(self, f)[i : i + 1])
+                           for f in self.__dataclass_fields__))
 
 
 class Physics(Protocol):

@@ -10,6 +10,7 @@ from functools import lru_cache
 
 import mujoco
 import numpy as np
+
 from realissim.protocol.limits import DOF, TAU_MAX
 
 from ..scene import Scene
@@ -37,7 +38,8 @@ def panda_urdf() -> str:
         base = os.path.dirname(example_robot_data.getModelPath("panda_description/urdf/panda.urdf"))
         return os.path.join(base, "panda_description/urdf/panda_collision.urdf")
     except Exception as e:  # pragma: no cover - depends on the install
-        raise FileNotFoundError("Panda URDF not found: pip install example-robot-data-loaders") from e
+        raise FileNotFoundError(
+            "Panda URDF not found: pip install example-robot-data-loaders") from e
 
 
 @dataclass(frozen=True)
