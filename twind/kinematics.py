@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
 from realissim.protocol.limits import Q_MAX, Q_MIN
 
 from .physics.model import ModelIndex

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+
 from realissim.protocol.codec import DecodeError, decode, encode
 from realissim.protocol.keys import SCHEMA_VERSION, Keys
 from realissim.protocol.messages import (

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+
 from realissim.protocol.messages import (
     BodyState,
     CameraFrame,
