@@ -78,6 +78,7 @@ class TwinServer:
         self._limiter = EventLimiter()
         self._ev_lock = threading.Lock()
         self._declared: list[Any] = []
+        self.last_timing: dict[str, float] = {}
         self._declare()
 
     # ------------------------------------------------------------ wiring
@@ -292,6 +293,7 @@ class TwinServer:
         self.pub_state.put(out.state.encode())
         t3 = time.perf_counter()
         timing.update(inbox=(t1 - t0) * 1e3, publish=(t3 - t2) * 1e3)
+        self.last_timing = timing
         lp = self.loop
         wrenches = {n: self.twin.wrench[0, i] for i, n in enumerate(self.twin.body_names)}
         self.pub_sync.put(Sync(out.state.seq, time.time(), lp.period * 1e3,

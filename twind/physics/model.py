@@ -5,6 +5,7 @@ from __future__ import annotations
 import glob
 import os
 import site
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -25,8 +26,14 @@ _CONTACT_WORLD = 1
 
 @lru_cache(maxsize=1)
 def panda_urdf() -> str:
-    """Path of example-robot-data's Panda URDF with primitive collision shapes."""
-    roots = [*site.getsitepackages(), site.getusersitepackages()]
+    """Path of example-robot-data's Panda URDF with primitive collision shapes.
+
+    ``REALISSIM_PANDA_URDF`` overrides the search (machines without the package).
+    """
+    env = os.environ.get("REALISSIM_PANDA_URDF")
+    if env:
+        return env
+    roots = [*site.getsitepackages(), site.getusersitepackages(), *sys.path]
     for root in roots:
         hits = glob.glob(os.path.join(root, "cmeel.prefix/share/example-robot-data/robots/"
                                       "panda_description/urdf/panda_collision.urdf"))
