@@ -41,7 +41,7 @@ def make_config(mode: str = "client", listen: Sequence[str] = (), connect: Seque
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if mode == "client":
-        # keep retrying the hub instead of failing at start: clients may start first
+        # a client started before twind waits for it (zenoh.open blocks until connected)
         cfg.insert_json5("connect/timeout_ms", "-1")
     cfg.insert_json5("transport/shared_memory/enabled", "true" if shm else "false")
     cfg.insert_json5("adminspace/enabled", "false")
@@ -55,7 +55,8 @@ def open_session(mode: str = "client", listen: Sequence[str] = (),
     if mode == "client" and not connect and not config_file:
         connect = (DEFAULT_ENDPOINT,)
     cfg = make_config(mode, listen, connect, config_file, shm)
-    log.info("zenoh %s session: listen=%s connect=%s", mode, list(listen), list(connect))
+    log.info("zenoh %s session: listen=%s connect=%s%s", mode, list(listen), list(connect),
+             " (waiting until it answers)" if mode == "client" else "")
     return zenoh.open(cfg)
 
 

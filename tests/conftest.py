@@ -73,13 +73,14 @@ class Collector:
 class Daemon:
     """``twind serve`` as a real subprocess on a free loopback port."""
 
-    def __init__(self, *extra: str, twin: str | None = None, scene: str = "pusht.yaml"):
-        self.port = free_port()
+    def __init__(self, *extra: str, twin: str | None = None, scene: str = "pusht.yaml",
+                 port: int | None = None, listen: bool = True):
+        self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.twin = twin or f"t{uuid.uuid4().hex[:8]}"
         self.keys = Keys(self.twin)
         cmd = [sys.executable, "-m", "realissim.twind.cli", "serve", "--scene", scene,
-               "--listen", self.endpoint, "--twin", self.twin, *extra]
+               "--twin", self.twin, *(["--listen", self.endpoint] if listen else []), *extra]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.log_path = f"/tmp/twind-{self.twin}.log"
         self.log = open(self.log_path, "w")
@@ -119,7 +120,8 @@ class Daemon:
         return self.proc.returncode
 
     def output(self) -> str:
-        self.log.flush()
+        if not self.log.closed:
+            self.log.flush()
         return open(self.log_path).read()
 
 

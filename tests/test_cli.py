@@ -1,0 +1,61 @@
+"""The twind command line: clean shutdown, config files, scene checks, safe defaults."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+from realissim.protocol.messages import State
+from realissim.protocol.session import make_config
+
+from .conftest import Collector, Daemon, free_port
+
+
+def test_sigint_shuts_down_cleanly():
+    d = Daemon()
+    s = d.client()
+    try:
+        d.wait_ready(s)
+    finally:
+        s.close()
+    assert d.stop(signal.SIGINT) == 0
+    out = d.output()
+    assert "shutting down" in out and "twind stopped after" in out
+
+
+def test_zenoh_config_file(tmp_path):
+    port = free_port()
+    cfg = {"mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+           "scouting": {"multicast": {"enabled": False}}}
+    path = tmp_path / "zenoh.json5"
+    path.write_text(json.dumps(cfg))
+    d = Daemon("--zenoh-config", str(path), port=port, listen=False)
+    s = d.client()  # waits until the router from the config file accepts it
+    try:
+        d.wait_ready(s)
+        c = Collector(s, d.keys.state, State.decode)
+        c.wait_for(lambda m: m.seq > 0, 5)
+        c.close()
+    finally:
+        s.close()
+        assert d.stop() == 0
+
+
+def test_default_config_is_loopback_without_multicast():
+    cfg = make_config("router", ["tcp/127.0.0.1:7447"])
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_check_scene_reports_bad_field(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("robot: {q_init: [0, 0, 0, -1, 0, 1, 0], kp: [1,1,1,1,1,1,1], "
+                   "kv: [1,1,1,1,1,1,1]}\nbodies: [{name: b, sphere_radius: -1}]\n")
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "check-scene", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "bodies[0].sphere_radius: must be > 0" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "check-scene", "pusht"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "tblock: 28 spheres" in r.stdout
