@@ -29,6 +29,7 @@ class MujocoPhysics:
         self.nbody = len(scene.bodies)
         self.substeps = scene.physics.substeps
         self.datas = [mujoco.MjData(self.model) for _ in range(nworld)]
+        self._ipos = self.model.body_ipos[self.idx.body_ids].copy()  # COM in the body frame
         for w in range(nworld):
             self.reset(w)
 
@@ -55,34 +56,25 @@ class MujocoPhysics:
                 d.xfrc_applied[ids] = wrench[w]
             for _ in range(self.substeps):
                 mujoco.mj_step(self.model, d)
+            mujoco.mj_kinematics(self.model, d)  # link poses of the state after the step
 
     def state(self) -> TwinState:
         """A copy of the state of every world."""
         n, b = self.nworld, self.nbody
-        s = TwinState(np.zeros(n), np.zeros((n, 7)), np.zeros((n, 7)), np.zeros((n, b, 3)),
-                      np.zeros((n, b, 4)), np.zeros((n, b, 3)), np.zeros((n, b, 3)))
         idx = self.idx
-        for w, d in enumerate(self.datas):
-            s.time[w] = d.time
-            s.q[w] = d.qpos[idx.arm_qpos]
-            s.qd[w] = d.qvel[idx.arm_qvel]
-            for k, (pa, va) in enumerate(zip(idx.body_qpos, idx.body_qvel)):
-                s.body_pos[w, k] = d.qpos[pa : pa + 3]
-                s.body_quat[w, k] = d.qpos[pa + 3 : pa + 7]
-                # free-joint qvel: origin velocity (world), angular velocity (body frame)
-                s.body_angvel[w, k] = quat_rotate(d.qpos[pa + 3 : pa + 7], d.qvel[va + 3 : va + 6])
-            s.body_linvel[w] = self._com_vel(d)
-        return s
-
-    def _com_vel(self, d: mujoco.MjData) -> np.ndarray:
-        out = np.zeros((self.nbody, 3))
-        v6 = np.zeros(6)
-        for k, bid in enumerate(self.idx.body_ids):
-            mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_XBODY, int(bid), v6, 0)
-            # mj_objectVelocity gives (rot, lin) at the body frame origin; move to the COM
-            r = d.xipos[bid] - d.xpos[bid]
-            out[k] = v6[3:] + np.cross(v6[:3], r)
-        return out
+        qpos = np.stack([d.qpos for d in self.datas])
+        qvel = np.stack([d.qvel for d in self.datas])
+        pa = idx.body_qpos[:, None] + np.arange(7)
+        va = idx.body_qvel[:, None] + np.arange(6)
+        pose, vel = qpos[:, pa], qvel[:, va]  # (N, B, 7), (N, B, 6)
+        quat = pose[..., 3:]
+        # free-joint qvel: origin velocity in the world frame, angular velocity in the
+        # body frame; report the centre of mass velocity and world angular velocity
+        w = quat_rotate(quat, vel[..., 3:])
+        r = quat_rotate(quat, np.broadcast_to(self._ipos, (n, b, 3)))
+        return TwinState(np.array([d.time for d in self.datas]), qpos[:, idx.arm_qpos],
+                         qvel[:, idx.arm_qvel], pose[..., :3].copy(), quat.copy(),
+                         vel[..., :3] + np.cross(w, r), w)
 
     def set_state(self, world: int, q: np.ndarray | None = None,
                   body_pos: np.ndarray | None = None, body_quat: np.ndarray | None = None
