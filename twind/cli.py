@@ -53,8 +53,11 @@ def cmd_serve(args) -> int:
     backend = args.backend or ("mujoco-warp" if args.device == "cuda" else "mujoco")
     twin = Twin(scene, backend=backend, device=args.device, mode=args.mode)
     session, listen = _open_router(args)
-    server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device)
+    server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
+                        record_dir=args.record)
     _install_signals(server.stop)
+    if args.record:
+        server.start_recording(args.record)
     log.info("twind serving scene %s (%s) as rs/%s at %g Hz on %s, backend %s, device %s",
              scene.name, scene.path, args.twin, rate, listen or "config", backend, args.device)
     try:
@@ -116,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physics backend (default mujoco on cpu, mujoco-warp on cuda)")
     s.add_argument("--mode", choices=("online", "offline"), default="online")
     s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    s.add_argument("--record", metavar="DIR", default=None,
+                   help="record from the start into DIR (one MCAP file per recording; "
+                   "ctl/record starts new ones there)")
     add_session_args(s, default_mode="router")
     s.set_defaults(fn=cmd_serve)
 

@@ -27,6 +27,7 @@ from realissim.protocol.messages import (
     Message,
     ModeRequest,
     ProtocolError,
+    RecordRequest,
     ResetRequest,
     Sync,
     Trajectory,
@@ -34,6 +35,7 @@ from realissim.protocol.messages import (
 )
 
 from .loop import RateLoop
+from .recording import Recorder, RecordingError, new_recording_path
 from .twin import CommandError, Twin
 
 log = logging.getLogger("twind")
@@ -67,7 +69,7 @@ class TwinServer:
     """Serves one Twin on a Zenoh session at a fixed rate."""
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
-                 backend: str = "mujoco", device: str = "cpu"):
+                 backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -79,6 +81,9 @@ class TwinServer:
         self._ev_lock = threading.Lock()
         self._declared: list[Any] = []
         self.last_timing: dict[str, float] = {}
+        self.record_dir = record_dir or "recordings"
+        self.recorder: Recorder | None = None
+        self._record_frames = False
         self._declare()
 
     # ------------------------------------------------------------ wiring
@@ -98,6 +103,7 @@ class TwinServer:
         self._declared.append(s.declare_queryable(k.info, self._on_info))
         self._declared.append(s.declare_queryable(k.ctl_reset, self._on_reset))
         self._declared.append(s.declare_queryable(k.ctl_mode, self._on_mode))
+        self._declared.append(s.declare_queryable(k.ctl_record, self._on_record))
         self._declared.append(s.liveliness().declare_token(k.alive("twind")))
         self._declared.append(s.liveliness().declare_subscriber(k.alive_all, self._on_presence,
                                                                 history=True))
@@ -132,7 +138,14 @@ class TwinServer:
     def _on_trajectory(self, sample: zenoh.Sample) -> None:
         t = self._parse(Trajectory, sample)
         if t is not None:
-            self.inbox.put(lambda: self.twin.apply_trajectory(t))
+            raw = sample.payload.to_bytes()
+
+            def job() -> None:
+                self.twin.apply_trajectory(t)
+                if self.recorder is not None:
+                    self.recorder.write_command(raw)
+
+            self.inbox.put(job)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
@@ -155,7 +168,14 @@ class TwinServer:
                 f"camera/rgb: frame is {f.width}x{f.height}, camera {cam!r} is "
                 f"{c.width}x{c.height}"))
             return
-        self.inbox.put(lambda: self.twin.apply_frame(cam, f))
+        raw = sample.payload.to_bytes() if self._record_frames else None
+
+        def job() -> None:
+            self.twin.apply_frame(cam, f)
+            if raw is not None and self.recorder is not None:
+                self.recorder.write_frame(cam, raw)
+
+        self.inbox.put(job)
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
@@ -235,6 +255,49 @@ class TwinServer:
 
         self._apply_in_tick(query, ModeRequest, apply)
 
+    def _on_record(self, query: zenoh.Query) -> None:
+        def apply(req: RecordRequest) -> dict:
+            if req.action == "start":
+                return self.start_recording(req.path or None, req.note, req.with_frames)
+            if req.action == "stop":
+                return self.stop_recording(req.success, req.note)
+            return self.recorder.status() if self.recorder else {"recording": False}
+
+        self._apply_in_tick(query, RecordRequest, apply)
+
+    def start_recording(self, path: str | None = None, note: str = "",
+                        with_frames: bool = False) -> dict:
+        """Start a new MCAP file (closing any open one as unlabelled); runs in the tick thread."""
+        if self.recorder is not None:
+            self.stop_recording(None, "superseded by a new recording")
+        try:
+            target = path if path and path.endswith(".mcap") else new_recording_path(
+                path or self.record_dir)
+            st = self.twin.physics.state()
+            self.recorder = Recorder(target, self.twin.scene, {
+                "operator_note": note, "twin": self.keys.twin, "backend": self.backend,
+                "start_q": st.q[0].tolist(), "start_body_pos": st.body_pos[0].tolist(),
+                "start_body_quat": st.body_quat[0].tolist()},
+                start_time=self.twin.sim_time())
+        except (RecordingError, OSError) as e:
+            raise CommandError(f"ctl/record: cannot start: {e}") from None
+        self._record_frames = with_frames
+        self.event("record", f"recording to {self.recorder.path}", "ctl/record",
+                   path=str(self.recorder.path))
+        return self.recorder.status()
+
+    def stop_recording(self, success: bool | None = None, note: str = "") -> dict:
+        """Finish the open recording; runs in the tick thread."""
+        if self.recorder is None:
+            raise CommandError("ctl/record: no recording in progress")
+        rec, self.recorder = self.recorder, None
+        self._record_frames = False
+        summary = rec.close(success=success, note=note)
+        self.event("record", f"recording finished: {summary['path']} "
+                   f"({summary['states']} states)", "ctl/record", **{
+                       k: v for k, v in summary.items() if k in ("path", "states", "dropped")})
+        return summary
+
     # ------------------------------------------------------------ static data
     def static_scene(self) -> dict:
         """The scene as sent once: YAML, spheres, cameras, robot."""
@@ -289,16 +352,20 @@ class TwinServer:
         t1 = time.perf_counter()
         out = self.twin.tick(timing)
         t2 = time.perf_counter()
+        state = out.state.encode()
         self.pub_q.put(out.robot_q.encode())
-        self.pub_state.put(out.state.encode())
+        self.pub_state.put(state)
         t3 = time.perf_counter()
-        timing.update(inbox=(t1 - t0) * 1e3, publish=(t3 - t2) * 1e3)
-        self.last_timing = timing
         lp = self.loop
         wrenches = {n: self.twin.wrench[0, i] for i, n in enumerate(self.twin.body_names)}
-        self.pub_sync.put(Sync(out.state.seq, time.time(), lp.period * 1e3,
-                               (t3 - t0) * 1e3, timing, lp.overruns, out.cameras,
-                               wrenches).encode())
+        sync = Sync(out.state.seq, time.time(), lp.period * 1e3, (t3 - t0) * 1e3, timing,
+                    lp.overruns, out.cameras, wrenches).encode()
+        self.pub_sync.put(sync)
+        if self.recorder is not None:
+            self.recorder.write_state(state, out.state.sim_time)
+            self.recorder.write_sync(sync)
+        timing.update(inbox=(t1 - t0) * 1e3, publish=(time.perf_counter() - t2) * 1e3)
+        self.last_timing = timing
 
     def run(self, duration: float | None = None) -> None:
         """Tick at the fixed rate until stopped (signal, ``stop()``) or ``duration`` s."""
@@ -318,8 +385,10 @@ class TwinServer:
         self.stop_event.set()
 
     def close(self) -> None:
-        """Undeclare everything; the caller closes the session."""
+        """Finish any recording, undeclare everything; the caller closes the session."""
         self.event("info", "twind stopping", "twind")
+        if self.recorder is not None:
+            self.stop_recording(None, "twind stopped")
         for d in reversed(self._declared):
             try:
                 d.undeclare()

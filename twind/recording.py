@@ -1,0 +1,512 @@
+"""MCAP recording of the twin: one file per demonstration, written off the tick thread.
+
+File layout (every message is a msgpack map with ``v``; ``message_encoding="msgpack"``):
+
+* at the start, flushed at once: ``meta/start`` (scene hash, twind version, the
+  caller's metadata), ``scene/source`` (the scene YAML text and hash),
+  ``scene/static`` (:func:`scene_static`) and ``scene/gaussians`` when given;
+* ``state`` every tick (the ``State`` wire payload), ``sync``, ``cmd/trajectory``,
+  optionally ``camera/<name>/rgb`` and ``render/<name>``, and any other protocol
+  topic through :meth:`Recorder.write`;
+* at the end: ``meta/end`` (success, note, counts) and an MCAP metadata record
+  ``realissim`` holding the start and end fields as strings.
+
+Times: ``log_time`` is the twin's **sim time** in ns (``sim_time * 1e9``);
+``publish_time`` is the wall clock (``time.time_ns()``) when the message was handed
+to the recorder.
+
+Crash safety: mcap's chunked ``Writer`` keeps the open chunk in memory and writes it
+only when it outgrows ``chunk_size``, and the file object buffers on top of that. The
+writer thread therefore calls ``Writer.flush()`` (finishes the chunk and flushes the
+file) every ``flush_s`` seconds, so a killed process loses at most the last
+``flush_s`` of data plus what was still queued. ``fsync`` (optional) protects
+against power loss as well; a process kill alone does not need it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from realissim.protocol.codec import DecodeError, decode, encode
+from realissim.protocol.keys import SCHEMA_VERSION, check_name
+from realissim.protocol.limits import DOF
+from realissim.protocol.messages import CameraFrame, Message, State, Sync, Trajectory
+
+from .scene import Scene
+
+log = logging.getLogger("realissim.recording")
+
+# MCAP topics (they mirror the Zenoh key suffixes under rs/<twin>/)
+TOPIC_META_START = "meta/start"
+TOPIC_META_END = "meta/end"
+TOPIC_SCENE_SOURCE = "scene/source"
+TOPIC_SCENE_STATIC = "scene/static"
+TOPIC_SCENE_GAUSSIANS = "scene/gaussians"
+TOPIC_STATE = "state"
+TOPIC_SYNC = "sync"
+TOPIC_COMMAND = "cmd/trajectory"
+METADATA_NAME = "realissim"
+MESSAGE_ENCODING = "msgpack"
+PROFILE = "realissim"
+ARM_JOINTS = [f"panda_joint{i}" for i in range(1, DOF + 1)]
+
+# Named schemas (encoding "" = no machine-readable schema; the fields are in
+# protocol/README.md) so a reader can tell what a channel carries.
+_SCHEMA_OF = {
+    TOPIC_META_START: "realissim.MetaStart",
+    TOPIC_META_END: "realissim.MetaEnd",
+    TOPIC_SCENE_SOURCE: "realissim.SceneSource",
+    TOPIC_SCENE_STATIC: "realissim.SceneStatic",
+    TOPIC_SCENE_GAUSSIANS: "realissim.Gaussians",
+    TOPIC_STATE: "realissim.State",
+    TOPIC_SYNC: "realissim.Sync",
+    TOPIC_COMMAND: "realissim.Trajectory",
+    "robot/measured": "realissim.RobotMeasured",
+    "events": "realissim.Event",
+}
+_POLL_S = 0.05  # writer thread wake-up period
+_WAKE_ITEMS = 256
+_WAKE_BYTES = 8 << 20
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be written or read; the message names the problem."""
+
+
+def camera_topic(cam: str) -> str:
+    """MCAP topic of a real camera's frames."""
+    return f"camera/{check_name(cam, 'camera')}/rgb"
+
+
+def render_topic(cam: str) -> str:
+    """MCAP topic of the twin's render of a camera."""
+    return f"render/{check_name(cam, 'camera')}"
+
+
+def schema_name(topic: str) -> str:
+    """Schema name recorded for ``topic``."""
+    if topic in _SCHEMA_OF:
+        return _SCHEMA_OF[topic]
+    if topic.startswith("camera/") or topic.startswith("render/"):
+        return "realissim.CameraFrame"
+    return "realissim.Message"
+
+
+def twind_version() -> str:
+    """Installed version of the realissim distribution."""
+    try:
+        return importlib_metadata.version("realissim")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _pose(p: Any) -> dict:
+    return {"pos": np.asarray(p.pos, np.float64), "quat": np.asarray(p.quat, np.float64)}
+
+
+def scene_static(scene: Scene) -> dict:
+    """The static scene as plain data: spheres per body, goals, table, cameras, robot.
+
+    Shared by recordings (``scene/static``) and the daemon's ``scene`` queryable, so
+    a dashboard needs no scene parser and no physics.
+    """
+    rb = scene.robot
+    return {
+        "name": scene.name,
+        "hash": scene.hash,
+        "rate": float(scene.physics.rate),
+        "substeps": int(scene.physics.substeps),
+        "ground": {"z": float(scene.ground.z), "size": np.asarray(scene.ground.size, np.float64),
+                   "color": np.asarray(scene.ground.color, np.float64),
+                   "friction": float(scene.ground.friction)},
+        "bodies": [{
+            "name": b.name,
+            "spheres": np.asarray(b.spheres, np.float64),
+            "radii": np.full(len(b.spheres), float(b.radius)),
+            "radius": float(b.radius),
+            "mass": float(b.mass),
+            "com": np.asarray(b.com, np.float64),
+            "color": np.asarray(b.color, np.float64),
+            "visual_forces": bool(b.visual_forces),
+            "shape": dict(b.shape),
+            "init": _pose(b.init),
+            "goal": _pose(b.goal) if b.goal is not None else None,
+        } for b in scene.bodies],
+        "robot": {
+            "model": rb.model,
+            "joints": list(ARM_JOINTS),
+            "base": _pose(rb.base),
+            "q_init": np.asarray(rb.q_init, np.float64),
+            "kp": np.asarray(rb.kp, np.float64),
+            "kv": np.asarray(rb.kv, np.float64),
+            "color": np.asarray(rb.color, np.float64),
+            "tool": {"link": rb.tool.link, "radius": float(rb.tool.radius),
+                     "length": float(rb.tool.length), "offset": float(rb.tool.offset)},
+        },
+        "cameras": [{
+            "name": c.name, "real": bool(c.real), "width": int(c.width), "height": int(c.height),
+            "K": np.asarray(c.K, np.float64), "T": np.asarray(c.T, np.float64),
+            "attach": c.attach, "rate": float(c.rate),
+        } for c in scene.cameras],
+    }
+
+
+def scene_payload(scene: Scene, gaussians: Mapping[str, np.ndarray] | None = None) -> dict:
+    """The ``scene`` queryable's answer: ``{v, scene_yaml, scene_hash, static, gaussians?}``."""
+    d: dict[str, Any] = {"v": SCHEMA_VERSION, "scene_yaml": scene.source,
+                         "scene_hash": scene.hash, "static": scene_static(scene)}
+    if gaussians is not None:
+        d["gaussians"] = {str(k): np.asarray(v) for k, v in gaussians.items()}
+    return d
+
+
+def new_recording_path(folder: str | Path, prefix: str = "demo") -> Path:
+    """A fresh ``<folder>/<prefix>-YYYYmmdd-HHMMSS-NNN.mcap`` path (folder created)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for n in range(1000):
+        p = folder / f"{prefix}-{stamp}-{n:03d}.mcap"
+        if not p.exists():
+            return p
+    raise RecordingError(f"{folder}: no free recording name for {prefix}-{stamp}")
+
+
+def _ns(t: float) -> int:
+    if not math.isfinite(t):
+        raise RecordingError(f"log time {t!r} is not finite")
+    return max(0, int(round(t * 1e9)))
+
+
+def _payload(msg: Message | Mapping | bytes | bytearray | memoryview, what: str) -> bytes:
+    """msgpack bytes of a message, a wire dict (``v`` added if missing) or a ready payload."""
+    if isinstance(msg, bytes | bytearray | memoryview):
+        return bytes(msg)
+    if isinstance(msg, Message):
+        return msg.encode()
+    if isinstance(msg, Mapping):
+        d = dict(msg)
+        d.setdefault("v", SCHEMA_VERSION)
+        try:
+            return encode(d)
+        except TypeError as e:
+            raise RecordingError(f"{what}: cannot encode the wire dict ({e})") from None
+    raise RecordingError(f"{what}: expected a message, a wire dict or bytes, "
+                         f"got {type(msg).__name__}")
+
+
+def _check_topic(topic: str) -> str:
+    if not isinstance(topic, str) or not topic or topic.startswith("/") or topic.endswith("/"):
+        raise RecordingError(f"topic {topic!r} must be a non-empty relative key like 'events'")
+    for part in topic.split("/"):
+        try:
+            check_name(part, "topic chunk")
+        except ValueError as e:
+            raise RecordingError(f"topic {topic!r}: {e}") from None
+    return topic
+
+
+def _metadata_strings(d: Mapping[str, Any]) -> dict[str, str]:
+    """MCAP metadata records hold str -> str: JSON for anything that is not a string."""
+    def conv(v: Any) -> Any:
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        if isinstance(v, np.generic):
+            return v.item()
+        if isinstance(v, dict):
+            return {str(k): conv(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [conv(x) for x in v]
+        if isinstance(v, bytes):
+            return f"<{len(v)} bytes>"
+        return v
+
+    return {str(k): v if isinstance(v, str) else json.dumps(conv(v)) for k, v in d.items()}
+
+
+class Recorder:
+    """Writes one MCAP recording; ``write_*`` only enqueue, a thread does the I/O.
+
+    Every ``write_*`` returns True if the message was queued and False if it was
+    dropped (queue full, recorder closed or failed); it never blocks and never
+    raises on I/O trouble, so the daemon's tick is safe to call it. ``log_time``
+    arguments are **sim time in seconds**; by default a state's own ``sim_time``,
+    and for everything else the sim time of the last state written.
+    """
+
+    def __init__(self, path: str | Path, scene: Scene, metadata: Mapping[str, Any] | None = None,
+                 *, gaussians: Mapping[str, np.ndarray] | None = None, start_time: float = 0.0,
+                 chunk_size: int = 256 * 1024, flush_s: float = 0.5, compression: str = "zstd",
+                 max_queue: int = 4096, max_queue_bytes: int = 256 << 20, fsync: bool = False,
+                 overwrite: bool = False):
+        if not isinstance(scene, Scene):
+            raise RecordingError(f"scene must be a realissim Scene, got {type(scene).__name__}")
+        if compression not in _COMPRESSION:
+            raise RecordingError(f"compression {compression!r} is not one of {list(_COMPRESSION)}")
+        if flush_s <= 0 or chunk_size <= 0 or max_queue <= 0 or max_queue_bytes <= 0:
+            raise RecordingError("flush_s, chunk_size, max_queue and max_queue_bytes must be > 0")
+        meta = dict(metadata or {})
+        if not all(isinstance(k, str) for k in meta):
+            raise RecordingError("metadata keys must be strings")
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise RecordingError(f"{self.path}: file exists (pass overwrite=True to replace it)")
+        self.scene_hash = scene.hash
+        self._flush_s, self._fsync = float(flush_s), bool(fsync)
+        self._max_items, self._max_bytes = int(max_queue), int(max_queue_bytes)
+        self._start_wall = time.time()
+        self._start_time = float(start_time)
+        self._start: dict[str, Any] = {
+            "scene_name": scene.name, "scene_hash": scene.hash, "twind_version": twind_version(),
+            "schema_version": SCHEMA_VERSION, "started_wall": self._start_wall,
+            "start_time": self._start_time, "rate": float(scene.physics.rate), **meta,
+        }
+        start_payload = _payload(self._start, TOPIC_META_START)  # fails early on bad metadata
+        static = [
+            (TOPIC_META_START, start_payload),
+            (TOPIC_SCENE_SOURCE, _payload({"yaml": scene.source, "hash": scene.hash,
+                                           "name": scene.name, "path": scene.path},
+                                          TOPIC_SCENE_SOURCE)),
+            (TOPIC_SCENE_STATIC, _payload(scene_static(scene), TOPIC_SCENE_STATIC)),
+        ]
+        if gaussians is not None:
+            if not isinstance(gaussians, Mapping):
+                raise RecordingError("gaussians must be a map of name -> array")
+            static.append((TOPIC_SCENE_GAUSSIANS, _payload(
+                {str(k): np.asarray(v) for k, v in gaussians.items()}, TOPIC_SCENE_GAUSSIANS)))
+
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")  # closed in close()
+        except OSError as e:
+            raise RecordingError(f"{self.path}: cannot create the recording ({e})") from None
+        self._writer = Writer(self._file, chunk_size=chunk_size,
+                              compression=_COMPRESSION[compression])
+        self._writer.start(profile=PROFILE, library=f"realissim/{twind_version()}")
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._chan_seq: dict[int, int] = {}
+        t0 = _ns(self._start_time)
+        for topic, payload in static:
+            self._add(topic, payload, t0, time.time_ns())
+        self._writer.flush()  # the scene must survive even a crash in the first tick
+
+        self._cond = threading.Condition()
+        self._queue: deque[tuple[str, bytes, int, int]] = deque()
+        self._queued_bytes = 0
+        self._closing = False
+        self._closed = False
+        self._error: str | None = None
+        self._last_time = self._start_time
+        self._counts: dict[str, int] = {}
+        self._dropped = 0
+        self._states = 0
+        self._first_state: bytes | None = None
+        self._first_time: float | None = None
+        self._bytes_written = 0
+        self._summary: dict[str, Any] | None = None
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+        log.info("recording to %s", self.path)
+
+    # ------------------------------------------------------------ producer side
+    def _enqueue(self, topic: str, payload: bytes, log_time: float) -> bool:
+        ns = _ns(log_time)
+        with self._cond:
+            if self._closing or self._error is not None:
+                self._dropped += 1
+                return False
+            if (len(self._queue) >= self._max_items
+                    or self._queued_bytes + len(payload) > self._max_bytes):
+                self._dropped += 1
+                return False
+            self._queue.append((topic, payload, ns, time.time_ns()))
+            self._queued_bytes += len(payload)
+            self._counts[topic] = self._counts.get(topic, 0) + 1
+            # The writer polls every _POLL_S; waking it per message would cost the tick a
+            # thread switch (and the GIL) each time. Wake it early only for a large backlog.
+            if len(self._queue) >= _WAKE_ITEMS or self._queued_bytes >= _WAKE_BYTES:
+                self._cond.notify()
+        return True
+
+    def write_state(self, state: State | Mapping | bytes, log_time: float | None = None) -> bool:
+        """Queue one tick's state (``State``, its wire dict, or its encoded payload).
+
+        Passing the payload already published on Zenoh avoids a second encode; then
+        give ``log_time`` (the state's sim time), else the payload is decoded for it.
+        """
+        payload = _payload(state, TOPIC_STATE)
+        if log_time is None:
+            if isinstance(state, State):
+                log_time = state.sim_time
+            elif isinstance(state, Mapping) and "sim_time" in state:
+                log_time = float(state["sim_time"])
+            else:
+                try:
+                    log_time = float(decode(payload)["sim_time"])
+                except (DecodeError, KeyError, TypeError, ValueError) as e:
+                    raise RecordingError(f"state: no sim_time to log it at ({e})") from None
+        ok = self._enqueue(TOPIC_STATE, payload, log_time)
+        if ok:
+            self._last_time = float(log_time)
+            if self._first_state is None:
+                self._first_state, self._first_time = payload, float(log_time)
+            self._states += 1
+        return ok
+
+    def write_command(self, traj: Trajectory | Mapping | bytes,
+                      log_time: float | None = None) -> bool:
+        """Queue a ``cmd/trajectory`` the twin accepted."""
+        return self._enqueue(TOPIC_COMMAND, _payload(traj, TOPIC_COMMAND),
+                             self._last_time if log_time is None else log_time)
+
+    def write_sync(self, sync: Sync | Mapping | bytes, log_time: float | None = None) -> bool:
+        """Queue a ``sync`` message (timing, photometric errors, wrenches)."""
+        return self._enqueue(TOPIC_SYNC, _payload(sync, TOPIC_SYNC),
+                             self._last_time if log_time is None else log_time)
+
+    def write_frame(self, cam: str, frame: CameraFrame | Mapping | bytes,
+                    log_time: float | None = None, render: bool = False) -> bool:
+        """Queue a camera frame (``camera/<cam>/rgb``) or a twin render (``render=True``)."""
+        topic = render_topic(cam) if render else camera_topic(cam)
+        if log_time is None:
+            st = frame.sim_time if isinstance(frame, CameraFrame) else -1.0
+            log_time = st if st >= 0 else self._last_time
+        return self._enqueue(topic, _payload(frame, topic), log_time)
+
+    def write(self, topic: str, msg: Message | Mapping | bytes,
+              log_time: float | None = None) -> bool:
+        """Queue a message on any other topic (``robot/measured``, ``events``, ``lab/truth``)."""
+        topic = _check_topic(topic)
+        return self._enqueue(topic, _payload(msg, topic),
+                             self._last_time if log_time is None else log_time)
+
+    def status(self) -> dict[str, Any]:
+        """Counts so far: path, states, messages per topic, dropped, queued, error."""
+        with self._cond:
+            return {"path": str(self.path), "recording": not self._closing,
+                    "states": self._states, "messages": dict(self._counts),
+                    "dropped": self._dropped, "queued": len(self._queue),
+                    "bytes": self._bytes_written, "error": self._error,
+                    "duration": (self._last_time - self._first_time
+                                 if self._first_time is not None else 0.0)}
+
+    def close(self, success: bool | None = None, note: str = "") -> dict[str, Any]:
+        """Write the end message and metadata, finish the file; returns :meth:`status`.
+
+        Idempotent: later calls return the first call's summary.
+        """
+        if self._summary is not None:
+            return self._summary
+        if success is not None and not isinstance(success, bool):
+            raise RecordingError("success must be True, False or None")
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join()
+        st = self.status()
+        end = {"success": success, "note": str(note), "states": st["states"],
+               "dropped": st["dropped"], "ended_wall": time.time(), "end_time": self._last_time,
+               "duration": st["duration"], "start_pose": self._start_pose()}
+        if self._error is None:
+            try:
+                self._add(TOPIC_META_END, _payload(end, TOPIC_META_END), _ns(self._last_time),
+                          time.time_ns())
+                self._writer.add_metadata(METADATA_NAME, _metadata_strings({**self._start, **end}))
+                self._writer.finish()
+            except Exception as e:  # disk full, closed fd: report it, don't crash the caller
+                self._error = f"{type(e).__name__}: {e}"
+                log.error("recording %s: finishing failed: %s", self.path, self._error)
+        try:
+            self._file.close()
+        except OSError as e:
+            self._error = self._error or f"close: {e}"
+        if self.path.exists():
+            self._bytes_written = self.path.stat().st_size
+        self._summary = {**self.status(), "recording": False, "success": success, "note": note}
+        log.info("recording %s closed: %d states, %d dropped", self.path, st["states"],
+                 st["dropped"])
+        return self._summary
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ writer thread
+    def _start_pose(self) -> dict | None:
+        if self._first_state is None:
+            return None
+        try:
+            d = decode(self._first_state)
+            b = d["bodies"]
+            return {"q": np.asarray(d["q"]).tolist(), "bodies": {
+                n: {"pos": np.asarray(b["pos"][i]).tolist(),
+                    "quat": np.asarray(b["quat"][i]).tolist()}
+                for i, n in enumerate(b["names"])}}
+        except (DecodeError, KeyError, TypeError, IndexError):
+            return None  # a raw payload we were handed is not a State: no start pose
+
+    def _add(self, topic: str, payload: bytes, log_ns: int, pub_ns: int) -> None:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name = schema_name(topic)
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._schemas[name] = self._writer.register_schema(name, "", b"")
+            ch = self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=sid,
+                metadata={"schema_version": str(SCHEMA_VERSION)})
+            self._chan_seq[ch] = 0
+        seq = self._chan_seq[ch]
+        self._chan_seq[ch] = seq + 1
+        self._writer.add_message(channel_id=ch, log_time=log_ns, data=payload,
+                                 publish_time=pub_ns, sequence=seq)
+
+    def _flush(self) -> None:
+        self._writer.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+        self._bytes_written = self._file.tell()
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self._flush_s
+        while True:
+            with self._cond:
+                if not self._closing:
+                    self._cond.wait(max(0.0, min(_POLL_S, next_flush - time.monotonic())))
+                batch, self._queue = self._queue, deque()
+                self._queued_bytes = 0
+                closing = self._closing
+            try:
+                for item in batch:
+                    self._add(*item)
+                if closing or time.monotonic() >= next_flush:
+                    self._flush()
+                    next_flush = time.monotonic() + self._flush_s
+            except Exception as e:  # I/O failure: stop recording, keep the daemon alive
+                with self._cond:
+                    self._error = f"{type(e).__name__}: {e}"
+                    self._closing = True
+                log.error("recording %s failed: %s", self.path, self._error)
+                return
+            if closing:
+                with self._cond:
+                    if not self._queue:
+                        return
