@@ -52,6 +52,11 @@ def cmd_serve(args) -> int:
         scene.physics.rate = rate  # the physics dt follows the tick rate
     backend = args.backend or ("mujoco-warp" if args.device == "cuda" else "mujoco")
     twin = Twin(scene, backend=backend, device=args.device, mode=args.mode)
+    if not args.no_correction and any(c.real for c in scene.cameras):
+        from .correction import VisualCorrector
+
+        twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx,
+                                         device=args.device)
     session, listen = _open_router(args)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
                         record_dir=args.record)
@@ -118,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default=None,
                    help="physics backend (default mujoco on cpu, mujoco-warp on cuda)")
     s.add_argument("--mode", choices=("online", "offline"), default="online")
+    s.add_argument("--no-correction", action="store_true",
+                   help="never apply visual forces, even in online mode")
     s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     s.add_argument("--record", metavar="DIR", default=None,
                    help="record from the start into DIR (one MCAP file per recording; "

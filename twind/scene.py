@@ -227,14 +227,24 @@ class CameraConfig:
 
 @dataclass
 class CorrectionConfig:
-    """Visual-force correction settings (used in online mode)."""
+    """Visual-force correction settings (used in online mode).
+
+    Gains are accelerations: force = mass * (kp * dp + ki * integral - kd * v), and
+    torque = inertia * (kp * dtheta + ki * integral - kd * omega), so one set of
+    gains suits light and heavy bodies. ``lr_*`` are Adam step sizes of the visual
+    pose estimate per iteration (m, rad).
+    """
 
     iterations: int = 3
-    lr: float = 0.5
-    kp_force: float = 40.0
-    kd_force: float = 4.0
-    kp_torque: float = 0.6
-    kd_torque: float = 0.05
+    lr_pos: float = 0.0015
+    lr_rot: float = 0.01
+    kp_force: float = 600.0
+    ki_force: float = 1500.0
+    kd_force: float = 40.0
+    kp_torque: float = 600.0
+    ki_torque: float = 1500.0
+    kd_torque: float = 40.0
+    integral_limit: float = 0.01
     loss: str = "l1"
     max_force: float = 20.0
     max_torque: float = 1.0
@@ -459,15 +469,12 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     corr = CorrectionConfig()
     if r.has("correction"):
         c = r.sub("correction")
-        corr = CorrectionConfig(iterations=c.int("iterations", 3, lo=0), lr=c.num("lr", 0.5, lo=0),
-                                kp_force=c.num("kp_force", 40.0, lo=0),
-                                kd_force=c.num("kd_force", 4.0, lo=0),
-                                kp_torque=c.num("kp_torque", 0.6, lo=0),
-                                kd_torque=c.num("kd_torque", 0.05, lo=0),
-                                loss=c.str("loss", "l1", choices=("l1", "l2", "huber")),
-                                max_force=c.num("max_force", 20.0, lo=0),
-                                max_torque=c.num("max_torque", 1.0, lo=0),
-                                stale_s=c.num("stale_s", 0.5, lo=0))
+        d = CorrectionConfig()
+        num = {k: c.num(k, getattr(d, k), lo=0) for k in (
+            "lr_pos", "lr_rot", "kp_force", "ki_force", "kd_force", "kp_torque", "ki_torque",
+            "kd_torque", "integral_limit", "max_force", "max_torque", "stale_s")}
+        corr = CorrectionConfig(iterations=c.int("iterations", d.iterations, lo=0),
+                                loss=c.str("loss", d.loss, choices=("l1", "l2", "huber")), **num)
         c.done()
     scene = Scene(name=r.str("name", Path(path).stem or "scene"), physics=phys, ground=ground,
                   bodies=bodies, robot=robot, cameras=cams, correction=corr, source=text,

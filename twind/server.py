@@ -180,8 +180,17 @@ class TwinServer:
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
         info = self._parse(CameraInfo, sample)
-        if info is not None and cam is not None:
-            self.inbox.put(lambda: self.twin.cam_info.__setitem__(cam, info))
+        if info is None or cam is None:
+            return
+
+        def job() -> None:
+            self.twin.cam_info[cam] = info
+            calibrate = getattr(self.twin.corrector, "set_calibration", None)
+            reason = calibrate(cam, info) if calibrate is not None else None
+            if reason:
+                self._reject(str(sample.key_expr), ProtocolError(reason))
+
+        self.inbox.put(job)
 
     def _on_presence(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -356,6 +365,7 @@ class TwinServer:
         self.pub_q.put(out.robot_q.encode())
         self.pub_state.put(state)
         t3 = time.perf_counter()
+        timing.update(inbox=(t1 - t0) * 1e3, publish=(t3 - t2) * 1e3)
         lp = self.loop
         wrenches = {n: self.twin.wrench[0, i] for i, n in enumerate(self.twin.body_names)}
         sync = Sync(out.state.seq, time.time(), lp.period * 1e3, (t3 - t0) * 1e3, timing,
@@ -364,7 +374,6 @@ class TwinServer:
         if self.recorder is not None:
             self.recorder.write_state(state, out.state.sim_time)
             self.recorder.write_sync(sync)
-        timing.update(inbox=(t1 - t0) * 1e3, publish=(time.perf_counter() - t2) * 1e3)
         self.last_timing = timing
 
     def run(self, duration: float | None = None) -> None:

@@ -96,6 +96,9 @@ class Twin:
         self.physics.set_state(0, q=q, body_pos=pos, body_quat=quat)
         self.traj.hold(q)
         self.external[:] = 0.0
+        reset = getattr(self.corrector, "reset", None)
+        if reset is not None:
+            reset()
 
     def apply_mode(self, m: ModeRequest) -> bool:
         """Switch online/offline; returns True if the mode changed."""

@@ -78,13 +78,19 @@ cameras:
     rate: 10
 
 correction:
-  iterations: 3
-  lr: 0.5
-  kp_force: 40.0
-  kd_force: 4.0
-  kp_torque: 0.6
-  kd_torque: 0.05
-  loss: l1
-  max_force: 20.0
-  max_torque: 1.0
-  stale_s: 0.5
+  # Visual-force correction (online mode). Gains are accelerations (scaled by each
+  # body's mass / inertia); the integral term overcomes static friction.
+  iterations: 3       # optimizer iterations per tick
+  lr_pos: 0.0015      # Adam step of the visual pose estimate, m per iteration
+  lr_rot: 0.01        # rad per iteration
+  kp_force: 600.0
+  ki_force: 1500.0
+  kd_force: 40.0
+  kp_torque: 600.0
+  ki_torque: 1500.0
+  kd_torque: 40.0
+  integral_limit: 0.01
+  loss: l1            # l1 | l2 | huber
+  max_force: 20.0     # N
+  max_torque: 1.0     # N m
+  stale_s: 0.5        # frames older than this are ignored

@@ -1,0 +1,133 @@
+"""``Lab``: the stand-in real world in-process (physics, robot, cameras, truth), no Zenoh."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+from realissim.protocol.messages import CameraInfo, LabTruth
+
+from .config import CameraCal, LabConfig, load_config
+from .world import LabWorld
+
+
+class CameraSensor:
+    """What a real camera adds to a perfect render: pixel noise (the gap knob)."""
+
+    def __init__(self, noise_std: float, seed: int):
+        self.noise_std = float(noise_std)
+        self._rng = np.random.default_rng(seed)
+
+    def expose(self, img: np.ndarray) -> np.ndarray:
+        """The image as the sensor delivers it (uint8, same shape)."""
+        if self.noise_std <= 0:
+            return img
+        noise = self._rng.standard_normal(img.shape, dtype=np.float32) * self.noise_std
+        return np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+
+
+def camera_info(cal: CameraCal) -> CameraInfo:
+    """The ``camera/<name>/info`` message of a calibrated camera."""
+    return CameraInfo(cal.width, cal.height, np.array(cal.K), np.array(cal.T_world_cam))
+
+
+class Lab:
+    """The lab world usable in one process: ``step``, ``render``, ``set_target``, ``truth``.
+
+    Rendering uses a separate MjData fed from snapshots, so it never disturbs the
+    physics; the renderer is created lazily in the thread that first renders.
+    """
+
+    def __init__(self, cfg: LabConfig | str | None = None, cameras: Sequence[str] | None = None):
+        if not isinstance(cfg, LabConfig):
+            cfg = load_config(cfg)
+        if cameras is not None:
+            cfg = cfg.with_overrides(cameras=list(cameras))
+        self.cfg = cfg
+        self.world = LabWorld(cfg)
+        self.sensor = CameraSensor(cfg.gap.pixel_noise, cfg.gap.seed)
+        self._renderer = None
+        self._view = mujoco.MjData(self.world.model)
+        self._truth_seq = 0
+
+    # ------------------------------------------------------------ physics and robot
+    @property
+    def time(self) -> float:
+        """Simulated time in seconds."""
+        return self.world.time
+
+    @property
+    def camera_names(self) -> list[str]:
+        """Names of the real cameras, config order."""
+        return [c.name for c in self.cfg.cameras]
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps (1 ms each by default)."""
+        self.world.step(n)
+
+    def step_to(self, t: float) -> int:
+        """Step until sim time reaches ``t`` (rounded down to whole steps); returns steps taken."""
+        n = int(np.floor(t / self.world.dt + 1e-6)) - self.world.nstep
+        if n > 0:
+            self.world.step(n)
+        return max(n, 0)
+
+    def set_target(self, q, dq=None) -> None:
+        """Command the robot's joint position target (CommandError if refused)."""
+        self.world.set_target(q, dq)
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured (q, dq)."""
+        return self.world.joint_state()
+
+    def truth(self, stamp: float = 0.0) -> LabTruth:
+        """Ground truth now: robot q and the block's pose and twist."""
+        q, _ = self.world.joint_state()
+        msg = LabTruth(self._truth_seq, stamp, self.world.time, q, self.world.bodies())
+        self._truth_seq += 1
+        return msg
+
+    # ------------------------------------------------------------ cameras
+    def camera_info(self, name: str) -> CameraInfo:
+        """Intrinsics and pose of camera ``name`` (the true calibration)."""
+        return camera_info(self.cfg.camera(name))
+
+    def _view_now(self) -> mujoco.MjData:
+        _, qpos = self.world.snapshot()
+        self._view.qpos[:] = qpos
+        mujoco.mj_kinematics(self.world.model, self._view)
+        mujoco.mj_camlight(self.world.model, self._view)
+        return self._view
+
+    @property
+    def renderer(self):
+        """The lazily created LabRenderer (EGL context of the calling thread)."""
+        if self._renderer is None:
+            from .render import LabRenderer
+
+            self._renderer = LabRenderer(self.world.model, self.cfg.cameras)
+        return self._renderer
+
+    def render(self, name: str) -> np.ndarray:
+        """Camera ``name``'s image of the current state, as the sensor delivers it."""
+        img = self.renderer.render(self._view_now(), name)
+        return self.sensor.expose(img)
+
+    def render_all(self) -> dict[str, np.ndarray]:
+        """One image per real camera, all of the same instant."""
+        view = self._view_now()
+        return {c: self.sensor.expose(self.renderer.render(view, c)) for c in self.camera_names}
+
+    def close(self) -> None:
+        """Free the renderer (call from the thread that rendered)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> Lab:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

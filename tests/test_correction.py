@@ -1,0 +1,187 @@
+"""Visual-force correction: the twin converges to the pose the camera frames show."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from realissim.protocol.messages import (
+    BodyPose,
+    CameraFrame,
+    Event,
+    ResetRequest,
+    State,
+    Sync,
+)
+from realissim.twind.correction import VisualCorrector, quat_to_rotvec, rotvec_to_quat
+from realissim.twind.physics.mujoco_backend import MujocoPhysics
+from realissim.twind.scene import load_scene, parse_scene, quat_from_yaw, yaw_from_quat
+from realissim.twind.server import request
+from realissim.twind.twin import Twin
+from realissim.twind.views import SceneRenderer
+
+from .conftest import Collector, Daemon
+
+W, H = 96, 54  # small real cameras: warp's CPU device renders them in a few ms
+TRUE_POS = np.array([0.55, 0.0, 0.0])
+
+
+def small_scene_yaml() -> str:
+    d = yaml.safe_load(load_scene("pusht").source)
+    for c in d["cameras"]:
+        if c["real"]:
+            c["width"], c["height"] = W, H
+    return yaml.safe_dump(d)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return parse_scene(small_scene_yaml())
+
+
+@pytest.fixture(scope="module")
+def truth_images(scene) -> np.ndarray:
+    """What the real cameras see: the whole scene with the block at TRUE_POS, yaw 0."""
+    phys = MujocoPhysics(scene)
+    lp, lq = phys.link_poses()
+    real = [c for c in scene.cameras if c.real]
+    return SceneRenderer(scene, phys.model, phys.idx, real).render(lp[0], lq[0])
+
+
+def displaced() -> ResetRequest:
+    off = 0.02 * np.array([math.cos(0.7), math.sin(0.7), 0.0])
+    return ResetRequest({"tblock": BodyPose(TRUE_POS + off, quat_from_yaw(np.deg2rad(10)))})
+
+
+def pose_error(state) -> tuple[float, float]:
+    p = state.bodies.pos[0]
+    return (float(np.linalg.norm(p[:2] - TRUE_POS[:2])),
+            abs(math.degrees(yaw_from_quat(state.bodies.quat[0]))))
+
+
+def test_rotation_vector_round_trip():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        v = rng.normal(size=3)
+        v *= rng.uniform(0, 3.0) / np.linalg.norm(v)  # angles below pi are unique
+        assert np.allclose(quat_to_rotvec(rotvec_to_quat(v)), v, atol=1e-9)
+
+
+def run_in_process(scene, images, ticks, reset=None, brightness=1.0, noise=0.0,
+                   drop_after=None, seed=0):
+    """Online ticks of an in-process twin fed the given frames; returns the outputs."""
+    twin = Twin(scene, mode="online")
+    twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx)
+    if reset is not None:
+        twin.apply_reset(reset)
+    rng = np.random.default_rng(seed)
+    real = [c for c in scene.cameras if c.real]
+    outs = []
+    for i in range(ticks):
+        img = images.astype(np.float32) * brightness + rng.normal(0, noise, images.shape)
+        img = np.clip(img, 0, 255).astype(np.uint8)
+        for k, c in enumerate(real):
+            if drop_after is not None and k == 0 and i >= drop_after:
+                continue  # camera 0 stops sending
+            twin.apply_frame(c.name, CameraFrame.from_image(img[k], i, time.time()))
+        outs.append(twin.tick({}))
+    return twin, outs
+
+
+def test_robust_to_noise_and_brightness(scene, truth_images):
+    _, outs = run_in_process(scene, truth_images, 90, displaced(), brightness=1.2, noise=8.0)
+    dp, dyaw = pose_error(outs[-1].state)
+    assert dp < 3e-3 and dyaw < 2.0, f"{dp * 1e3:.2f} mm, {dyaw:.2f} deg"
+    gains = outs[-1].cameras["front"]["gain"]
+    assert all(1.1 < g < 1.3 for g in gains), gains  # the 20 % exposure change was found
+
+
+def test_camera_that_stops_is_ignored(scene, truth_images):
+    twin, outs = run_in_process(scene, truth_images, 80, displaced(), drop_after=10)
+    info = outs[-1].cameras
+    assert info["front"]["used"] is False and info["front"]["age_ms"] > 500
+    assert info["left"]["used"] and info["right"]["used"]
+    for o in outs:
+        assert np.isfinite(o.state.bodies.pos).all() and np.isfinite(twin.wrench).all()
+    dp, dyaw = pose_error(outs[-1].state)
+    assert dp < 3e-3 and dyaw < 2.0
+
+
+def test_offline_mode_applies_no_force(scene, truth_images):
+    twin = Twin(scene, mode="offline")
+    twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx)
+    twin.apply_reset(displaced())
+    real = [c for c in scene.cameras if c.real]
+    for i in range(20):
+        for k, c in enumerate(real):
+            twin.apply_frame(c.name, CameraFrame.from_image(truth_images[k], i, time.time()))
+        out = twin.tick({})
+    assert np.all(twin.wrench == 0)
+    assert pose_error(out.state)[0] > 0.019
+
+
+class FramePublisher:
+    """Publishes fixed images as the real cameras at ``rate`` Hz with fresh stamps."""
+
+    def __init__(self, session, keys, cams, images, rate=30.0):
+        self.pubs = [session.declare_publisher(keys.camera_rgb(c.name)) for c in cams]
+        self.images, self.rate = images, rate
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+        self.thread.start()
+
+    def run(self):
+        seq = 0
+        while not self.stop.wait(1.0 / self.rate):
+            seq += 1
+            for k, p in enumerate(self.pubs):
+                p.put(CameraFrame.from_image(self.images[k], seq, time.time()).encode())
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+        for p in self.pubs:
+            p.undeclare()
+
+
+def test_daemon_converges_to_frames_over_zenoh(tmp_path, scene, truth_images):
+    path = tmp_path / "small.yaml"
+    path.write_text(small_scene_yaml())
+    d = Daemon(scene=str(path))
+    s = d.client()
+    pub = None
+    try:
+        d.wait_ready(s)
+        states = Collector(s, d.keys.state, State.decode)
+        syncs = Collector(s, d.keys.sync, Sync.decode)
+        events = Collector(s, d.keys.events, Event.decode)
+        real = [c for c in scene.cameras if c.real]
+        # a frame of the wrong size is rejected with a reason, the tick goes on
+        s.put(d.keys.camera_rgb("front"),
+              CameraFrame.from_image(np.zeros((10, 10, 3), np.uint8), 1, time.time()).encode())
+        events.wait_for(lambda e: e.kind == "rejected" and "10x10" in e.reason, 10)
+        assert request(s, d.keys.ctl_reset, displaced())["ok"]
+        pub = FramePublisher(s, d.keys, real, truth_images)
+        t0 = states.wait_for(lambda m: True).sim_time
+        m = states.wait_for(lambda m: m.sim_time > t0 + 2.5, 120)
+        dp, dyaw = pose_error(m)
+        assert dp < 3e-3 and dyaw < 2.0, f"converged to {dp * 1e3:.2f} mm, {dyaw:.2f} deg"
+        sync = syncs.wait_for(lambda x: x.cameras and x.cameras["front"].get("used"), 10)
+        assert set(sync.cameras) == {"front", "left", "right"}
+        assert "error" in sync.cameras["front"] and "tblock" in sync.wrenches
+        # once agreed, the twin stays put: drift under 1 mm over the next 1.5 s of sim
+        m2 = states.wait_for(lambda x: x.sim_time > m.sim_time + 1.5, 120)
+        drift = np.linalg.norm(m2.bodies.pos[0, :2] - m.bodies.pos[0, :2])
+        assert drift < 1e-3, f"drifted {drift * 1e3:.2f} mm"
+        for x in states.snapshot():
+            assert np.isfinite(x.bodies.pos).all()
+    finally:
+        if pub is not None:
+            pub.close()
+        s.close()
+        assert d.stop() == 0

@@ -1,0 +1,425 @@
+"""Visual-force correction C(s_t, o_rgb): real frames in, one wrench per body out.
+
+Per tick, for the bodies that take visual forces:
+
+1. the static layer (table, robot, pusher, bodies without visual forces) is
+   rendered once per camera and re-rendered only when the robot moved; it is the
+   opaque background (colour + depth) of every later render, so occlusion by the
+   arm is handled and only the corrected bodies' Gaussians are rasterized per
+   iteration;
+2. a persistent visual estimate of each body's pose (centre of mass and
+   orientation) is predicted forward with the twin's velocities, then refined by a
+   few Adam iterations on the photometric loss (L1, L2 or Huber) between the render
+   and the newest frame of every fresh camera, after per-camera, per-channel gain
+   compensation (exposure changes do not look like motion);
+3. the wrench pulls the twin toward that estimate: a PID on the pose error, with
+   gains as accelerations (scaled by the body's mass and inertia), the integral
+   overcoming static friction, clamped to ``max_force``/``max_torque``.
+
+Offline mode never calls it. A camera whose newest frame is older than
+``stale_s`` is ignored; with no fresh camera the wrench is zero.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from realissim.protocol.messages import CameraFrame, CameraInfo
+
+from .physics.mujoco_backend import quat_rotate
+from .render.gaussians import GaussianDensity, build_scene_gaussians, quat_mul
+from .render.rasterizer import Rasterizer
+from .scene import Scene
+from .views import raster_intrinsics
+
+
+class CorrectionError(ValueError):
+    """A scene the correction cannot run on (e.g. real cameras of different sizes)."""
+
+
+# ---------------------------------------------------------------- kernels
+@wp.kernel(enable_backward=False)
+def _static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
+                  depth: wp.array(dtype=float), bg: wp.array(dtype=wp.vec3),
+                  bg_depth: wp.array(dtype=float), mask: wp.array(dtype=float)):
+    i = wp.tid()
+    bg[i] = rgb[i]
+    # pixels the scene's Gaussians do not cover (beyond the table) are not compared:
+    # the twin has no model of what is there
+    if alpha[i] > 0.5:
+        bg_depth[i] = depth[i]
+        mask[i] = 1.0
+    else:
+        bg_depth[i] = wp.inf
+        mask[i] = 0.0
+
+
+@wp.kernel(enable_backward=False)
+def _gain_sums(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), npix: int,
+               mask: wp.array(dtype=float), ro: wp.array2d(dtype=float),
+               rr: wp.array2d(dtype=float)):
+    i = wp.tid()
+    c = i // npix
+    r = render[i] * mask[i]
+    o = obs[i]
+    for k in range(3):
+        wp.atomic_add(ro, c, k, r[k] * o[k])
+        wp.atomic_add(rr, c, k, r[k] * r[k])
+
+
+@wp.kernel(enable_backward=False)
+def _photometric(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), npix: int,
+                 mask: wp.array(dtype=float), gain: wp.array2d(dtype=float),
+                 weight: wp.array(dtype=float), loss_kind: int, huber: float,
+                 grad: wp.array(dtype=wp.vec3), loss: wp.array(dtype=float)):
+    i = wp.tid()
+    c = i // npix
+    m = mask[i]
+    w = weight[c] * m / float(npix)
+    r = render[i]
+    o = obs[i]
+    g = wp.vec3(0.0)
+    total = float(0.0)  # noqa: UP018 - warp needs a typed mutable local
+    for k in range(3):
+        a = gain[c, k]
+        e = a * r[k] - o[k]
+        if loss_kind == 0:  # L1
+            total += wp.abs(e)
+            g[k] = a * wp.sign(e)
+        elif loss_kind == 1:  # L2
+            total += e * e
+            g[k] = 2.0 * a * e
+        else:  # Huber
+            if wp.abs(e) < huber:
+                total += 0.5 * e * e / huber
+                g[k] = a * e / huber
+            else:
+                total += wp.abs(e) - 0.5 * huber
+                g[k] = a * wp.sign(e)
+    grad[i] = g * w
+    wp.atomic_add(loss, c, m * total / float(npix))
+
+
+@wp.kernel(enable_backward=False)
+def _pose_grad(gid_body: wp.array(dtype=int), means: wp.array(dtype=wp.vec3),
+               quats: wp.array(dtype=wp.vec4), g_means: wp.array(dtype=wp.vec3),
+               g_quats: wp.array(dtype=wp.vec4), com: wp.array(dtype=wp.vec3),
+               out: wp.array2d(dtype=float)):
+    """d loss / d (translation, rotation vector) of each corrected body about its COM."""
+    i = wp.tid()
+    b = gid_body[i]
+    gm = g_means[i]
+    r = means[i] - com[b]
+    gt = wp.cross(r, gm)
+    q = quats[i]
+    gq = g_quats[i]
+    # d q / d theta_k = 0.5 * (0, e_k) (x) q, for a left perturbation exp(theta) (x) q
+    gt += 0.5 * wp.vec3(
+        gq[0] * (-q[1]) + gq[1] * q[0] + gq[2] * q[3] + gq[3] * (-q[2]),
+        gq[0] * (-q[2]) + gq[1] * (-q[3]) + gq[2] * q[0] + gq[3] * q[1],
+        gq[0] * (-q[3]) + gq[1] * q[2] + gq[2] * (-q[1]) + gq[3] * q[0])
+    for k in range(3):
+        wp.atomic_add(out, b, k, gm[k])
+        wp.atomic_add(out, b, 3 + k, gt[k])
+
+
+# ---------------------------------------------------------------- rotations
+def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation vector."""
+    a = float(np.linalg.norm(v))
+    if a < 1e-12:
+        return np.array([1.0, *(0.5 * v)])
+    return np.array([math.cos(a / 2), *(math.sin(a / 2) * v / a)])
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vector of a unit quaternion (w, x, y, z), angle in [0, pi]."""
+    q = q if q[0] >= 0 else -q
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return 2.0 * q[1:]
+    return 2.0 * math.atan2(s, q[0]) * q[1:] / s
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """Conjugate (inverse of a unit quaternion)."""
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+# ---------------------------------------------------------------- the corrector
+@dataclass
+class _Estimate:
+    com: np.ndarray  # (3,) world
+    quat: np.ndarray  # (4,)
+    m: np.ndarray  # Adam first moments (6,)
+    v: np.ndarray  # Adam second moments (6,)
+    integral: np.ndarray  # PID integral of the pose error (6,)
+
+
+class VisualCorrector:
+    """Photometric pose tracking of the visual-force bodies and the wrench that follows."""
+
+    LOSSES = {"l1": 0, "l2": 1, "huber": 2}
+
+    def __init__(self, scene: Scene, model, idx, device: str = "cpu",
+                 density: GaussianDensity | None = None, clock=time.time):
+        self.scene, self.cfg, self.clock = scene, scene.correction, clock
+        self.cams = [c for c in scene.cameras if c.real]
+        if not self.cams:
+            raise CorrectionError("scene has no real camera: nothing to correct from")
+        sizes = {(c.width, c.height) for c in self.cams}
+        if len(sizes) != 1:
+            raise CorrectionError(f"real cameras must share one image size, got {sorted(sizes)}")
+        self.W, self.H = sizes.pop()
+        self.C, self.npix = len(self.cams), self.W * self.H
+        self.device = wp.get_device(device)
+        self.dt = 1.0 / scene.physics.rate
+
+        g = build_scene_gaussians(scene, model, idx, density)
+        self.bodies = [k for k, b in enumerate(scene.bodies) if b.visual_forces]
+        body_ids = [int(idx.body_ids[k]) for k in self.bodies]
+        dyn = np.isin(g.body, body_ids)
+        if not dyn.any():
+            raise CorrectionError("no Gaussians on the bodies that take visual forces")
+        self.g = g
+        self.static_idx, self.dyn_idx = np.nonzero(~dyn)[0], np.nonzero(dyn)[0]
+        self.dyn_slot = np.searchsorted(body_ids, g.body[self.dyn_idx])  # slot in self.bodies
+        self.mass = np.array([scene.bodies[k].mass for k in self.bodies])
+        self.inertia = model.body_inertia[body_ids].copy()  # principal, body frame
+        self.iquat = model.body_iquat[body_ids].copy()
+        self.ipos = model.body_ipos[body_ids].copy()
+        d = self.device
+        # local Gaussian poses relative to each body's COM frame-of-origin orientation
+        self.dyn_mean_local = g.mean[self.dyn_idx] - self.ipos[self.dyn_slot]
+        self.dyn_quat_local = g.quat[self.dyn_idx]
+
+        def arr(a, dtype):
+            return wp.array(np.ascontiguousarray(a, np.float32), dtype=dtype, device=d)
+
+        self.w_scales_s = arr(g.scale[self.static_idx], wp.vec3)
+        self.w_opac_s = arr(g.opacity[self.static_idx], float)
+        self.w_col_s = arr(g.color[self.static_idx], wp.vec3)
+        self.w_scales_d = arr(g.scale[self.dyn_idx], wp.vec3)
+        self.w_opac_d = arr(g.opacity[self.dyn_idx], float)
+        self.w_col_d = arr(g.color[self.dyn_idx], wp.vec3)
+        self.w_slot = wp.array(self.dyn_slot.astype(np.int32), dtype=int, device=d)
+        nd, ns = len(self.dyn_idx), len(self.static_idx)
+        self.r_static = Rasterizer(max(ns, 1), self.C, self.W, self.H, device=d)
+        self.r_dyn = Rasterizer(nd, self.C, self.W, self.H, device=d)
+        self.obs = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
+        self.mask = wp.ones(self.C * self.npix, dtype=float, device=d)
+        self.grad_img = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
+        self.loss = wp.zeros(self.C, dtype=float, device=d)
+        self.ro = wp.zeros((self.C, 3), dtype=float, device=d)
+        self.rr = wp.zeros((self.C, 3), dtype=float, device=d)
+        self.gain = wp.ones((self.C, 3), dtype=float, device=d)
+        self.weight = wp.zeros(self.C, dtype=float, device=d)
+        self.pose_grad = wp.zeros((len(self.bodies), 6), dtype=float, device=d)
+        self.com_w = wp.zeros(len(self.bodies), dtype=wp.vec3, device=d)
+        self.means_d = wp.zeros(nd, dtype=wp.vec3, device=d)
+        self.quats_d = wp.zeros(nd, dtype=wp.vec4, device=d)
+        self.means_s = wp.zeros(max(ns, 1), dtype=wp.vec3, device=d)
+        self.quats_s = wp.zeros(max(ns, 1), dtype=wp.vec4, device=d)
+        self.Ts = np.stack([c.T for c in self.cams])
+        self.Ks = np.stack([c.K for c in self.cams])
+        self._apply_cameras()
+        self.frame_seq: dict[str, tuple[int, float]] = {}
+        self.est: list[_Estimate] | None = None
+        self._static_q: np.ndarray | None = None
+        self.last_info: dict[str, dict] = {}
+
+    # ------------------------------------------------------------ inputs
+    def _apply_cameras(self) -> None:
+        views, Ks = np.linalg.inv(self.Ts), raster_intrinsics(self.Ks)
+        self.r_static.set_cameras(views, Ks)
+        self.r_dyn.set_cameras(views, Ks)
+
+    def set_calibration(self, name: str, info: CameraInfo) -> str | None:
+        """Use calibration from ``camera/<name>/info``; returns a reason if it is refused."""
+        names = [c.name for c in self.cams]
+        if name not in names:
+            return f"camera/info: {name!r} is not a real camera of this scene"
+        if (info.width, info.height) != (self.W, self.H):
+            return (f"camera/info: {name!r} is {info.width}x{info.height}, the scene's real "
+                    f"cameras are {self.W}x{self.H}")
+        k = names.index(name)
+        if np.allclose(self.Ts[k], info.T_world_cam) and np.allclose(self.Ks[k], info.K):
+            return None
+        self.Ts[k], self.Ks[k] = info.T_world_cam, info.K
+        self._apply_cameras()
+        self._static_q = None  # the static layer must be re-rendered for the new view
+        return None
+
+    def _ingest(self, frames: dict[str, CameraFrame], now: float) -> np.ndarray:
+        """Upload new frames; return per-camera weights (1 fresh, 0 stale or missing)."""
+        w = np.zeros(self.C, np.float32)
+        for k, cam in enumerate(self.cams):
+            f = frames.get(cam.name)
+            if f is None:
+                continue
+            age = now - f.stamp
+            self.last_info.setdefault(cam.name, {})["age_ms"] = age * 1e3
+            if age > self.cfg.stale_s:
+                continue
+            if self.frame_seq.get(cam.name) != (f.seq, f.stamp):
+                img = f.image().astype(np.float32) * (1.0 / 255.0)
+                self.obs[k * self.npix:(k + 1) * self.npix].assign(img.reshape(-1, 3))
+                self.frame_seq[cam.name] = (f.seq, f.stamp)
+            w[k] = 1.0
+        return w
+
+    # ------------------------------------------------------------ rendering
+    def _render_static(self, link_pos: np.ndarray, link_quat: np.ndarray) -> None:
+        s = self.static_idx
+        if len(s) == 0:
+            return
+        b = self.g.body[s]
+        q = link_quat[b] / np.linalg.norm(link_quat[b], axis=1, keepdims=True)
+        self.means_s.assign((link_pos[b] + quat_rotate(q, self.g.mean[s])).astype(np.float32))
+        self.quats_s.assign(quat_mul(q, self.g.quat[s]).astype(np.float32))
+        rgb, alpha, depth = self.r_static.forward(self.means_s, self.quats_s, self.w_scales_s,
+                                                  self.w_opac_s, self.w_col_s)
+        wp.launch(_static_layer, dim=self.C * self.npix, device=self.device,
+                  inputs=[rgb.flatten(), alpha.flatten(), depth.flatten()],
+                  outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
+
+    def _pose_dyn(self) -> None:
+        assert self.est is not None
+        com = np.array([e.com for e in self.est])
+        quat = np.array([e.quat for e in self.est])
+        q = quat[self.dyn_slot]
+        self.means_d.assign((com[self.dyn_slot] + quat_rotate(q, self.dyn_mean_local)
+                             ).astype(np.float32))
+        self.quats_d.assign(quat_mul(q, self.dyn_quat_local).astype(np.float32))
+        self.com_w.assign(com.astype(np.float32))
+
+    # ------------------------------------------------------------ the step
+    def _twin_pose(self, st) -> tuple[np.ndarray, np.ndarray]:
+        pos = st.body_pos[0, self.bodies]
+        quat = st.body_quat[0, self.bodies]
+        return pos + quat_rotate(quat, self.ipos), quat
+
+    def reset(self) -> None:
+        """Forget the visual estimates (after a teleport of the twin)."""
+        self.est = None
+
+    def correct(self, twin, frames: dict[str, CameraFrame]) -> tuple[np.ndarray, dict]:
+        """One correction: (wrench (B, 6) world frame at each COM, per-camera info)."""
+        cfg = self.cfg
+        nb = len(self.scene.bodies)
+        wrench = np.zeros((nb, 6))
+        weights = self._ingest(frames, self.clock())
+        info = {c.name: {"used": bool(weights[k]), "age_ms": self.last_info.get(
+            c.name, {}).get("age_ms", -1.0)} for k, c in enumerate(self.cams)}
+        st = twin.physics.state()
+        com, quat = self._twin_pose(st)
+        vel = st.body_linvel[0, self.bodies]
+        omega = st.body_angvel[0, self.bodies]
+        if self.est is None or any(np.linalg.norm(e.com - c) > 0.08
+                                   for e, c in zip(self.est, com)):
+            self.est = [_Estimate(c.copy(), q.copy(), np.zeros(6), np.zeros(6), np.zeros(6))
+                        for c, q in zip(com, quat)]
+        if not weights.any() or cfg.iterations == 0:
+            self.est = None  # nothing to track: start again from the twin when frames return
+            self.last_info = info
+            return wrench, info
+        # predict the visual estimate with the twin's own motion
+        for k, e in enumerate(self.est):
+            e.com = e.com + vel[k] * self.dt
+            e.quat = quat_mul(rotvec_to_quat(omega[k] * self.dt), e.quat)
+            e.quat /= np.linalg.norm(e.quat)
+        lpos, lquat = twin.physics.link_poses()
+        if self._static_q is None or np.abs(st.q[0] - self._static_q).max() > 2e-3:
+            self._render_static(lpos[0], lquat[0])
+            self._static_q = st.q[0].copy()
+        self.weight.assign(weights)
+        losses = np.zeros(self.C)
+        kind = self.LOSSES[cfg.loss]
+        for it in range(cfg.iterations):
+            self._pose_dyn()
+            rgb, _, _ = self.r_dyn.forward(self.means_d, self.quats_d, self.w_scales_d,
+                                           self.w_opac_d, self.w_col_d)
+            flat = rgb.flatten()
+            if it == 0:  # exposure compensation from the first render of the tick
+                self.ro.zero_()
+                self.rr.zero_()
+                wp.launch(_gain_sums, dim=self.C * self.npix, device=self.device,
+                          inputs=[flat, self.obs, self.npix, self.mask],
+                          outputs=[self.ro, self.rr])
+                g = self.ro.numpy() / np.maximum(self.rr.numpy(), 1e-9)
+                self.gain.assign(np.clip(g, 0.5, 2.0).astype(np.float32))
+            self.loss.zero_()
+            wp.launch(_photometric, dim=self.C * self.npix, device=self.device,
+                      inputs=[flat, self.obs, self.npix, self.mask, self.gain, self.weight,
+                              kind, 0.05],
+                      outputs=[self.grad_img, self.loss])
+            self.r_dyn.backward(self.grad_img)
+            self.pose_grad.zero_()
+            wp.launch(_pose_grad, dim=len(self.dyn_idx), device=self.device,
+                      inputs=[self.w_slot, self.means_d, self.quats_d, self.r_dyn.grad_means,
+                              self.r_dyn.grad_quats, self.com_w], outputs=[self.pose_grad])
+            grads = self.pose_grad.numpy().astype(np.float64)
+            losses = self.loss.numpy().astype(np.float64)
+            if not np.isfinite(grads).all():
+                self.est = None
+                info["_warning"] = {"reason": "non-finite correction gradient; estimate reset"}
+                return wrench, info
+            self._adam(grads, it + 1)
+        gains = self.gain.numpy()
+        for k, cam in enumerate(self.cams):
+            info[cam.name].update(error=float(losses[k]), gain=[float(x) for x in gains[k]])
+        for k, e in enumerate(self.est):
+            wrench[self.bodies[k]] = self._wrench(k, e, com[k], quat[k], vel[k], omega[k])
+        self.last_info = info
+        return wrench, info
+
+    def _adam(self, grads: np.ndarray, t: int) -> None:
+        lr = np.array([self.cfg.lr_pos] * 3 + [self.cfg.lr_rot] * 3)
+        b1, b2 = 0.6, 0.9
+        for k, e in enumerate(self.est or []):
+            g = grads[k]
+            e.m = b1 * e.m + (1 - b1) * g
+            e.v = b2 * e.v + (1 - b2) * g * g
+            step = lr * (e.m / (1 - b1**t)) / (np.sqrt(e.v / (1 - b2**t)) + 1e-12)
+            step = np.where(np.abs(g) > 0, step, 0.0)
+            e.com = e.com - step[:3]
+            e.quat = quat_mul(rotvec_to_quat(-step[3:]), e.quat)
+            e.quat /= np.linalg.norm(e.quat)
+
+    def _wrench(self, k: int, e: _Estimate, com: np.ndarray, quat: np.ndarray,
+                vel: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        cfg = self.cfg
+        dp = e.com - com
+        dth = quat_to_rotvec(quat_mul(e.quat, quat_conj(quat)))
+        err = np.concatenate([dp, dth])
+        # inside the deadband the integral bleeds off, so a converged body is not left
+        # preloaded against static friction (it would jump when touched)
+        settled = np.concatenate([np.full(3, np.linalg.norm(dp) < 1e-3),
+                                  np.full(3, np.linalg.norm(dth) < np.deg2rad(0.5))])
+        e.integral = np.where(settled, 0.9 * e.integral, e.integral + err * self.dt)
+        e.integral = np.clip(e.integral, -cfg.integral_limit, cfg.integral_limit)
+        acc = (cfg.kp_force * dp + cfg.ki_force * e.integral[:3] - cfg.kd_force * vel)
+        alpha = (cfg.kp_torque * dth + cfg.ki_torque * e.integral[3:]
+                 - cfg.kd_torque * omega)
+        force = self.mass[k] * acc
+        # world inertia: R diag(I) R^T, R the principal axes in the world
+        R = _quat_matrix(quat_mul(quat, self.iquat[k]))
+        torque = R @ (self.inertia[k] * (R.T @ alpha))
+        f_n, t_n = np.linalg.norm(force), np.linalg.norm(torque)
+        if f_n > cfg.max_force:
+            force *= cfg.max_force / f_n
+        if t_n > cfg.max_torque:
+            torque *= cfg.max_torque / t_n
+        return np.concatenate([force, torque])
+
+
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
