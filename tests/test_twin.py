@@ -64,7 +64,8 @@ def test_new_trajectory_starts_from_current_q_des(twin):
     twin.apply_trajectory(Trajectory(w, 1.0))
     timing: dict = {}
     out = twin.tick(timing)
-    assert np.abs(out.state.q_des - q0).max() < 0.1 / 8 + 1e-9  # no step at the start
+    # one tick in: 1/60 s of the way to waypoint 0 (reached at H/m = 1/8 s), no step
+    assert np.abs(out.state.q_des - q0).max() == pytest.approx(0.1 * 8 / 60)
 
 
 def test_reset_unknown_body_raises(twin):

@@ -130,7 +130,9 @@ class Twin:
         else:
             self.wrench[0] = 0.0
         t1 = time.perf_counter()
-        point = self.traj.at(self._sim_time)
+        # q' for this tick is where the trajectory is at the tick's end: a trajectory that
+        # arrives every tick still moves the robot (evaluating at the start would hold it)
+        point = self.traj.at(self._sim_time + 1.0 / self.scene.physics.rate)
         self.physics.step(point.q_des[None], self.wrench + self.external[None])
         t2 = time.perf_counter()
         st = self.physics.state()

@@ -1,0 +1,120 @@
+"""The whole online tick with visual correction: frames in, corrected physics out, in Hz.
+
+One twin (1 world) with the PushT scene's three real cameras (480x270 by default),
+``iterations`` correction iterations per tick and 8 physics substeps, fed frames
+rendered at a displaced "true" pose so every tick does real work. Reports the
+phases of the tick (correct, physics, state), the achieved rate, and the analytic
+floor of the correction (bytes moved per tick / memory bandwidth).
+
+    python bench/bench_online.py --device cuda --backends mujoco,mujoco-warp
+    python bench/bench_online.py --device cpu --width 96 --height 54 --ticks 20   # smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+
+def scene_for(width: int, height: int, iterations: int):
+    """The shipped PushT scene with the real cameras resized."""
+    from realissim.twind.scene import load_scene, parse_scene
+
+    d = yaml.safe_load(load_scene("pusht").source)
+    for c in d["cameras"]:
+        if c["real"]:
+            c["width"], c["height"] = width, height
+    d["correction"]["iterations"] = iterations
+    return parse_scene(yaml.safe_dump(d))
+
+
+def floor_model(nd: int, ns: int, C: int, npix: int, iters: int, bw: float) -> dict:
+    """Bytes per tick of the correction (the dominant traffic) and the time at ``bw``."""
+    per_iter = (nd * 56 * 2  # dynamic Gaussians in, gradients out
+                + C * npix * (12 * 4 + 8))  # render, obs, grad image, bg read; mask+depth
+    static = ns * 56 + C * npix * 28  # static layer, when the robot moved
+    total = iters * per_iter + static
+    return {"bytes_per_tick": total, "floor_us": total / bw * 1e6}
+
+
+def run(backend: str, device: str, args) -> dict:
+    """Time ``args.ticks`` online ticks; returns phase statistics."""
+    from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
+    from realissim.twind.correction import VisualCorrector
+    from realissim.twind.physics.mujoco_backend import MujocoPhysics
+    from realissim.twind.scene import quat_from_yaw
+    from realissim.twind.twin import Twin
+    from realissim.twind.views import SceneRenderer
+
+    scene = scene_for(args.width, args.height, args.iterations)
+    real = [c for c in scene.cameras if c.real]
+    truth = MujocoPhysics(scene)
+    lp, lq = truth.link_poses()
+    imgs = SceneRenderer(scene, truth.model, truth.idx, real, device=device).render(lp[0], lq[0])
+    twin = Twin(scene, backend=backend, device=device if backend == "mujoco-warp" else "cpu")
+    twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx, device=device)
+    twin.apply_reset(ResetRequest({"tblock": BodyPose(np.array([0.565, 0.012, 0.0]),
+                                                      quat_from_yaw(np.deg2rad(8)))}))
+    phases: dict[str, list[float]] = {}
+    total = []
+    for i in range(args.ticks + args.warmup):
+        now = time.time()
+        for k, c in enumerate(real):
+            twin.apply_frame(c.name, CameraFrame.from_image(imgs[k], i, now))
+        tm: dict[str, float] = {}
+        t0 = time.perf_counter()
+        twin.tick(tm)
+        dt = (time.perf_counter() - t0) * 1e3
+        if i >= args.warmup:
+            total.append(dt)
+            for k, v in tm.items():
+                phases.setdefault(k, []).append(v)
+    corr = twin.corrector
+    fl = floor_model(len(corr.dyn_idx), len(corr.static_idx), corr.C, corr.npix,
+                     args.iterations, args.bw)
+    st = twin.physics.state()
+    return {"backend": backend, "device": device, "ticks": args.ticks,
+            "width": args.width, "height": args.height, "iterations": args.iterations,
+            "tick_ms": float(np.mean(total)), "tick_p99_ms": float(np.percentile(total, 99)),
+            "rate_hz": 1e3 / float(np.mean(total)),
+            "phases_ms": {k: float(np.mean(v)) for k, v in phases.items()},
+            "gaussians_dynamic": len(corr.dyn_idx), "gaussians_static": len(corr.static_idx),
+            "final_error_mm": float(np.linalg.norm(st.body_pos[0, 0, :2] - [0.55, 0.0]) * 1e3),
+            **fl}
+
+
+def main() -> None:
+    """Command line entry."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--backends", default="mujoco")
+    ap.add_argument("--width", type=int, default=480)
+    ap.add_argument("--height", type=int, default=270)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--ticks", type=int, default=300)
+    ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--bw", type=float, default=3.35e12, help="memory bandwidth for the floor")
+    ap.add_argument("--out", default="bench/out/online.json")
+    a = ap.parse_args()
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING if hasattr(wp, "LOG_WARNING") else 0
+    res = [run(b, a.device, a) for b in a.backends.split(",")]
+    print(f"{'backend':12s} {'device':6s} {'size':>8s} {'it':>3s} {'tick ms':>8s} {'Hz':>7s} "
+          f"{'floor us':>9s}  phases (mean ms)")
+    for r in res:
+        ph = " ".join(f"{k}={v:.3f}" for k, v in r["phases_ms"].items())
+        print(f"{r['backend']:12s} {r['device']:6s} {r['width']:>4d}x{r['height']:<4d}"
+              f"{r['iterations']:3d} {r['tick_ms']:8.2f} {r['rate_hz']:7.1f} "
+              f"{r['floor_us']:9.1f}  {ph}  (err {r['final_error_mm']:.2f} mm)")
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
