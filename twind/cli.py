@@ -59,7 +59,7 @@ def cmd_serve(args) -> int:
                                          device=args.device)
     session, listen = _open_router(args)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
-                        record_dir=args.record)
+                        record_dir=args.record, lockstep=args.lockstep)
     _install_signals(server.stop)
     if args.record:
         server.start_recording(args.record)
@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=("online", "offline"), default="online")
     s.add_argument("--no-correction", action="store_true",
                    help="never apply visual forces, even in online mode")
+    s.add_argument("--lockstep", type=float, nargs="?", const=0.05, default=None,
+                   metavar="LAG_S",
+                   help="advance in step with a simulated world (realissim-lab --lockstep): "
+                   "each tick waits for frames at most LAG_S of sim time old (default 0.05)")
     s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     s.add_argument("--record", metavar="DIR", default=None,
                    help="record from the start into DIR (one MCAP file per recording; "

@@ -190,6 +190,11 @@ class VisualCorrector:
         self.static_idx, self.dyn_idx = np.nonzero(~dyn)[0], np.nonzero(dyn)[0]
         self.dyn_slot = np.searchsorted(body_ids, g.body[self.dyn_idx])  # slot in self.bodies
         self.mass = np.array([scene.bodies[k].mass for k in self.bodies])
+        # planar bodies (resting on the table) are corrected in x, y and yaw only: the
+        # contacts decide height, roll and pitch, and appearance differences between the
+        # model and the real object must not press it into the table
+        self.dof_mask = np.array([[1, 1, 1, 1, 1, 1] if scene.bodies[k].correction_dofs == "full"
+                                  else [1, 1, 0, 0, 0, 1] for k in self.bodies], dtype=np.float64)
         self.inertia = model.body_inertia[body_ids].copy()  # principal, body frame
         self.iquat = model.body_iquat[body_ids].copy()
         self.ipos = model.body_ipos[body_ids].copy()
@@ -229,8 +234,11 @@ class VisualCorrector:
         self.Ks = np.stack([c.K for c in self.cams])
         self._apply_cameras()
         self.frame_seq: dict[str, tuple[int, float]] = {}
+        self.sim_clock = False  # lockstep: judge frame age by sim time (set by the server)
+        self.sim_now = 0.0
         self.est: list[_Estimate] | None = None
         self._static_q: np.ndarray | None = None
+        self._new_frames = False
         self.last_info: dict[str, dict] = {}
 
     # ------------------------------------------------------------ inputs
@@ -262,7 +270,8 @@ class VisualCorrector:
             f = frames.get(cam.name)
             if f is None:
                 continue
-            age = now - f.stamp
+            # in lockstep the world runs on sim time: a frame's age is sim time behind
+            age = (self.sim_now - f.sim_time) if self.sim_clock else (now - f.stamp)
             self.last_info.setdefault(cam.name, {})["age_ms"] = age * 1e3
             if age > self.cfg.stale_s:
                 continue
@@ -270,6 +279,7 @@ class VisualCorrector:
                 img = f.image().astype(np.float32) * (1.0 / 255.0)
                 self.obs[k * self.npix:(k + 1) * self.npix].assign(img.reshape(-1, 3))
                 self.frame_seq[cam.name] = (f.seq, f.stamp)
+                self._new_frames = True
             w[k] = 1.0
         return w
 
@@ -313,6 +323,8 @@ class VisualCorrector:
         cfg = self.cfg
         nb = len(self.scene.bodies)
         wrench = np.zeros((nb, 6))
+        self.sim_now = twin.sim_time()
+        self._new_frames = False
         weights = self._ingest(frames, self.clock())
         info = {c.name: {"used": bool(weights[k]), "age_ms": self.last_info.get(
             c.name, {}).get("age_ms", -1.0)} for k, c in enumerate(self.cams)}
@@ -338,9 +350,11 @@ class VisualCorrector:
             self._render_static(lpos[0], lquat[0])
             self._static_q = st.q[0].copy()
         self.weight.assign(weights)
-        losses = np.zeros(self.C)
+        losses = np.array([self.last_info.get(c.name, {}).get("error", 0.0) for c in self.cams])
         kind = self.LOSSES[cfg.loss]
-        for it in range(cfg.iterations):
+        # the estimate is refined only when a camera brought a new frame (cameras run at
+        # 30 Hz, the twin at 60+): in between it is predicted and the wrench still acts
+        for it in range(cfg.iterations if self._new_frames else 0):
             self._pose_dyn()
             rgb, _, _ = self.r_dyn.forward(self.means_d, self.quats_d, self.w_scales_d,
                                            self.w_opac_d, self.w_col_d)
@@ -363,7 +377,7 @@ class VisualCorrector:
             wp.launch(_pose_grad, dim=len(self.dyn_idx), device=self.device,
                       inputs=[self.w_slot, self.means_d, self.quats_d, self.r_dyn.grad_means,
                               self.r_dyn.grad_quats, self.com_w], outputs=[self.pose_grad])
-            grads = self.pose_grad.numpy().astype(np.float64)
+            grads = self.pose_grad.numpy().astype(np.float64) * self.dof_mask
             losses = self.loss.numpy().astype(np.float64)
             if not np.isfinite(grads).all():
                 self.est = None
@@ -396,16 +410,18 @@ class VisualCorrector:
         cfg = self.cfg
         dp = e.com - com
         dth = quat_to_rotvec(quat_mul(e.quat, quat_conj(quat)))
-        err = np.concatenate([dp, dth])
+        err = np.concatenate([dp, dth]) * self.dof_mask[k]
+        dp, dth = err[:3], err[3:]
         # inside the deadband the integral bleeds off, so a converged body is not left
         # preloaded against static friction (it would jump when touched)
         settled = np.concatenate([np.full(3, np.linalg.norm(dp) < 1e-3),
                                   np.full(3, np.linalg.norm(dth) < np.deg2rad(0.5))])
         e.integral = np.where(settled, 0.9 * e.integral, e.integral + err * self.dt)
         e.integral = np.clip(e.integral, -cfg.integral_limit, cfg.integral_limit)
-        acc = (cfg.kp_force * dp + cfg.ki_force * e.integral[:3] - cfg.kd_force * vel)
+        mask = self.dof_mask[k]
+        acc = (cfg.kp_force * dp + cfg.ki_force * e.integral[:3] - cfg.kd_force * vel) * mask[:3]
         alpha = (cfg.kp_torque * dth + cfg.ki_torque * e.integral[3:]
-                 - cfg.kd_torque * omega)
+                 - cfg.kd_torque * omega) * mask[3:]
         force = self.mass[k] * acc
         # world inertia: R diag(I) R^T, R the principal axes in the world
         R = _quat_matrix(quat_mul(quat, self.iquat[k]))

@@ -173,6 +173,7 @@ class BodyConfig:
     goal: Pose | None
     color: np.ndarray
     visual_forces: bool = True
+    correction_dofs: str = "planar"  # "planar" (x, y, yaw: resting on the table) or "full"
     shape: dict = field(default_factory=dict)  # generator parameters, kept for renderers
 
     @property
@@ -353,7 +354,9 @@ def _body(r: _Reader, base_dir: Path) -> BodyConfig:
     b = BodyConfig(name=name, spheres=spheres, radius=radius,
                    mass=r.num("mass", lo=0.0, strict_lo=True),
                    friction=r.num("friction", 0.5, lo=0.0), init=init, goal=goal, color=color,
-                   visual_forces=r.bool("visual_forces", True), shape=shape)
+                   visual_forces=r.bool("visual_forces", True),
+                   correction_dofs=r.str("correction_dofs", "planar", choices=("planar", "full")),
+                   shape=shape)
     r.done()
     return b
 

@@ -69,7 +69,8 @@ class TwinServer:
     """Serves one Twin on a Zenoh session at a fixed rate."""
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
-                 backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None):
+                 backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
+                 lockstep: float | None = None):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -83,6 +84,11 @@ class TwinServer:
         self.last_timing: dict[str, float] = {}
         self.record_dir = record_dir or "recordings"
         self.recorder: Recorder | None = None
+        # lockstep: before each tick wait (up to LOCKSTEP_WAIT_S) until every real camera
+        # has a frame no older than this many seconds of sim time
+        self.lockstep = lockstep
+        if lockstep is not None and twin.corrector is not None:
+            twin.corrector.sim_clock = True
         self._record_frames = False
         self._declare()
 
@@ -353,8 +359,33 @@ class TwinServer:
                 log.exception("command failed")
                 self.event("error", f"command failed: {type(e).__name__}: {e}", level="error")
 
+    LOCKSTEP_WAIT_S = 5.0
+
+    def _frames_ready(self) -> bool:
+        assert self.lockstep is not None
+        need = self.twin.sim_time() - self.lockstep - 1e-9
+        frames = self.twin.frames
+        return all(c.name in frames and frames[c.name].sim_time >= need
+                   for c in self.twin.scene.cameras if c.real)
+
+    def _wait_for_frames(self) -> None:
+        """Lockstep: hold the tick until the stand-in world has caught up with the twin."""
+        end = time.monotonic() + self.LOCKSTEP_WAIT_S
+        while not self.stop_event.is_set():
+            self._drain()
+            if self.twin.mode != "online" or self._frames_ready():
+                return
+            if time.monotonic() > end:
+                self.event("warning", f"lockstep: no fresh frames within "
+                           f"{self.LOCKSTEP_WAIT_S:g} s at sim time {self.twin.sim_time():.3f}; "
+                           "ticking without them", "twind", "warning")
+                return
+            time.sleep(0.002)
+
     def tick_once(self) -> None:
         """One tick: drain input, advance the twin, publish."""
+        if self.lockstep is not None:
+            self._wait_for_frames()
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         self._drain()

@@ -25,6 +25,7 @@ bodies:
     friction: 0.5
     color: [0.80, 0.22, 0.20]
     visual_forces: true
+    correction_dofs: planar   # visual forces in x, y and yaw only (it rests on the table)
     init_pose: {pos: [0.55, 0.0, 0.0], yaw_deg: 0}
     goal_pose: {pos: [0.55, 0.10, 0.0], yaw_deg: 45}
 
@@ -91,6 +92,6 @@ correction:
   kd_torque: 40.0
   integral_limit: 0.01
   loss: l1            # l1 | l2 | huber
-  max_force: 20.0     # N
-  max_torque: 1.0     # N m
+  max_force: 5.0      # N (a few times the block's friction)
+  max_torque: 0.3     # N m
   stale_s: 0.5        # frames older than this are ignored

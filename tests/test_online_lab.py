@@ -1,0 +1,118 @@
+"""The whole online loop without hardware: twind + realissim-lab + realissim-follower --lab.
+
+The lab (its own MuJoCo model, mass and friction, an offset block, OpenGL renders)
+stands in for the real cell; the twin sees it only through camera frames and must
+track its block; the lab's robot follows the twin through the real follower. Lab
+and twin run in lockstep (sim time), so a 2-core CPU can render and correct.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import yaml
+
+from realissim.protocol.messages import LabTruth, State, Trajectory
+from realissim.twind.kinematics import ToolKinematics, polyline
+from realissim.twind.physics.model import build_model
+from realissim.twind.scene import load_scene, parse_scene, yaw_from_quat
+
+from .conftest import Collector, Daemon
+
+W, H = 192, 108  # a pixel is ~6 mm on the table: finer than the 5 mm the test asks
+SIM_S = 30.0
+
+
+def small_scene(tmp_path) -> str:
+    d = yaml.safe_load(load_scene("pusht").source)
+    for c in d["cameras"]:
+        if c["real"]:
+            c["width"], c["height"] = W, H
+    path = tmp_path / "pusht_small.yaml"
+    path.write_text(yaml.safe_dump(d))
+    return str(path)
+
+
+def push_trajectory(scene) -> Trajectory:
+    """Down behind the stem, push it 7 cm along +y, lift: 10 s of 64 waypoints."""
+    m, idx = build_model(scene)
+    kin = ToolKinematics(m, idx, scene.robot.tool.tip_offset)
+    q0 = scene.robot.q_init
+    tips = polyline([kin.tip(q0), [0.55, -0.23, 0.06], [0.55, -0.23, 0.0125],
+                     [0.55, -0.08, 0.0125], [0.55, -0.08, 0.06]], 64)
+    q = kin.solve_path(tips, q0)
+    return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), 10.0, id="push")
+
+
+def run_loop(tmp_path, correction: bool) -> dict:
+    """Run the three processes for SIM_S of sim time; errors of the twin vs lab truth."""
+    scene_path = small_scene(tmp_path)
+    scene = parse_scene(open(scene_path).read())
+    extra = ["--lockstep"] + ([] if correction else ["--no-correction"])
+    d = Daemon(*extra, scene=scene_path)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    common = ["--connect", d.endpoint, "--twin", d.twin]
+    logs = {n: open(tmp_path / f"{n}-{correction}.log", "w") for n in ("lab", "follower")}
+    procs = []
+    s = d.client()
+    try:
+        d.wait_ready(s)
+        truth = Collector(s, d.keys.lab_truth, LabTruth.decode)
+        states = Collector(s, d.keys.state, State.decode)
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "realissim.clients.lab.main", *common, "--lockstep",
+             "--width", str(W), "--height", str(H), "--no-shadows", "--fps", "30",
+             "--block-offset", "0.012", "0.006", "5"],
+            stdout=logs["lab"], stderr=subprocess.STDOUT, env=env))
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "realissim.clients.follower.main", "--lab", *common,
+             "--stale-ms", "2000", "--lab-wait-s", "60"],
+            stdout=logs["follower"], stderr=subprocess.STDOUT, env=env))
+        truth.wait_for(lambda m: True, 90)
+        t0 = states.wait_for(lambda m: m.sim_time > 0.5, 90).sim_time
+        s.put(d.keys.cmd_trajectory, push_trajectory(scene).encode())
+        states.wait_for(lambda m: m.sim_time > t0 + SIM_S, SIM_S * 12)
+        for p in procs:
+            assert p.poll() is None, f"a client died:\n{open(logs['lab'].name).read()[-2000:]}"
+        tr = sorted(truth.snapshot(), key=lambda m: m.sim_time)
+        tt = np.array([m.sim_time for m in tr])
+        dp, dyaw, moved = [], [], []
+        for m in states.snapshot():
+            if m.sim_time < t0:
+                continue
+            j = int(np.argmin(np.abs(tt - m.sim_time)))
+            if abs(tt[j] - m.sim_time) > 0.02:
+                continue
+            lab_p, lab_q = tr[j].bodies.pos[0], tr[j].bodies.quat[0]
+            dp.append(np.linalg.norm(m.bodies.pos[0, :2] - lab_p[:2]))
+            e = yaw_from_quat(m.bodies.quat[0]) - yaw_from_quat(lab_q)
+            dyaw.append(abs(math.degrees(math.atan2(math.sin(e), math.cos(e)))))
+            moved.append(np.linalg.norm(lab_p[:2] - tr[0].bodies.pos[0, :2]))
+        return {"median_mm": 1e3 * float(np.median(dp)), "median_deg": float(np.median(dyaw)),
+                "final_mm": 1e3 * float(dp[-1]), "lab_moved_mm": 1e3 * float(max(moved)),
+                "n": len(dp)}
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                assert p.wait(20) == 0, "a client did not exit cleanly"
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in logs.values():
+            f.close()
+        s.close()
+        d.stop()
+
+
+def test_online_loop_tracks_the_lab_block(tmp_path):
+    on = run_loop(tmp_path, correction=True)
+    off = run_loop(tmp_path, correction=False)
+    print(f"\ncorrections on:  {on}\ncorrections off: {off}")
+    assert on["lab_moved_mm"] > 20, f"the lab's block was not pushed: {on}"
+    assert on["median_mm"] <= 5.0 and on["median_deg"] <= 3.0, on
+    assert off["median_mm"] > 2 * on["median_mm"], (on, off)
