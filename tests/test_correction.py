@@ -185,3 +185,30 @@ def test_daemon_converges_to_frames_over_zenoh(tmp_path, scene, truth_images):
             pub.close()
         s.close()
         assert d.stop() == 0
+
+
+def test_virtual_camera_renders_published(tmp_path):
+    d = yaml.safe_load(small_scene_yaml())
+    for c in d["cameras"]:
+        if not c["real"]:
+            c["width"], c["height"], c["rate"] = 64, 48, 10
+    path = tmp_path / "renders.yaml"
+    path.write_text(yaml.safe_dump(d))
+    dm = Daemon("--renders", "on", "--mode", "offline", scene=str(path))
+    s = dm.client()
+    try:
+        dm.wait_ready(s)
+        top = Collector(s, dm.keys.render("top"), CameraFrame.decode)
+        wrist = Collector(s, dm.keys.render("wrist"), CameraFrame.decode)
+        f = top.wait_for(lambda m: True, 30)
+        assert (f.width, f.height) == (64, 48) and f.state_seq > 0
+        img = f.image()
+        assert img.std() > 5  # a picture, not a blank frame
+        w = wrist.wait_for(lambda m: True, 30)
+        assert (w.width, w.height) == (64, 48)
+        time.sleep(1.0)
+        seqs = [m.state_seq for m in top.snapshot()]
+        assert all(b - a == 6 for a, b in zip(seqs, seqs[1:])), seqs  # 10 Hz of a 60 Hz tick
+    finally:
+        s.close()
+        assert dm.stop() == 0

@@ -58,8 +58,13 @@ def cmd_serve(args) -> int:
         twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx,
                                          device=args.device)
     session, listen = _open_router(args)
+    renders = None
+    if args.renders == "on" or (args.renders == "auto" and args.device == "cuda"):
+        from .renders import VirtualCameras
+
+        renders = VirtualCameras(scene, twin.physics.model, twin.physics.idx, args.device)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
-                        record_dir=args.record, lockstep=args.lockstep)
+                        record_dir=args.record, lockstep=args.lockstep, renders=renders)
     _install_signals(server.stop)
     if args.record:
         server.start_recording(args.record)
@@ -125,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=("online", "offline"), default="online")
     s.add_argument("--no-correction", action="store_true",
                    help="never apply visual forces, even in online mode")
+    s.add_argument("--renders", choices=("auto", "on", "off"), default="auto",
+                   help="publish virtual cameras on render/<cam> at their scene rate (auto: on "
+                   "with --device cuda; on the CPU a 240x240 render costs ~80 ms)")
     s.add_argument("--lockstep", type=float, nargs="?", const=0.05, default=None,
                    metavar="LAG_S",
                    help="advance in step with a simulated world (realissim-lab --lockstep): "
@@ -140,6 +148,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_session_args(r, default_mode="router")
     r.add_argument("--duration", type=float, default=None)
     r.set_defaults(fn=cmd_router)
+
+    dm = sub.add_parser("demo", help="the whole online loop without hardware: twin, lab, "
+                        "follower, scripted expert (and dashboard)")
+    dm.add_argument("--duration", type=float, default=60.0, help="seconds of twin time")
+    dm.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    dm.add_argument("--width", type=int, default=192, help="camera width on the CPU")
+    dm.add_argument("--height", type=int, default=108, help="camera height on the CPU")
+    dm.add_argument("--port", type=int, default=7447)
+    dm.add_argument("--twin", default="twin")
+    dm.add_argument("--record", metavar="DIR", default=None, help="record the session")
+    dm.add_argument("--viz", metavar="OUT", default=None,
+                    help="also run the dashboard: a .rrd path to save, or 'serve'")
+    dm.set_defaults(fn=lambda a: __import__("realissim.twind.demo",
+                                            fromlist=["run_demo"]).run_demo(a))
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.set_defaults(fn=cmd_scenes)

@@ -8,10 +8,11 @@ Per tick, for the bodies that take visual forces:
    arm is handled and only the corrected bodies' Gaussians are rasterized per
    iteration;
 2. a persistent visual estimate of each body's pose (centre of mass and
-   orientation) is predicted forward with the twin's velocities, then refined by a
-   few Adam iterations on the photometric loss (L1, L2 or Huber) between the render
-   and the newest frame of every fresh camera, after per-camera, per-channel gain
-   compensation (exposure changes do not look like motion);
+   orientation), kept within a trust region around the twin, is refined by a few
+   Adam iterations (when a camera brought a new frame) on the photometric loss
+   (L1, L2 or Huber) between the render and the newest frame of every fresh
+   camera, after per-camera, per-channel gain compensation (exposure changes do
+   not look like motion);
 3. the wrench pulls the twin toward that estimate: a PID on the pose error, with
    gains as accelerations (scaled by the body's mass and inertia), the integral
    overcoming static friction, clamped to ``max_force``/``max_torque``.
@@ -332,19 +333,17 @@ class VisualCorrector:
         com, quat = self._twin_pose(st)
         vel = st.body_linvel[0, self.bodies]
         omega = st.body_angvel[0, self.bodies]
-        if self.est is None or any(np.linalg.norm(e.com - c) > 0.08
-                                   for e, c in zip(self.est, com)):
+        if self.est is None:
             self.est = [_Estimate(c.copy(), q.copy(), np.zeros(6), np.zeros(6), np.zeros(6))
                         for c, q in zip(com, quat)]
         if not weights.any() or cfg.iterations == 0:
             self.est = None  # nothing to track: start again from the twin when frames return
             self.last_info = info
             return wrench, info
-        # predict the visual estimate with the twin's own motion
-        for k, e in enumerate(self.est):
-            e.com = e.com + vel[k] * self.dt
-            e.quat = quat_mul(rotvec_to_quat(omega[k] * self.dt), e.quat)
-            e.quat /= np.linalg.norm(e.quat)
+        # The estimate is not predicted with the twin's velocity: a twin moved by its
+        # own correction would then carry the estimate along (positive feedback). It is
+        # kept within a trust region around the twin instead.
+        self._trust(com, quat)
         lpos, lquat = twin.physics.link_poses()
         if self._static_q is None or np.abs(st.q[0] - self._static_q).max() > 2e-3:
             self._render_static(lpos[0], lquat[0])
@@ -384,6 +383,7 @@ class VisualCorrector:
                 info["_warning"] = {"reason": "non-finite correction gradient; estimate reset"}
                 return wrench, info
             self._adam(grads, it + 1)
+            self._trust(com, quat)
         gains = self.gain.numpy()
         for k, cam in enumerate(self.cams):
             info[cam.name].update(error=float(losses[k]), gain=[float(x) for x in gains[k]])
@@ -391,6 +391,21 @@ class VisualCorrector:
             wrench[self.bodies[k]] = self._wrench(k, e, com[k], quat[k], vel[k], omega[k])
         self.last_info = info
         return wrench, info
+
+    TRUST_M, TRUST_RAD = 0.04, np.deg2rad(25.0)
+
+    def _trust(self, com: np.ndarray, quat: np.ndarray) -> None:
+        """Clip each estimate to a ball around the twin's pose (and to its DOF mask)."""
+        for k, e in enumerate(self.est or []):
+            m = self.dof_mask[k]
+            d = (e.com - com[k]) * m[:3]
+            n = np.linalg.norm(d)
+            e.com = com[k] + (d if n <= self.TRUST_M else d * (self.TRUST_M / n))
+            r = quat_to_rotvec(quat_mul(e.quat, quat_conj(quat[k]))) * m[3:]
+            a = np.linalg.norm(r)
+            if a > self.TRUST_RAD:
+                r *= self.TRUST_RAD / a
+            e.quat = quat_mul(rotvec_to_quat(r), quat[k])
 
     def _adam(self, grads: np.ndarray, t: int) -> None:
         lr = np.array([self.cfg.lr_pos] * 3 + [self.cfg.lr_rot] * 3)

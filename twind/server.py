@@ -70,7 +70,7 @@ class TwinServer:
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
                  backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
-                 lockstep: float | None = None):
+                 lockstep: float | None = None, renders=None):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -87,6 +87,8 @@ class TwinServer:
         # lockstep: before each tick wait (up to LOCKSTEP_WAIT_S) until every real camera
         # has a frame no older than this many seconds of sim time
         self.lockstep = lockstep
+        self.renders = renders  # VirtualCameras or None
+        self._render_pubs: dict[str, Any] = {}
         if lockstep is not None and twin.corrector is not None:
             twin.corrector.sim_clock = True
         self._record_frames = False
@@ -405,7 +407,26 @@ class TwinServer:
         if self.recorder is not None:
             self.recorder.write_state(state, out.state.sim_time)
             self.recorder.write_sync(sync)
+        if self.renders is not None:
+            self._publish_renders(out.state)
         self.last_timing = timing
+
+    def _publish_renders(self, state) -> None:
+        due = self.renders.due(state.seq)
+        if not due:
+            return
+        lpos, lquat = self.twin.physics.link_poses()
+        for cam in due:
+            img = self.renders.render(cam, lpos[0], lquat[0])
+            pub = self._render_pubs.get(cam)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    self.keys.render(cam), congestion_control=zenoh.CongestionControl.DROP)
+                self._render_pubs[cam] = pub
+                self._declared.append(pub)
+            pub.put(CameraFrame.from_image(img, state.seq, time.time(),
+                                           sim_time=state.sim_time,
+                                           state_seq=state.seq).encode())
 
     def run(self, duration: float | None = None) -> None:
         """Tick at the fixed rate until stopped (signal, ``stop()``) or ``duration`` s."""

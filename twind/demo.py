@@ -1,0 +1,162 @@
+"""``twind demo``: the whole online loop on one machine, no hardware.
+
+Starts, as separate processes on a loopback Zenoh router: the twin (online, with
+visual correction), the lab (the stand-in real world: its own physics and OpenGL
+cameras), the follower (the lab's robot follows the twin's q), the scripted PushT
+expert (pushes through the twin), and optionally the Rerun dashboard; prints how
+well the twin tracks the lab's block, and shuts everything down on Ctrl-C.
+
+On a CPU the lab renders small images and twin and lab run in lockstep (sim time);
+with ``--device cuda`` the twin corrects at full resolution in real time.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from realissim.protocol.keys import Keys
+from realissim.protocol.messages import LabTruth, State
+from realissim.protocol.session import open_session
+
+from .scene import load_scene, yaw_from_quat
+
+
+class _Tracker:
+    """Pairs twin states with lab truth by sim time and keeps the errors."""
+
+    def __init__(self) -> None:
+        self.truth: list[LabTruth] = []
+        self.errors: list[tuple[float, float, float]] = []  # (sim time, mm, deg)
+        self.lock = threading.Lock()
+
+    def on_truth(self, sample) -> None:
+        with self.lock:
+            self.truth.append(LabTruth.decode(sample.payload.to_bytes()))
+            del self.truth[:-400]
+
+    def on_state(self, sample) -> None:
+        st = State.decode(sample.payload.to_bytes())
+        with self.lock:
+            if not self.truth:
+                return
+            tr = min(self.truth, key=lambda m: abs(m.sim_time - st.sim_time))
+        if abs(tr.sim_time - st.sim_time) > 0.02:
+            return
+        dp = np.linalg.norm(st.bodies.pos[0, :2] - tr.bodies.pos[0, :2]) * 1e3
+        e = yaw_from_quat(st.bodies.quat[0]) - yaw_from_quat(tr.bodies.quat[0])
+        with self.lock:
+            self.errors.append((st.sim_time, float(dp),
+                                abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))))
+
+
+def _scene_file(width: int, height: int, folder: Path) -> Path:
+    d = yaml.safe_load(load_scene("pusht").source)
+    for c in d["cameras"]:
+        if c["real"]:
+            c["width"], c["height"] = width, height
+    p = folder / "pusht_demo.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def run_demo(args) -> int:
+    """Run the demo until Ctrl-C or ``--duration`` s of twin time."""
+    port = args.port
+    ep = f"tcp/127.0.0.1:{port}"
+    twin = args.twin
+    cuda = args.device == "cuda"
+    w, h = (480, 270) if cuda else (args.width, args.height)
+    folder = Path(tempfile.mkdtemp(prefix="realissim-demo-"))
+    scene = _scene_file(w, h, folder)
+    py = sys.executable
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("MUJOCO_GL", "egl")
+    common = ["--connect", ep, "--twin", twin]
+    lock = [] if cuda else ["--lockstep"]
+    cmds = {
+        "twind": [py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene), "--listen",
+                  ep, "--twin", twin, "--device", args.device, *lock,
+                  *(["--record", args.record] if args.record else [])],
+        "lab": [py, "-m", "realissim.clients.lab.main", *common, *lock, "--width", str(w),
+                "--height", str(h), "--fps", "30",
+                *([] if cuda else ["--no-shadows"]),
+                "--block-offset", "0.012", "0.006", "5"],
+        "follower": [py, "-m", "realissim.clients.follower.main", "--lab", *common,
+                     *([] if cuda else ["--stale-ms", "2000"]), "--lab-wait-s", "60"],
+        "expert": [py, "-m", "realissim.clients.teleop.main", *common, "--expert",
+                   "--timeout", str(args.duration), "--rate", "20"],
+    }
+    if args.viz:
+        cmds["viz"] = [py, "-m", "realissim.clients.viz", *common,
+                       *(["--save", args.viz] if args.viz.endswith(".rrd") else [])]
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {n: open(folder / f"{n}.log", "w") for n in cmds}
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print(f"realissim demo: logs in {folder}; Ctrl-C to stop", flush=True)
+    procs["twind"] = subprocess.Popen(cmds["twind"], stdout=logs["twind"],
+                                      stderr=subprocess.STDOUT, env=env)
+    session = None
+    try:
+        time.sleep(1.0)
+        session = open_session("client", connect=[ep])
+        keys = Keys(twin)
+        tr = _Tracker()
+        subs = [session.declare_subscriber(keys.lab_truth, tr.on_truth),
+                session.declare_subscriber(keys.state, tr.on_state)]
+        for name in [n for n in cmds if n != "twind"]:
+            procs[name] = subprocess.Popen(cmds[name], stdout=logs[name],
+                                           stderr=subprocess.STDOUT, env=env)
+            print(f"  started {name}: {' '.join(cmds[name][2:5])} ...", flush=True)
+        t_report = time.monotonic() + 5
+        while not stop.is_set():
+            time.sleep(0.2)
+            dead = [n for n, p in procs.items() if p.poll() is not None and n != "expert"]
+            if dead:
+                print(f"demo: {dead[0]} exited ({procs[dead[0]].returncode}); see "
+                      f"{folder / (dead[0] + '.log')}", flush=True)
+                break
+            with tr.lock:
+                errs = list(tr.errors)
+            if time.monotonic() > t_report and errs:
+                t_report = time.monotonic() + 5
+                recent = np.array(errs[-120:])
+                print(f"  sim {errs[-1][0]:6.1f} s  twin vs lab block: "
+                      f"{np.median(recent[:, 1]):5.1f} mm, {np.median(recent[:, 2]):4.1f} deg "
+                      f"(median of the last {len(recent)} ticks)", flush=True)
+            if errs and errs[-1][0] >= args.duration:
+                break
+        for s in subs:
+            s.undeclare()
+        with tr.lock:
+            errs = np.array(tr.errors) if tr.errors else np.zeros((0, 3))
+        if len(errs):
+            print(f"demo: {len(errs)} ticks compared; median error {np.median(errs[:, 1]):.1f} "
+                  f"mm, {np.median(errs[:, 2]):.1f} deg", flush=True)
+        return 0
+    finally:
+        for name in reversed(list(procs)):
+            if procs[name].poll() is None:
+                procs[name].send_signal(signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        if session is not None:
+            session.close()
+        for f in logs.values():
+            f.close()
+        print("demo: stopped", flush=True)
