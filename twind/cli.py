@@ -50,7 +50,9 @@ def cmd_serve(args) -> int:
     rate = args.rate or scene.physics.rate
     if abs(rate - scene.physics.rate) > 1e-9:
         scene.physics.rate = rate  # the physics dt follows the tick rate
-    backend = args.backend or ("mujoco-warp" if args.device == "cuda" else "mujoco")
+    # one online world steps 7x faster in MuJoCo's C engine than on the GPU (bench/RESULTS.md);
+    # --device cuda moves rendering and correction to the GPU
+    backend = args.backend or "mujoco"
     twin = Twin(scene, backend=backend, device=args.device, mode=args.mode)
     if not args.no_correction and any(c.real for c in scene.cameras):
         from .correction import VisualCorrector
@@ -124,9 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene", default="pusht.yaml",
                    help="scene file, or the name of a shipped scene (default pusht.yaml)")
     s.add_argument("--rate", type=float, default=None, help="tick rate in Hz (default: scene)")
-    s.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    s.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="where rendering and correction run (warp device)")
     s.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default=None,
-                   help="physics backend (default mujoco on cpu, mujoco-warp on cuda)")
+                   help="physics backend (default mujoco: for one world it beats the GPU)")
     s.add_argument("--mode", choices=("online", "offline"), default="online")
     s.add_argument("--no-correction", action="store_true",
                    help="never apply visual forces, even in online mode")
