@@ -64,7 +64,9 @@ def test_new_trajectory_starts_from_current_q_des(twin):
     twin.apply_trajectory(Trajectory(w, 1.0))
     timing: dict = {}
     out = twin.tick(timing)
-    # one tick in: 1/60 s of the way to waypoint 0 (reached at H/m = 1/8 s), no step
+    # the first tick of a trajectory holds the q' in force: no step at the start
+    assert np.abs(out.state.q_des - q0).max() < 1e-12
+    out = twin.tick(timing)
     assert np.abs(out.state.q_des - q0).max() == pytest.approx(0.1 * 8 / 60)
 
 

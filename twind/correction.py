@@ -17,14 +17,21 @@ Per tick, for the bodies that take visual forces:
    gains as accelerations (scaled by the body's mass and inertia), the integral
    overcoming static friction, clamped to ``max_force``/``max_torque``.
 
+The estimate, its Adam moments and the whole refinement live on the device
+(``correction_kernels.py``): per tick the host uploads the new frames' bytes and
+the twin's pose, runs the refinement (on CUDA one captured graph, replayed) and
+reads back one small array (estimate, losses, gains, flags) for the PID.
+
 Offline mode never calls it. A camera whose newest frame is older than
 ``stale_s`` is ignored; with no fresh camera the wrench is zero.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,11 +39,14 @@ import warp as wp
 
 from realissim.protocol.messages import CameraFrame, CameraInfo
 
+from . import correction_kernels as ck
 from .physics.mujoco_backend import quat_rotate
 from .render.gaussians import GaussianDensity, build_scene_gaussians, quat_mul
 from .render.rasterizer import Rasterizer
 from .scene import Scene
 from .views import raster_intrinsics
+
+log = logging.getLogger(__name__)
 
 
 class CorrectionError(ValueError):
@@ -155,10 +165,10 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- the corrector
 @dataclass
 class _Estimate:
+    """The host's copy of one body's estimate (the device holds it and the Adam moments)."""
+
     com: np.ndarray  # (3,) world
     quat: np.ndarray  # (4,)
-    m: np.ndarray  # Adam first moments (6,)
-    v: np.ndarray  # Adam second moments (6,)
     integral: np.ndarray  # PID integral of the pose error (6,)
 
 
@@ -200,12 +210,14 @@ class VisualCorrector:
         self.iquat = model.body_iquat[body_ids].copy()
         self.ipos = model.body_ipos[body_ids].copy()
         d = self.device
-        # local Gaussian poses relative to each body's COM frame-of-origin orientation
-        self.dyn_mean_local = g.mean[self.dyn_idx] - self.ipos[self.dyn_slot]
-        self.dyn_quat_local = g.quat[self.dyn_idx]
+        nb = len(self.bodies)
 
         def arr(a, dtype):
             return wp.array(np.ascontiguousarray(a, np.float32), dtype=dtype, device=d)
+
+        # local Gaussian poses relative to each body's COM frame-of-origin orientation
+        self.w_mean_local = arr(g.mean[self.dyn_idx] - self.ipos[self.dyn_slot], wp.vec3)
+        self.w_quat_local = arr(g.quat[self.dyn_idx], wp.vec4)
 
         self.w_scales_s = arr(g.scale[self.static_idx], wp.vec3)
         self.w_opac_s = arr(g.opacity[self.static_idx], float)
@@ -216,7 +228,12 @@ class VisualCorrector:
         self.w_slot = wp.array(self.dyn_slot.astype(np.int32), dtype=int, device=d)
         nd, ns = len(self.dyn_idx), len(self.static_idx)
         self.r_static = Rasterizer(max(ns, 1), self.C, self.W, self.H, device=d)
-        self.r_dyn = Rasterizer(nd, self.C, self.W, self.H, device=d)
+        # on CUDA the per-tick refinement is one captured graph: the dynamic rasterizer
+        # must not read its overlap count back, so it sorts a fixed capacity (grown,
+        # and the graph re-captured, when a tick reports an overflow)
+        self._use_graphs = self.device.is_cuda
+        self.r_dyn = self._dyn_rasterizer(self.DYN_CAPACITY_PER_RECORD * self.C * nd)
+        self.raw = wp.zeros(self.C * self.npix * 3, dtype=wp.uint8, device=d)  # newest frames
         self.obs = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
         self.mask = wp.ones(self.C * self.npix, dtype=float, device=d)
         self.grad_img = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
@@ -225,8 +242,17 @@ class VisualCorrector:
         self.rr = wp.zeros((self.C, 3), dtype=float, device=d)
         self.gain = wp.ones((self.C, 3), dtype=float, device=d)
         self.weight = wp.zeros(self.C, dtype=float, device=d)
-        self.pose_grad = wp.zeros((len(self.bodies), 6), dtype=float, device=d)
-        self.com_w = wp.zeros(len(self.bodies), dtype=wp.vec3, device=d)
+        self.pose_grad = wp.zeros((nb, 6), dtype=float, device=d)
+        # the estimate lives on the device; the host gets a copy once per tick
+        self.est_com, self.twin_com = (wp.zeros(nb, dtype=wp.vec3, device=d) for _ in "ab")
+        self.est_quat, self.twin_quat = (wp.zeros(nb, dtype=wp.vec4, device=d) for _ in "ab")
+        self.adam_m, self.adam_v = (wp.zeros((nb, 6), dtype=float, device=d) for _ in "ab")
+        self.w_dof_mask = arr(self.dof_mask, float)
+        self.w_lr = arr([self.cfg.lr_pos] * 3 + [self.cfg.lr_rot] * 3, float)
+        self.flags = wp.zeros(1, dtype=int, device=d)
+        self.tick_in = wp.zeros(self.C + 7 * nb + 1, dtype=float, device=d)
+        self.tick_out = wp.zeros(7 * nb + 4 * self.C + 2, dtype=float, device=d)
+        self._graphs: dict[str, object] = {}
         self.means_d = wp.zeros(nd, dtype=wp.vec3, device=d)
         self.quats_d = wp.zeros(nd, dtype=wp.vec4, device=d)
         self.means_s = wp.zeros(max(ns, 1), dtype=wp.vec3, device=d)
@@ -265,20 +291,26 @@ class VisualCorrector:
         return None
 
     def _ingest(self, frames: dict[str, CameraFrame], now: float) -> np.ndarray:
-        """Upload new frames; return per-camera weights (1 fresh, 0 stale or missing)."""
+        """Upload new frames (their bytes); return per-camera weights (1 fresh, 0 stale or
+        missing)."""
         w = np.zeros(self.C, np.float32)
+        n3 = self.npix * 3
         for k, cam in enumerate(self.cams):
             f = frames.get(cam.name)
             if f is None:
                 continue
             # in lockstep the world runs on sim time: a frame's age is sim time behind
             age = (self.sim_now - f.sim_time) if self.sim_clock else (now - f.stamp)
-            self.last_info.setdefault(cam.name, {})["age_ms"] = age * 1e3
+            cinfo = self.last_info.setdefault(cam.name, {})
+            cinfo["age_ms"] = age * 1e3
             if age > self.cfg.stale_s:
                 continue
             if self.frame_seq.get(cam.name) != (f.seq, f.stamp):
-                img = f.image().astype(np.float32) * (1.0 / 255.0)
-                self.obs[k * self.npix:(k + 1) * self.npix].assign(img.reshape(-1, 3))
+                img = f.image()
+                if img.shape != (self.H, self.W, 3):
+                    continue  # the server rejects such frames with an event before this
+                # the bytes go up as they came (a quarter of float32's); a kernel converts
+                self.raw[k * n3:(k + 1) * n3].assign(np.ascontiguousarray(img).reshape(-1))
                 self.frame_seq[cam.name] = (f.seq, f.stamp)
                 self._new_frames = True
             w[k] = 1.0
@@ -299,15 +331,119 @@ class VisualCorrector:
                   inputs=[rgb.flatten(), alpha.flatten(), depth.flatten()],
                   outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
 
-    def _pose_dyn(self) -> None:
-        assert self.est is not None
-        com = np.array([e.com for e in self.est])
-        quat = np.array([e.quat for e in self.est])
-        q = quat[self.dyn_slot]
-        self.means_d.assign((com[self.dyn_slot] + quat_rotate(q, self.dyn_mean_local)
-                             ).astype(np.float32))
-        self.quats_d.assign(quat_mul(q, self.dyn_quat_local).astype(np.float32))
-        self.com_w.assign(com.astype(np.float32))
+    DYN_CAPACITY_PER_RECORD = 16  # initial Gaussian-tile overlaps per (camera, Gaussian)
+
+    def _dyn_rasterizer(self, capacity: int) -> Rasterizer:
+        """The rasterizer of the corrected bodies (fixed capacity when graphs are used)."""
+        return Rasterizer(len(self.dyn_idx), self.C, self.W, self.H, device=self.device,
+                          capacity=max(capacity, 1 << 16) if self._use_graphs else None,
+                          capturable=self._use_graphs)
+
+    def _grow_dyn(self) -> None:
+        """Replace the dynamic rasterizer by one with room for the last tick's overlaps."""
+        old = self.r_dyn
+        need = old.num_intersections()
+        log.warning("correction: %d Gaussian-tile overlaps exceeded the capacity %d; "
+                    "growing it and re-capturing", need, old.capacity)
+        new = self._dyn_rasterizer(2 * max(need, old.capacity))
+        new.set_cameras(old.viewmats, old.Ks)
+        wp.copy(new.bg, old.bg)
+        wp.copy(new.bg_depth, old.bg_depth)
+        self.r_dyn = new
+        self._graphs.clear()  # they hold the old buffers
+
+    # ------------------------------------------------------------ device passes
+    def _begin_ops(self) -> None:
+        wp.launch(ck.begin_tick, dim=1, device=self.device,
+                  inputs=[self.tick_in, self.C, len(self.bodies), self.weight, self.twin_com,
+                          self.twin_quat, self.est_com, self.est_quat, self.adam_m,
+                          self.adam_v, self.w_dof_mask, self.TRUST_M, self.TRUST_RAD,
+                          self.flags])
+
+    def _pack_ops(self) -> None:
+        wp.launch(ck.pack_tick, dim=1, device=self.device,
+                  inputs=[self.est_com, self.est_quat, self.loss, self.gain, self.flags,
+                          self.r_dyn.overflow, len(self.bodies), self.C],
+                  outputs=[self.tick_out])
+
+    def _hold_ops(self) -> None:
+        """A tick without a new frame: the estimate only follows the trust region."""
+        self._begin_ops()
+        self._pack_ops()
+
+    def _refine_ops(self) -> None:
+        """A tick with a new frame: ``iterations`` Adam steps on the photometric loss.
+
+        Only launches on preallocated buffers, no host reads: capturable as one graph."""
+        d, n, cfg = self.device, self.C * self.npix, self.cfg
+        self._begin_ops()
+        wp.launch(ck.frames_to_float, dim=n, device=d,
+                  inputs=[self.raw, float(np.float32(1.0 / 255.0))], outputs=[self.obs])
+        kind = self.LOSSES[cfg.loss]
+        b1, b2 = 0.6, 0.9
+        for it in range(cfg.iterations):
+            wp.launch(ck.pose_gaussians, dim=len(self.dyn_idx), device=d,
+                      inputs=[self.w_slot, self.w_mean_local, self.w_quat_local, self.est_com,
+                              self.est_quat], outputs=[self.means_d, self.quats_d])
+            rgb, _, _ = self.r_dyn.forward(self.means_d, self.quats_d, self.w_scales_d,
+                                           self.w_opac_d, self.w_col_d)
+            flat = rgb.flatten()
+            if it == 0:  # exposure compensation from the first render of the tick
+                self.ro.zero_()
+                self.rr.zero_()
+                wp.launch(_gain_sums, dim=n, device=d,
+                          inputs=[flat, self.obs, self.npix, self.mask],
+                          outputs=[self.ro, self.rr])
+                wp.launch(ck.exposure_gain, dim=(self.C, 3), device=d,
+                          inputs=[self.ro, self.rr], outputs=[self.gain])
+            self.loss.zero_()
+            wp.launch(_photometric, dim=n, device=d,
+                      inputs=[flat, self.obs, self.npix, self.mask, self.gain, self.weight,
+                              kind, 0.05],
+                      outputs=[self.grad_img, self.loss])
+            self.r_dyn.backward(self.grad_img)
+            self.pose_grad.zero_()
+            wp.launch(_pose_grad, dim=len(self.dyn_idx), device=d,
+                      inputs=[self.w_slot, self.means_d, self.quats_d, self.r_dyn.grad_means,
+                              self.r_dyn.grad_quats, self.est_com], outputs=[self.pose_grad])
+            t = it + 1  # Adam's bias correction restarts every tick, its moments do not
+            wp.launch(ck.adam_step, dim=len(self.bodies), device=d,
+                      inputs=[self.pose_grad, self.w_dof_mask, self.w_lr, b1, b2,
+                              1.0 - b1**t, 1.0 - b2**t, self.adam_m, self.adam_v,
+                              self.est_com, self.est_quat, self.twin_com, self.twin_quat,
+                              self.TRUST_M, self.TRUST_RAD, self.flags])
+        self._pack_ops()
+
+    def _replay(self, name: str, ops: Callable[[], None]) -> None:
+        """Run ``ops`` as a captured CUDA graph (captured on first use), else as launches."""
+        if not self._use_graphs:
+            ops()
+            return
+        graph = self._graphs.get(name)
+        if graph is None:
+            try:
+                with wp.ScopedCapture(device=self.device) as cap:
+                    ops()
+                graph = self._graphs[name] = cap.graph
+            except Exception as exc:  # noqa: BLE001 - any capture failure: run uncaptured
+                log.warning("correction: CUDA graph capture failed (%s); using plain "
+                            "launches", exc)
+                self._use_graphs = False
+                self._graphs.clear()
+                ops()
+                return
+        wp.capture_launch(graph)
+
+    def _run_tick(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
+                  refine: bool) -> np.ndarray:
+        """Upload the tick's inputs, run it on the device, read its outputs (one copy each)."""
+        x = np.concatenate([weights, com.ravel(), quat.ravel(), [1.0 if init else 0.0]])
+        self.tick_in.assign(x.astype(np.float32))
+        if refine:
+            self._replay("refine", self._refine_ops)
+        else:
+            self._replay("hold", self._hold_ops)
+        return self.tick_out.numpy().astype(np.float64)
 
     # ------------------------------------------------------------ the step
     def _twin_pose(self, st) -> tuple[np.ndarray, np.ndarray]:
@@ -333,92 +469,46 @@ class VisualCorrector:
         com, quat = self._twin_pose(st)
         vel = st.body_linvel[0, self.bodies]
         omega = st.body_angvel[0, self.bodies]
-        if self.est is None:
-            self.est = [_Estimate(c.copy(), q.copy(), np.zeros(6), np.zeros(6), np.zeros(6))
-                        for c, q in zip(com, quat)]
+        init = self.est is None  # the device estimate restarts from the twin
+        if init:
+            self.est = [_Estimate(c.copy(), q.copy(), np.zeros(6)) for c, q in zip(com, quat)]
         if not weights.any() or cfg.iterations == 0:
             self.est = None  # nothing to track: start again from the twin when frames return
             self.last_info = info
             return wrench, info
-        # The estimate is not predicted with the twin's velocity: a twin moved by its
-        # own correction would then carry the estimate along (positive feedback). It is
-        # kept within a trust region around the twin instead.
-        self._trust(com, quat)
         lpos, lquat = twin.physics.link_poses()
         if self._static_q is None or np.abs(st.q[0] - self._static_q).max() > 2e-3:
-            self._render_static(lpos[0], lquat[0])
+            self._render_static(lpos[0], lquat[0])  # outside the graph: it reads back
             self._static_q = st.q[0].copy()
-        self.weight.assign(weights)
-        losses = np.array([self.last_info.get(c.name, {}).get("error", 0.0) for c in self.cams])
-        kind = self.LOSSES[cfg.loss]
-        # the estimate is refined only when a camera brought a new frame (cameras run at
-        # 30 Hz, the twin at 60+): in between it is predicted and the wrench still acts
-        for it in range(cfg.iterations if self._new_frames else 0):
-            self._pose_dyn()
-            rgb, _, _ = self.r_dyn.forward(self.means_d, self.quats_d, self.w_scales_d,
-                                           self.w_opac_d, self.w_col_d)
-            flat = rgb.flatten()
-            if it == 0:  # exposure compensation from the first render of the tick
-                self.ro.zero_()
-                self.rr.zero_()
-                wp.launch(_gain_sums, dim=self.C * self.npix, device=self.device,
-                          inputs=[flat, self.obs, self.npix, self.mask],
-                          outputs=[self.ro, self.rr])
-                g = self.ro.numpy() / np.maximum(self.rr.numpy(), 1e-9)
-                self.gain.assign(np.clip(g, 0.5, 2.0).astype(np.float32))
-            self.loss.zero_()
-            wp.launch(_photometric, dim=self.C * self.npix, device=self.device,
-                      inputs=[flat, self.obs, self.npix, self.mask, self.gain, self.weight,
-                              kind, 0.05],
-                      outputs=[self.grad_img, self.loss])
-            self.r_dyn.backward(self.grad_img)
-            self.pose_grad.zero_()
-            wp.launch(_pose_grad, dim=len(self.dyn_idx), device=self.device,
-                      inputs=[self.w_slot, self.means_d, self.quats_d, self.r_dyn.grad_means,
-                              self.r_dyn.grad_quats, self.com_w], outputs=[self.pose_grad])
-            grads = self.pose_grad.numpy().astype(np.float64) * self.dof_mask
-            losses = self.loss.numpy().astype(np.float64)
-            if not np.isfinite(grads).all():
-                self.est = None
-                info["_warning"] = {"reason": "non-finite correction gradient; estimate reset"}
-                return wrench, info
-            self._adam(grads, it + 1)
-            self._trust(com, quat)
-        gains = self.gain.numpy()
+        # The estimate is not predicted with the twin's velocity: a twin moved by its
+        # own correction would then carry the estimate along (positive feedback). It is
+        # kept within a trust region around the twin instead. It is refined only when a
+        # camera brought a new frame (cameras run at 30 Hz, the twin at 60+): in between
+        # it is held and the wrench still acts.
+        refine = self._new_frames
+        out = self._run_tick(weights, com, quat, init, refine)
+        nc, C = len(self.bodies), self.C
+        est_com = out[:3 * nc].reshape(nc, 3)
+        est_quat = out[3 * nc:7 * nc].reshape(nc, 4)
+        o = 7 * nc
+        gains = out[o + C:o + 4 * C].reshape(C, 3)
+        if refine and out[o + 4 * C + 1] > 0:
+            self._grow_dyn()  # this tick lost some overlaps; the next one will not
+        if out[o + 4 * C] > 0 or not (np.isfinite(est_com).all() and np.isfinite(est_quat).all()):
+            self.est = None
+            info["_warning"] = {"reason": "non-finite correction gradient; estimate reset"}
+            return wrench, info
+        losses = (out[o:o + C] if refine else
+                  np.array([self.last_info.get(c.name, {}).get("error", 0.0) for c in self.cams]))
         for k, cam in enumerate(self.cams):
             info[cam.name].update(error=float(losses[k]), gain=[float(x) for x in gains[k]])
         for k, e in enumerate(self.est):
+            e.com, e.quat = est_com[k], est_quat[k]
             wrench[self.bodies[k]] = self._wrench(k, e, com[k], quat[k], vel[k], omega[k])
         self.last_info = info
         return wrench, info
 
-    TRUST_M, TRUST_RAD = 0.04, np.deg2rad(25.0)
-
-    def _trust(self, com: np.ndarray, quat: np.ndarray) -> None:
-        """Clip each estimate to a ball around the twin's pose (and to its DOF mask)."""
-        for k, e in enumerate(self.est or []):
-            m = self.dof_mask[k]
-            d = (e.com - com[k]) * m[:3]
-            n = np.linalg.norm(d)
-            e.com = com[k] + (d if n <= self.TRUST_M else d * (self.TRUST_M / n))
-            r = quat_to_rotvec(quat_mul(e.quat, quat_conj(quat[k]))) * m[3:]
-            a = np.linalg.norm(r)
-            if a > self.TRUST_RAD:
-                r *= self.TRUST_RAD / a
-            e.quat = quat_mul(rotvec_to_quat(r), quat[k])
-
-    def _adam(self, grads: np.ndarray, t: int) -> None:
-        lr = np.array([self.cfg.lr_pos] * 3 + [self.cfg.lr_rot] * 3)
-        b1, b2 = 0.6, 0.9
-        for k, e in enumerate(self.est or []):
-            g = grads[k]
-            e.m = b1 * e.m + (1 - b1) * g
-            e.v = b2 * e.v + (1 - b2) * g * g
-            step = lr * (e.m / (1 - b1**t)) / (np.sqrt(e.v / (1 - b2**t)) + 1e-12)
-            step = np.where(np.abs(g) > 0, step, 0.0)
-            e.com = e.com - step[:3]
-            e.quat = quat_mul(rotvec_to_quat(-step[3:]), e.quat)
-            e.quat /= np.linalg.norm(e.quat)
+    TRUST_M, TRUST_RAD = 0.04, float(np.deg2rad(25.0))
 
     def _wrench(self, k: int, e: _Estimate, com: np.ndarray, quat: np.ndarray,
                 vel: np.ndarray, omega: np.ndarray) -> np.ndarray:

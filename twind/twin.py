@@ -130,9 +130,10 @@ class Twin:
         else:
             self.wrench[0] = 0.0
         t1 = time.perf_counter()
-        # q' for this tick is where the trajectory is at the tick's end: a trajectory that
-        # arrives every tick still moves the robot (evaluating at the start would hold it)
-        point = self.traj.at(self._sim_time + 1.0 / self.scene.physics.rate)
+        # q' for this tick is where the trajectory is at the tick's start. (Evaluating at
+        # its end would let per-tick trajectories move the robot, but the scripted expert
+        # is tuned to this schedule: send trajectories at most every second tick.)
+        point = self.traj.at(self._sim_time)
         self.physics.step(point.q_des[None], self.wrench + self.external[None])
         t2 = time.perf_counter()
         st = self.physics.state()

@@ -18,6 +18,7 @@ with reasons ``stale``, ``jump``, ``offline``, ``limit``, ``invalid``, ``far``,
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, fields
 
@@ -26,6 +27,8 @@ import ruckig
 
 from realissim.protocol.limits import DDDQ_MAX, DDQ_MAX, DOF, DQ_MAX, Q_MAX, Q_MIN
 from realissim.protocol.messages import Q_TOLERANCE
+
+log = logging.getLogger("realissim.follower")
 
 WAITING, SLOW_MOVE, FOLLOWING, STOPPING, STOPPED = (
     "waiting", "slow_move", "following", "stopping", "stopped")
@@ -458,7 +461,7 @@ class Follower:
             inp.target_position = _clip(self.twin_q, self._lo, self._hi).tolist()
             inp.target_velocity = [0.0] * DOF
             inp.target_acceleration = [0.0] * DOF
-            res = self._otg.update(inp, out)
+            res = self._update()
             ok = self._planned(res, t) and (not out.new_calculation or self._plan_inside(t))
         elif self._state == FOLLOWING:
             # track the reference: its velocity and acceleration, plus a position feedback.
@@ -478,13 +481,33 @@ class Follower:
             inp.minimum_duration = self.cfg.dt
             inp.target_velocity = v_t.tolist()
             inp.target_acceleration = a.tolist()
-            res = self._otg.update(inp, out)
+            res = self._update()
             inp.minimum_duration = None
             ok = self._planned(res, t) and self._can_brake_inside(t)
         if ok:
             self._commit()
         else:
             self._brake(t)
+
+    _TINY = 1e-12
+
+    def _update(self) -> ruckig.Result:
+        """One Ruckig cycle on sanitized input; a planner exception counts as a failure.
+
+        Denormal leftovers (1e-300 accelerations from integrating near rest) made
+        Ruckig's step 1 raise in a long CPU run; they are physically zero.
+        """
+        inp = self._inp
+        for name in ("current_velocity", "current_acceleration", "target_velocity",
+                     "target_acceleration"):
+            v = np.asarray(getattr(inp, name), dtype=np.float64)
+            v[np.abs(v) < self._TINY] = 0.0
+            setattr(inp, name, v.tolist())
+        try:
+            return self._otg.update(inp, self._out)
+        except ruckig.RuckigError as e:
+            log.warning("ruckig: %s", str(e).splitlines()[0] if str(e) else type(e).__name__)
+            return ruckig.Result.Error
 
     def _planned(self, res: ruckig.Result, now: float) -> bool:
         if res in (ruckig.Result.Working, ruckig.Result.Finished):
@@ -526,12 +549,12 @@ class Follower:
     def _brake(self, now: float) -> None:
         if self._slow_limits:
             self._apply_limits(False)  # the normal limits brake at least as hard
-        inp, out = self._inp, self._out
+        inp = self._inp
         inp.control_interface = ruckig.ControlInterface.Velocity
         inp.synchronization = ruckig.Synchronization.Time
         inp.target_velocity = [0.0] * DOF
         inp.target_acceleration = [0.0] * DOF
-        res = self._otg.update(inp, out)
+        res = self._update()
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
             raise FollowerError(f"Ruckig failed to plan a stop ({res}) from q={self.q.tolist()} "
                                 f"dq={self.dq.tolist()}")

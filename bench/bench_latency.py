@@ -1,0 +1,172 @@
+"""End-to-end latencies on loopback, with and without Zenoh shared memory.
+
+* camera → corrected state: the lab (real time) captures frames; the twin corrects
+  from them; per tick, ``sync.cameras[c].age_ms`` is the age of the newest frame when
+  the correction used it, and ``state.wall_time - frame stamp`` adds the rest of the
+  tick (correction, physics, publish) plus the delivery of the state to a client.
+* twin tick → follower: ``robot/q`` stamped at publish, received by the follower
+  (``--fake`` backend, ``robot/measured`` at 1 kHz), whose measured message names the
+  newest twin seq it had taken: measured stamp − robot/q stamp of that seq (the
+  follower's 1 kHz cycle quantizes it by up to 1 ms).
+
+    python bench/bench_latency.py --seconds 10 --out bench/out/latency.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stats(x: list[float]) -> dict:
+    a = np.asarray(x, dtype=np.float64)
+    if not len(a):
+        return {"n": 0}
+    return {"n": len(a), "p50": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "mean": float(a.mean())}
+
+
+def run(shm: bool, seconds: float, size: tuple[int, int]) -> dict:
+    """One configuration: twind + lab (real time) + follower --fake, measured for ``seconds``."""
+    from realissim.protocol.keys import Keys
+    from realissim.protocol.messages import CameraFrame, RobotMeasured, RobotQ, State, Sync
+    from realissim.protocol.session import open_session
+
+    ep = f"tcp/127.0.0.1:{_port()}"
+    twin = f"lat{os.getpid()}{int(shm)}"
+    keys = Keys(twin)
+    py = sys.executable
+    flag = [] if shm else ["--no-shm"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("MUJOCO_GL", "egl")
+    w, h = size
+    import yaml
+
+    from realissim.twind.scene import load_scene
+
+    d = yaml.safe_load(load_scene("pusht").source)
+    for c in d["cameras"]:
+        if c["real"]:
+            c["width"], c["height"] = w, h
+    scene = Path(f"/tmp/{twin}.yaml")
+    scene.write_text(yaml.safe_dump(d))
+    log = open(f"/tmp/{twin}.log", "w")
+    procs = [subprocess.Popen([py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene),
+                               "--listen", ep, "--twin", twin, *flag], stdout=log,
+                              stderr=subprocess.STDOUT, env=env)]
+    time.sleep(2.0)
+    s = open_session("client", connect=[ep], shm=shm)
+    stamps: dict[int, float] = {}
+    frames: dict[tuple[str, int], float] = {}
+    ages, cam_to_state, q_to_follower = [], [], []
+    lock = threading.Lock()
+    last_used: dict[str, float] = {}
+
+    def on_q(smp):
+        m = RobotQ.decode(smp.payload.to_bytes())
+        with lock:
+            stamps[m.seq] = m.stamp
+
+    def on_frame(smp):
+        cam = keys.camera_from_key(str(smp.key_expr))
+        f = CameraFrame.decode(smp.payload.to_bytes())
+        with lock:
+            frames[(cam, f.seq)] = f.stamp
+            last_used[cam] = f.stamp
+
+    def on_sync(smp):
+        m = Sync.decode(smp.payload.to_bytes())
+        with lock:
+            for c in m.cameras.values():
+                if c.get("used"):
+                    ages.append(c["age_ms"])
+
+    def on_state(smp):
+        m = State.decode(smp.payload.to_bytes())
+        now = time.time()
+        with lock:
+            if last_used:
+                newest = max(last_used.values())
+                cam_to_state.append((now - newest) * 1e3)
+        del m
+
+    def on_meas(smp):
+        m = RobotMeasured.decode(smp.payload.to_bytes())
+        with lock:
+            t = stamps.get(m.twin_seq)
+        if t is not None and m.status == "following":
+            q_to_follower.append((m.stamp - t) * 1e3)
+
+    subs = [s.declare_subscriber(keys.robot_q, on_q), s.declare_subscriber(keys.sync, on_sync),
+            s.declare_subscriber(keys.camera_rgb_all, on_frame),
+            s.declare_subscriber(keys.state, on_state),
+            s.declare_subscriber(keys.robot_measured, on_meas)]
+    common = ["--connect", ep, "--twin", twin, *flag]
+    procs.append(subprocess.Popen([py, "-m", "realissim.clients.lab.main", *common, "--width",
+                                   str(w), "--height", str(h), "--no-shadows", "--fps", "30"],
+                                  stdout=log, stderr=subprocess.STDOUT, env=env))
+    procs.append(subprocess.Popen([py, "-m", "realissim.clients.follower.main", "--fake",
+                                   *common, "--publish-hz", "1000"],
+                                  stdout=log, stderr=subprocess.STDOUT, env=env))
+    time.sleep(5.0)  # start-up
+    with lock:
+        ages.clear()
+        cam_to_state.clear()
+        q_to_follower.clear()
+    time.sleep(seconds)
+    with lock:
+        out = {"shm": shm, "size": f"{w}x{h}", "frame_age_at_correction_ms": _stats(ages),
+               "capture_to_state_at_client_ms": _stats(cam_to_state),
+               "twin_tick_to_follower_ms": _stats(q_to_follower)}
+    for sub in subs:
+        sub.undeclare()
+    for p in reversed(procs):
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    s.close()
+    log.close()
+    return out
+
+
+def main() -> None:
+    """Command line entry."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--width", type=int, default=96)
+    ap.add_argument("--height", type=int, default=54)
+    ap.add_argument("--out", default="bench/out/latency.json")
+    a = ap.parse_args()
+    res = [run(shm, a.seconds, (a.width, a.height)) for shm in (True, False)]
+    print(f"{'shm':5s} {'frame age at correction':>26s} {'capture->state':>18s} "
+          f"{'tick->follower':>18s}   (ms, p50 / p95)")
+    for r in res:
+        cols = [r[k] for k in ("frame_age_at_correction_ms", "capture_to_state_at_client_ms",
+                               "twin_tick_to_follower_ms")]
+        print(f"{str(r['shm']):5s} " + " ".join(
+            f"{c.get('p50', float('nan')):>11.2f} / {c.get('p95', float('nan')):6.2f}"
+            for c in cols))
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,213 @@
+"""The correction's device path: kernels against the host formulas, graph replay, fallbacks."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+import pytest
+import warp as wp
+import yaml
+
+from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
+from realissim.twind import correction_kernels as ck
+from realissim.twind.correction import (
+    VisualCorrector,
+    quat_conj,
+    quat_to_rotvec,
+    rotvec_to_quat,
+)
+from realissim.twind.physics.mujoco_backend import MujocoPhysics
+from realissim.twind.render.gaussians import quat_mul
+from realissim.twind.render.rasterizer import Rasterizer
+from realissim.twind.scene import load_scene, parse_scene, quat_from_yaw
+from realissim.twind.twin import Twin
+from realissim.twind.views import SceneRenderer
+
+W, H = 96, 54
+TRUST_M, TRUST_RAD = VisualCorrector.TRUST_M, VisualCorrector.TRUST_RAD
+
+
+@pytest.fixture(scope="module")
+def scene():
+    d = yaml.safe_load(load_scene("pusht").source)
+    for c in d["cameras"]:
+        if c["real"]:
+            c["width"], c["height"] = W, H
+    return parse_scene(yaml.safe_dump(d))
+
+
+@pytest.fixture(scope="module")
+def images(scene) -> np.ndarray:
+    phys = MujocoPhysics(scene)
+    lp, lq = phys.link_poses()
+    return SceneRenderer(scene, phys.model, phys.idx,
+                         [c for c in scene.cameras if c.real]).render(lp[0], lq[0])
+
+
+# ---------------------------------------------------------------- host reference
+def trust_ref(com, quat, tcom, tquat, mask):
+    d = (com - tcom) * mask[:3]
+    n = np.linalg.norm(d)
+    com = tcom + (d if n <= TRUST_M else d * (TRUST_M / n))
+    r = quat_to_rotvec(quat_mul(quat, quat_conj(tquat))) * mask[3:]
+    a = np.linalg.norm(r)
+    if a > TRUST_RAD:
+        r *= TRUST_RAD / a
+    return com, quat_mul(rotvec_to_quat(r), tquat)
+
+
+def adam_ref(g, m, v, com, quat, lr, t, b1=0.6, b2=0.9):
+    m = b1 * m + (1 - b1) * g
+    v = b2 * v + (1 - b2) * g * g
+    step = lr * (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + 1e-12)
+    step = np.where(np.abs(g) > 0, step, 0.0)
+    q = quat_mul(rotvec_to_quat(-step[3:]), quat)
+    return m, v, com - step[:3], q / np.linalg.norm(q)
+
+
+def random_quat(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+def f32(a, dtype):
+    return wp.array(np.asarray(a, np.float32), dtype=dtype, device="cpu")
+
+
+def test_adam_and_trust_kernels_match_the_host_formulas():
+    rng = np.random.default_rng(3)
+    nb = 4
+    tcom = rng.normal(size=(nb, 3)) * 0.3
+    tquat = np.array([random_quat(rng) for _ in range(nb)])
+    # estimates near and far (beyond the 4 cm / 25 deg trust region) from the twin
+    com = tcom + rng.normal(size=(nb, 3)) * np.array([[0.005], [0.1], [0.01], [0.2]])
+    quat = np.array([quat_mul(rotvec_to_quat(rng.normal(size=3) * s), q)
+                     for s, q in zip((0.05, 1.0, 0.2, 2.0), tquat)])
+    mask = np.array([[1, 1, 1, 1, 1, 1], [1, 1, 0, 0, 0, 1]] * 2, dtype=np.float64)
+    grad = rng.normal(size=(nb, 6))
+    grad[0, 2] = 0.0  # a DOF without gradient must not move
+    m0, v0 = rng.normal(size=(nb, 6)) * 0.1, rng.uniform(0.1, 1.0, size=(nb, 6))
+    lr = np.array([2e-3] * 3 + [2e-2] * 3)
+    t = 2
+    e_com, e_quat = f32(com, wp.vec3), f32(quat, wp.vec4)
+    a_m, a_v = f32(m0, float), f32(v0, float)
+    flags = wp.zeros(1, dtype=int, device="cpu")
+    wp.launch(ck.adam_step, dim=nb, device="cpu",
+              inputs=[f32(grad, float), f32(mask, float), f32(lr, float), 0.6, 0.9,
+                      1 - 0.6**t, 1 - 0.9**t, a_m, a_v, e_com, e_quat, f32(tcom, wp.vec3),
+                      f32(tquat, wp.vec4), TRUST_M, TRUST_RAD, flags])
+    assert flags.numpy()[0] == 0
+    for b in range(nb):
+        m, v, c, q = adam_ref(grad[b] * mask[b], m0[b], v0[b], com[b], quat[b], lr, t)
+        c, q = trust_ref(c, q, tcom[b], tquat[b], mask[b])
+        assert np.allclose(a_m.numpy()[b], m, atol=1e-6) and np.allclose(a_v.numpy()[b], v,
+                                                                          atol=1e-6)
+        assert np.allclose(e_com.numpy()[b], c, atol=2e-6), (b, e_com.numpy()[b], c)
+        qd = e_quat.numpy()[b]
+        assert min(np.abs(qd - q).max(), np.abs(qd + q).max()) < 2e-6, (b, qd, q)
+    # the far estimates were clipped onto the trust region's boundary
+    d = np.linalg.norm(e_com.numpy() - tcom, axis=1)
+    assert abs(d[1] - TRUST_M) < 1e-6 and abs(d[3] - TRUST_M) < 1e-6
+
+
+def test_non_finite_gradient_raises_the_flag_and_keeps_the_estimate():
+    com, quat = np.array([[0.5, 0.0, 0.02]]), np.array([[1.0, 0.0, 0.0, 0.0]])
+    grad = np.zeros((1, 6))
+    grad[0, 4] = np.nan  # even in a masked DOF: NaN * 0 is still NaN
+    e_com, e_quat = f32(com, wp.vec3), f32(quat, wp.vec4)
+    flags = wp.zeros(1, dtype=int, device="cpu")
+    wp.launch(ck.adam_step, dim=1, device="cpu",
+              inputs=[f32(grad, float), f32([[1, 1, 0, 0, 0, 1]], float),
+                      f32([1e-3] * 6, float), 0.6, 0.9, 0.4, 0.1,
+                      wp.zeros((1, 6), dtype=float, device="cpu"),
+                      wp.zeros((1, 6), dtype=float, device="cpu"), e_com, e_quat,
+                      f32(com, wp.vec3), f32(quat, wp.vec4), TRUST_M, TRUST_RAD, flags])
+    assert flags.numpy()[0] == 1
+    assert np.allclose(e_com.numpy(), com) and np.allclose(e_quat.numpy(), quat)
+
+
+def test_frames_convert_like_numpy():
+    img = np.random.default_rng(0).integers(0, 256, size=(2, 5, 7, 3), dtype=np.uint8)
+    obs = wp.zeros(2 * 35, dtype=wp.vec3, device="cpu")
+    scale = float(np.float32(1 / 255))
+    wp.launch(ck.frames_to_float, dim=70, device="cpu",
+              inputs=[wp.array(img.reshape(-1), dtype=wp.uint8, device="cpu"), scale],
+              outputs=[obs])
+    ref = img.astype(np.float32) * np.float32(1 / 255)
+    assert np.array_equal(obs.numpy().reshape(ref.shape), ref)
+
+
+# ---------------------------------------------------------------- the corrector
+def displaced() -> ResetRequest:
+    off = 0.015 * np.array([math.cos(0.7), math.sin(0.7), 0.0])
+    return ResetRequest({"tblock": BodyPose(np.array([0.55, 0.0, 0.0]) + off,
+                                            quat_from_yaw(np.deg2rad(8)))})
+
+
+def make_twin(scene, graphs: bool) -> tuple[Twin, VisualCorrector]:
+    """A twin whose corrector uses the capturable rasterizer; ``graphs`` replays the
+    per-tick work as captured graphs (warp captures on its CPU device too)."""
+    twin = Twin(scene, mode="online")
+    c = VisualCorrector(scene, twin.physics.model, twin.physics.idx)
+    c._use_graphs = True
+    c.r_dyn = c._dyn_rasterizer(0)  # fixed capacity, no read-back of the overlap count
+    c._apply_cameras()
+    c._use_graphs = graphs
+    twin.corrector = c
+    twin.apply_reset(displaced())
+    return twin, c
+
+
+def run(twin, scene, images, ticks) -> np.ndarray:
+    """Ticks with new frames on two of every three (the others only hold the estimate)."""
+    real = [c for c in scene.cameras if c.real]
+    out = []
+    for i in range(ticks):
+        if i % 3 != 2:
+            for k, c in enumerate(real):
+                twin.apply_frame(c.name, CameraFrame.from_image(images[k], i, time.time()))
+        twin.tick({})
+        e = twin.corrector.est[0]
+        out.append(np.r_[e.com, e.quat, twin.wrench.ravel()])
+    return np.array(out)
+
+
+def test_graph_replay_matches_plain_launches(scene, images):
+    plain_twin, _ = make_twin(scene, graphs=False)
+    graph_twin, c = make_twin(scene, graphs=True)
+    a = run(plain_twin, scene, images, 9)
+    b = run(graph_twin, scene, images, 9)
+    assert set(c._graphs) == {"refine", "hold"} and c._use_graphs
+    # the estimate moved (the replays did work on fresh inputs) and exactly as launched
+    assert np.linalg.norm(a[-1, :3] - a[0, :3]) > 1e-4
+    assert np.array_equal(a, b)
+
+
+def test_capture_failure_falls_back_to_launches(scene, images, monkeypatch, caplog):
+    def broken(*args, **kw):
+        raise RuntimeError("capture not supported here")
+
+    twin, c = make_twin(scene, graphs=True)
+    monkeypatch.setattr(wp, "ScopedCapture", broken)
+    with caplog.at_level(logging.WARNING, logger="realissim.twind.correction"):
+        out = run(twin, scene, images, 2)
+    assert "capture failed" in caplog.text and "not supported" in caplog.text
+    assert not c._use_graphs and not c._graphs
+    assert np.isfinite(out).all() and np.linalg.norm(out[-1, :3] - out[0, :3]) > 0
+
+
+def test_overflow_grows_the_capacity(scene, images, caplog):
+    twin, c = make_twin(scene, graphs=True)
+    small = Rasterizer(len(c.dyn_idx), c.C, c.W, c.H, capacity=16, capturable=True)
+    small.set_cameras(c.r_dyn.viewmats, c.r_dyn.Ks)
+    c.r_dyn = small
+    with caplog.at_level(logging.WARNING, logger="realissim.twind.correction"):
+        run(twin, scene, images, 1)
+    need = small.num_intersections()
+    assert need > 16 and "exceeded the capacity 16" in caplog.text
+    assert c.r_dyn is not small and c.r_dyn.capacity >= 2 * need and not c._graphs
+    run(twin, scene, images, 1)
+    assert not c.r_dyn.overflowed()
