@@ -41,8 +41,12 @@ def _stats(x: list[float]) -> dict:
             "mean": float(a.mean())}
 
 
-def run(shm: bool, seconds: float, size: tuple[int, int]) -> dict:
-    """One configuration: twind + lab (real time) + follower --fake, measured for ``seconds``."""
+def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = True) -> dict:
+    """One configuration: twind + lab (real time) + follower --fake, measured for ``seconds``.
+
+    Without correction the twin keeps its 60 Hz on any machine, which is what the
+    tick-to-follower path is measured with; the camera path needs the correction.
+    """
     from realissim.protocol.keys import Keys
     from realissim.protocol.messages import CameraFrame, RobotMeasured, RobotQ, State, Sync
     from realissim.protocol.session import open_session
@@ -67,7 +71,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int]) -> dict:
     scene.write_text(yaml.safe_dump(d))
     log = open(f"/tmp/{twin}.log", "w")
     procs = [subprocess.Popen([py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene),
-                               "--listen", ep, "--twin", twin, *flag], stdout=log,
+                               "--listen", ep, "--twin", twin, *flag,
+                               *([] if correction else ["--no-correction"])], stdout=log,
                               stderr=subprocess.STDOUT, env=env)]
     time.sleep(2.0)
     s = open_session("client", connect=[ep], shm=shm)
@@ -130,7 +135,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int]) -> dict:
         q_to_follower.clear()
     time.sleep(seconds)
     with lock:
-        out = {"shm": shm, "size": f"{w}x{h}", "frame_age_at_correction_ms": _stats(ages),
+        out = {"shm": shm, "correction": correction, "size": f"{w}x{h}",
+               "frame_age_at_correction_ms": _stats(ages),
                "capture_to_state_at_client_ms": _stats(cam_to_state),
                "twin_tick_to_follower_ms": _stats(q_to_follower)}
     for sub in subs:
@@ -155,13 +161,14 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=54)
     ap.add_argument("--out", default="bench/out/latency.json")
     a = ap.parse_args()
-    res = [run(shm, a.seconds, (a.width, a.height)) for shm in (True, False)]
-    print(f"{'shm':5s} {'frame age at correction':>26s} {'capture->state':>18s} "
+    res = [run(shm, a.seconds, (a.width, a.height), corr)
+           for shm in (True, False) for corr in (True, False)]
+    print(f"{'shm':5s} {'corr':5s} {'frame age at correction':>26s} {'capture->state':>18s} "
           f"{'tick->follower':>18s}   (ms, p50 / p95)")
     for r in res:
         cols = [r[k] for k in ("frame_age_at_correction_ms", "capture_to_state_at_client_ms",
                                "twin_tick_to_follower_ms")]
-        print(f"{str(r['shm']):5s} " + " ".join(
+        print(f"{str(r['shm']):5s} {str(r['correction']):5s} " + " ".join(
             f"{c.get('p50', float('nan')):>11.2f} / {c.get('p95', float('nan')):6.2f}"
             for c in cols))
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

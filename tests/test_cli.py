@@ -59,3 +59,13 @@ def test_check_scene_reports_bad_field(tmp_path):
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "check-scene", "pusht"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "tblock: 28 spheres" in r.stdout
+
+
+def test_demo_runs_the_whole_loop_and_stops_cleanly():
+    port = free_port()
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "demo", "--duration", "1.5",
+                        "--port", str(port), "--width", "96", "--height", "54"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "ticks compared; median error" in r.stdout and "demo: stopped" in r.stdout
+    assert "exited" not in r.stdout, r.stdout  # no process died on the way
