@@ -59,16 +59,10 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
     w, h = size
-    import yaml
+    from realissim.twind.scene import load_scene, with_real_cameras
 
-    from realissim.twind.scene import load_scene
-
-    d = yaml.safe_load(load_scene("pusht").source)
-    for c in d["cameras"]:
-        if c["real"]:
-            c["width"], c["height"] = w, h
     scene = Path(f"/tmp/{twin}.yaml")
-    scene.write_text(yaml.safe_dump(d))
+    scene.write_text(with_real_cameras(load_scene("pusht").source, w, h))
     log = open(f"/tmp/{twin}.log", "w")
     procs = [subprocess.Popen([py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene),
                                "--listen", ep, "--twin", twin, *flag,

@@ -23,12 +23,9 @@ import yaml
 
 def scene_for(width: int, height: int, iterations: int):
     """The shipped PushT scene with the real cameras resized."""
-    from realissim.twind.scene import load_scene, parse_scene
+    from realissim.twind.scene import load_scene, parse_scene, with_real_cameras
 
-    d = yaml.safe_load(load_scene("pusht").source)
-    for c in d["cameras"]:
-        if c["real"]:
-            c["width"], c["height"] = width, height
+    d = yaml.safe_load(with_real_cameras(load_scene("pusht").source, width, height))
     d["correction"]["iterations"] = iterations
     return parse_scene(yaml.safe_dump(d))
 

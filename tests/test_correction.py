@@ -20,7 +20,13 @@ from realissim.protocol.messages import (
 )
 from realissim.twind.correction import VisualCorrector, quat_to_rotvec, rotvec_to_quat
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
-from realissim.twind.scene import load_scene, parse_scene, quat_from_yaw, yaw_from_quat
+from realissim.twind.scene import (
+    load_scene,
+    parse_scene,
+    quat_from_yaw,
+    with_real_cameras,
+    yaw_from_quat,
+)
 from realissim.twind.server import request
 from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
@@ -32,11 +38,7 @@ TRUE_POS = np.array([0.55, 0.0, 0.0])
 
 
 def small_scene_yaml() -> str:
-    d = yaml.safe_load(load_scene("pusht").source)
-    for c in d["cameras"]:
-        if c["real"]:
-            c["width"], c["height"] = W, H
-    return yaml.safe_dump(d)
+    return with_real_cameras(load_scene("pusht").source, W, H)
 
 
 @pytest.fixture(scope="module")

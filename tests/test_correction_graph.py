@@ -9,7 +9,6 @@ import time
 import numpy as np
 import pytest
 import warp as wp
-import yaml
 
 from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
 from realissim.twind import correction_kernels as ck
@@ -22,7 +21,7 @@ from realissim.twind.correction import (
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.render.gaussians import quat_mul
 from realissim.twind.render.rasterizer import Rasterizer
-from realissim.twind.scene import load_scene, parse_scene, quat_from_yaw
+from realissim.twind.scene import load_scene, parse_scene, quat_from_yaw, with_real_cameras
 from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
 
@@ -32,11 +31,7 @@ TRUST_M, TRUST_RAD = VisualCorrector.TRUST_M, VisualCorrector.TRUST_RAD
 
 @pytest.fixture(scope="module")
 def scene():
-    d = yaml.safe_load(load_scene("pusht").source)
-    for c in d["cameras"]:
-        if c["real"]:
-            c["width"], c["height"] = W, H
-    return parse_scene(yaml.safe_dump(d))
+    return parse_scene(with_real_cameras(load_scene("pusht").source, W, H))
 
 
 @pytest.fixture(scope="module")

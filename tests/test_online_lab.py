@@ -14,12 +14,11 @@ import subprocess
 import sys
 
 import numpy as np
-import yaml
 
 from realissim.protocol.messages import LabTruth, State, Trajectory
 from realissim.twind.kinematics import ToolKinematics, polyline
 from realissim.twind.physics.model import build_model
-from realissim.twind.scene import load_scene, parse_scene, yaw_from_quat
+from realissim.twind.scene import load_scene, parse_scene, with_real_cameras, yaw_from_quat
 
 from .conftest import Collector, Daemon
 
@@ -28,12 +27,8 @@ SIM_S = 30.0
 
 
 def small_scene(tmp_path) -> str:
-    d = yaml.safe_load(load_scene("pusht").source)
-    for c in d["cameras"]:
-        if c["real"]:
-            c["width"], c["height"] = W, H
     path = tmp_path / "pusht_small.yaml"
-    path.write_text(yaml.safe_dump(d))
+    path.write_text(with_real_cameras(load_scene("pusht").source, W, H))
     return str(path)
 
 

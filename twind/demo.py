@@ -23,13 +23,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from realissim.protocol.keys import Keys
 from realissim.protocol.messages import LabTruth, State
 from realissim.protocol.session import open_session
 
-from .scene import load_scene, yaw_from_quat
+from .scene import load_scene, with_real_cameras, yaw_from_quat
 
 
 class _Tracker:
@@ -61,12 +60,8 @@ class _Tracker:
 
 
 def _scene_file(width: int, height: int, folder: Path) -> Path:
-    d = yaml.safe_load(load_scene("pusht").source)
-    for c in d["cameras"]:
-        if c["real"]:
-            c["width"], c["height"] = width, height
     p = folder / "pusht_demo.yaml"
-    p.write_text(yaml.safe_dump(d))
+    p.write_text(with_real_cameras(load_scene("pusht").source, width, height))
     return p
 
 

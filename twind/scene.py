@@ -489,6 +489,19 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     return scene
 
 
+def with_real_cameras(source: str, width: int, height: int) -> str:
+    """Scene YAML text with every real camera resized (fovy kept): small renders for CPUs."""
+    d = yaml.safe_load(source)
+    for c in d.get("cameras", []):
+        if c.get("real"):
+            if "intrinsics" in c:
+                fx, fy, cx, cy = c["intrinsics"]
+                sx, sy = width / c["width"], height / c["height"]
+                c["intrinsics"] = [fx * sx, fy * sy, cx * sx, cy * sy]
+            c["width"], c["height"] = width, height
+    return yaml.safe_dump(d, sort_keys=False)
+
+
 def shipped_scenes() -> list[str]:
     """Names of the scenes shipped as package data."""
     return sorted(p.name for p in resources.files("realissim.twind.scenes").iterdir()
