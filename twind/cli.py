@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demo", help="the whole online loop without hardware: twin, lab, "
                         "follower, scripted expert (and dashboard)")
-    dm.add_argument("--duration", type=float, default=60.0, help="seconds of twin time")
+    dm.add_argument("--duration", type=float, default=30.0, help="seconds of twin time")
     dm.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     dm.add_argument("--width", type=int, default=192, help="camera width on the CPU")
     dm.add_argument("--height", type=int, default=108, help="camera height on the CPU")
