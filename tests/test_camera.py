@@ -535,6 +535,9 @@ def test_drop_events_and_log_line(router):
     cam = FlakyCamera(fps=500, w=640, h=480, limit=500, noise=True)
     g = Grabber(cam, wire, GrabberConfig("jp", encoding="jpeg", jpeg_quality=100,
                                          log_period_s=0.3))
+    end = time.monotonic() + 10
+    while not wire.events_matched() and time.monotonic() < end:
+        time.sleep(0.01)  # the subscription must reach this session before the burst
     try:
         g.start()
         assert g.done.wait(20)

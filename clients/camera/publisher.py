@@ -69,7 +69,11 @@ class CameraWire:
 
     def has_subscribers(self) -> bool:
         """Whether every camera's rgb key has a matching subscriber now."""
-        return all(p.matching_status for p in self._rgb.values())
+        return all(p.matching_status.matching for p in self._rgb.values())
+
+    def events_matched(self) -> bool:
+        """Whether a subscriber of ``events`` is known to this session yet."""
+        return self._events.matching_status.matching
 
     def event(self, kind: str, reason: str, level: str = "info", **detail: Any) -> None:
         """Log ``reason`` and publish it as an Event on ``events``."""
