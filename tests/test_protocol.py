@@ -29,9 +29,8 @@ def test_arrays_round_trip_with_dtype_and_shape():
 
 def test_truncated_array_is_a_decode_error():
     raw = encode({"a": np.zeros(4)})
-    bad = raw.replace(np.zeros(4).tobytes(), np.zeros(3).tobytes()[:24] + b"")
     with pytest.raises(DecodeError):
-        decode(bad[:-5])
+        decode(raw[:-5])
 
 
 def test_state_round_trip():

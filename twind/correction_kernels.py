@@ -10,17 +10,10 @@ from __future__ import annotations
 
 import warp as wp
 
+from .render.gaussians import _qmul_wxyz as qmul  # the one quaternion product kernel
+
 
 # ---------------------------------------------------------------- rotations
-@wp.func
-def qmul(a: wp.vec4, b: wp.vec4) -> wp.vec4:
-    """Hamilton product of (w, x, y, z) quaternions."""
-    return wp.vec4(a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-                   a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-                   a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-                   a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0])
-
-
 @wp.func
 def qrot(q: wp.vec4, v: wp.vec3) -> wp.vec3:
     """Rotate ``v`` by the unit quaternion ``q``."""

@@ -15,7 +15,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from realissim.protocol.codec import DecodeError, decode, encode
@@ -192,7 +191,6 @@ class TwinServer:
             return
 
         def job() -> None:
-            self.twin.cam_info[cam] = info
             calibrate = getattr(self.twin.corrector, "set_calibration", None)
             reason = calibrate(cam, info) if calibrate is not None else None
             if reason:
@@ -481,4 +479,4 @@ def request(session: zenoh.Session, key: str, msg: Message | dict | None = None,
     raise TimeoutError(f"no answer from {key} within {timeout} s (is twind running?)")
 
 
-__all__ = ["TwinServer", "request", "np"]
+__all__ = ["TwinServer", "request"]

@@ -66,7 +66,6 @@ class Twin:
         self.wrench = np.zeros((1, len(scene.bodies), 6))
         self.external = np.zeros((len(scene.bodies), 6))  # user wrench, e.g. tests, held
         self.frames: dict[str, CameraFrame] = {}
-        self.cam_info: dict[str, dict] = {}
         self._tip = np.array([0.0, 0.0, scene.robot.tool.tip_offset])
         self._sim_time = 0.0
 
