@@ -72,6 +72,7 @@ def run(backend: str, device: str, args) -> dict:
             for k, v in tm.items():
                 phases.setdefault(k, []).append(v)
     corr = twin.corrector
+    parts = breakdown(twin, real, imgs, args.ticks + args.warmup)
     fl = floor_model(len(corr.dyn_idx), len(corr.static_idx), corr.C, corr.npix,
                      args.iterations, args.bw)
     st = twin.physics.state()
@@ -80,9 +81,41 @@ def run(backend: str, device: str, args) -> dict:
             "tick_ms": float(np.mean(total)), "tick_p99_ms": float(np.percentile(total, 99)),
             "rate_hz": 1e3 / float(np.mean(total)),
             "phases_ms": {k: float(np.mean(v)) for k, v in phases.items()},
+            "correct_parts_ms": parts,
             "gaussians_dynamic": len(corr.dyn_idx), "gaussians_static": len(corr.static_idx),
             "final_error_mm": float(np.linalg.norm(st.body_pos[0, 0, :2] - [0.55, 0.0]) * 1e3),
             **fl}
+
+
+def breakdown(twin, real, imgs, seq0: int, n: int = 100) -> dict[str, float]:
+    """Where the correct phase goes: frame upload, the device refinement, the host rest."""
+    import warp as wp
+
+    from realissim.protocol.messages import CameraFrame
+
+    corr = twin.corrector
+    st = twin.physics.state()
+    com, quat = corr._twin_pose(st)
+    out: dict[str, list[float]] = {"ingest": [], "refine_device": [], "hold_device": [],
+                                   "state_read": []}
+    for i in range(n):
+        frames = {c.name: CameraFrame.from_image(imgs[k], seq0 + i, time.time())
+                  for k, c in enumerate(real)}
+        wp.synchronize_device(corr.device)
+        t0 = time.perf_counter()
+        w = corr._ingest(frames, time.time())
+        wp.synchronize_device(corr.device)
+        t1 = time.perf_counter()
+        corr._run_tick(w, com, quat, False, True)
+        t2 = time.perf_counter()
+        corr._run_tick(w, com, quat, False, False)
+        t3 = time.perf_counter()
+        twin.physics.state()
+        twin.physics.link_poses()
+        t4 = time.perf_counter()
+        for k, v in zip(out, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            out[k].append(v * 1e3)
+    return {k: float(np.median(v)) for k, v in out.items()}
 
 
 def main() -> None:
@@ -109,6 +142,8 @@ def main() -> None:
         print(f"{r['backend']:12s} {r['device']:6s} {r['width']:>4d}x{r['height']:<4d}"
               f"{r['iterations']:3d} {r['tick_ms']:8.2f} {r['rate_hz']:7.1f} "
               f"{r['floor_us']:9.1f}  {ph}  (err {r['final_error_mm']:.2f} mm)")
+        print("  correct phase, median ms: " + " ".join(
+            f"{k}={v:.3f}" for k, v in r["correct_parts_ms"].items()))
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
 

@@ -1,0 +1,61 @@
+"""Per-kernel device time of one correction refinement (plain launches), for tuning.
+
+    python bench/profile_correction.py --device cuda --out $OUT/profile.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    """Command line entry."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cuda")
+    ap.add_argument("--width", type=int, default=480)
+    ap.add_argument("--height", type=int, default=270)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--out", default="bench/out/profile.txt")
+    a = ap.parse_args()
+    import warp as wp
+
+    from bench_online import scene_for
+    from realissim.twind.correction import VisualCorrector
+    from realissim.twind.physics.mujoco_backend import MujocoPhysics
+
+    scene = scene_for(a.width, a.height, a.iterations)
+    phys = MujocoPhysics(scene)
+    corr = VisualCorrector(scene, phys.model, phys.idx, device=a.device)
+    st = phys.state()
+    lp, lq = phys.link_poses()
+    corr._render_static(lp[0], lq[0])
+    com, quat = corr._twin_pose(st)
+    w = np.ones(corr.C, np.float32)
+    corr._run_tick(w, com, quat, True, True)  # compile, warm
+    x = np.concatenate([w, com.ravel(), quat.ravel(), [0.0]]).astype(np.float32)
+    corr.tick_in.assign(x)
+    totals: dict[str, float] = defaultdict(float)
+    counts: dict[str, int] = defaultdict(int)
+    for _ in range(a.reps):
+        with wp.ScopedTimer("refine", print=False, synchronize=True,
+                            cuda_filter=wp.TIMING_ALL) as t:
+            corr._refine_ops()
+        for r in t.timing_results:
+            totals[r.name] += r.elapsed
+            counts[r.name] += 1
+    lines = [f"{'kernel/op':60s} {'ms/refine':>10s} {'calls':>6s}"]
+    for k in sorted(totals, key=totals.get, reverse=True):
+        lines.append(f"{k[:60]:60s} {totals[k] / a.reps:10.4f} {counts[k] // a.reps:6d}")
+    lines.append(f"{'sum':60s} {sum(totals.values()) / a.reps:10.4f}")
+    print("\n".join(lines))
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
