@@ -7,6 +7,7 @@ phases of the tick (correct, physics, state), the achieved rate, and the analyti
 floor of the correction (bytes moved per tick / memory bandwidth).
 
     python bench/bench_online.py --device cuda --backends mujoco,mujoco-warp
+    python bench/bench_online.py --device cuda --move-robot   # arm moving: static redraws
     python bench/bench_online.py --device cpu --width 96 --height 54 --ticks 20   # smoke
 """
 
@@ -59,14 +60,22 @@ def run(backend: str, device: str, args) -> dict:
                                                       quat_from_yaw(np.deg2rad(8)))}))
     phases: dict[str, list[float]] = {}
     total = []
+    q0 = scene.robot.q_init.copy()
+    redraws = 0
     for i in range(args.ticks + args.warmup):
+        if args.move_robot:  # the arm sways, so the static layer is redrawn every tick
+            q = q0.copy()
+            q[0] += 0.2 * np.sin(2 * np.pi * 0.5 * i / scene.physics.rate)
+            twin.traj.hold(q)
         now = time.time()
         for k, c in enumerate(real):
             twin.apply_frame(c.name, CameraFrame.from_image(imgs[k], i, now))
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
+        q_drawn = twin.corrector._static_q
         twin.tick(tm)
         dt = (time.perf_counter() - t0) * 1e3
+        redraws += i >= args.warmup and twin.corrector._static_q is not q_drawn
         if i >= args.warmup:
             total.append(dt)
             for k, v in tm.items():
@@ -78,6 +87,7 @@ def run(backend: str, device: str, args) -> dict:
     st = twin.physics.state()
     return {"backend": backend, "device": device, "ticks": args.ticks,
             "width": args.width, "height": args.height, "iterations": args.iterations,
+            "move_robot": args.move_robot, "static_redraws": int(redraws),
             "tick_ms": float(np.mean(total)), "tick_p99_ms": float(np.percentile(total, 99)),
             "rate_hz": 1e3 / float(np.mean(total)),
             "phases_ms": {k: float(np.mean(v)) for k, v in phases.items()},
@@ -96,8 +106,9 @@ def breakdown(twin, real, imgs, seq0: int, n: int = 100) -> dict[str, float]:
     corr = twin.corrector
     st = twin.physics.state()
     com, quat = corr._twin_pose(st)
+    lp, lq = twin.physics.link_poses()
     out: dict[str, list[float]] = {"ingest": [], "refine_device": [], "hold_device": [],
-                                   "state_read": []}
+                                   "state_read": [], "refine_static_device": []}
     for i in range(n):
         frames = {c.name: CameraFrame.from_image(imgs[k], seq0 + i, time.time())
                   for k, c in enumerate(real)}
@@ -113,7 +124,10 @@ def breakdown(twin, real, imgs, seq0: int, n: int = 100) -> dict[str, float]:
         twin.physics.state()
         twin.physics.link_poses()
         t4 = time.perf_counter()
-        for k, v in zip(out, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+        corr._stage_links(lp[0], lq[0])
+        corr._run_tick(w, com, quat, False, True, static=True)
+        t5 = time.perf_counter()
+        for k, v in zip(out, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
             out[k].append(v * 1e3)
     return {k: float(np.median(v)) for k, v in out.items()}
 
@@ -128,6 +142,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--ticks", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--move-robot", action="store_true",
+                    help="sway the arm so the static layer is redrawn every tick")
     ap.add_argument("--bw", type=float, default=3.35e12, help="memory bandwidth for the floor")
     ap.add_argument("--out", default="bench/out/online.json")
     a = ap.parse_args()
@@ -142,7 +158,8 @@ def main() -> None:
         print(f"{r['backend']:12s} {r['device']:6s} {r['width']:>4d}x{r['height']:<4d}"
               f"{r['iterations']:3d} {r['tick_ms']:8.2f} {r['rate_hz']:7.1f} "
               f"{r['floor_us']:9.1f}  {ph}  (err {r['final_error_mm']:.2f} mm)")
-        print("  correct phase, median ms: " + " ".join(
+        print(f"  static layer redrawn on {r['static_redraws']}/{r['ticks']} ticks; "
+              "correct phase, median ms: " + " ".join(
             f"{k}={v:.3f}" for k, v in r["correct_parts_ms"].items()))
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))

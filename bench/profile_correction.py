@@ -23,8 +23,8 @@ def main() -> None:
     ap.add_argument("--out", default="bench/out/profile.txt")
     a = ap.parse_args()
     import warp as wp
-
     from bench_online import scene_for
+
     from realissim.twind.correction import VisualCorrector
     from realissim.twind.physics.mujoco_backend import MujocoPhysics
 
@@ -33,10 +33,10 @@ def main() -> None:
     corr = VisualCorrector(scene, phys.model, phys.idx, device=a.device)
     st = phys.state()
     lp, lq = phys.link_poses()
-    corr._render_static(lp[0], lq[0])
+    corr._stage_links(lp[0], lq[0])
     com, quat = corr._twin_pose(st)
     w = np.ones(corr.C, np.float32)
-    corr._run_tick(w, com, quat, True, True)  # compile, warm
+    corr._run_tick(w, com, quat, True, True, static=True)  # compile, warm
     x = np.concatenate([w, com.ravel(), quat.ravel(), [0.0]]).astype(np.float32)
     corr.tick_in.assign(x)
     totals: dict[str, float] = defaultdict(float)
@@ -44,7 +44,7 @@ def main() -> None:
     for _ in range(a.reps):
         with wp.ScopedTimer("refine", print=False, synchronize=True,
                             cuda_filter=wp.TIMING_ALL) as t:
-            corr._refine_ops()
+            corr._refine_static_ops()
         for r in t.timing_results:
             totals[r.name] += r.elapsed
             counts[r.name] += 1

@@ -146,10 +146,8 @@ def make_twin(scene, graphs: bool) -> tuple[Twin, VisualCorrector]:
     """A twin whose corrector uses the capturable rasterizer; ``graphs`` replays the
     per-tick work as captured graphs (warp captures on its CPU device too)."""
     twin = Twin(scene, mode="online")
-    c = VisualCorrector(scene, twin.physics.model, twin.physics.idx)
-    c._use_graphs = True
-    c.r_dyn = c._dyn_rasterizer(0)  # fixed capacity, no read-back of the overlap count
-    c._apply_cameras()
+    # fixed-capacity rasterizers (no read-back of the overlap counts) either way
+    c = VisualCorrector(scene, twin.physics.model, twin.physics.idx, graphs=True)
     c._use_graphs = graphs
     twin.corrector = c
     twin.apply_reset(displaced())
@@ -175,7 +173,7 @@ def test_graph_replay_matches_plain_launches(scene, images):
     graph_twin, c = make_twin(scene, graphs=True)
     a = run(plain_twin, scene, images, 9)
     b = run(graph_twin, scene, images, 9)
-    assert set(c._graphs) == {"refine", "hold"} and c._use_graphs
+    assert set(c._graphs) == {"refine_static", "refine", "hold"} and c._use_graphs
     # the estimate moved (the replays did work on fresh inputs) and exactly as launched
     assert np.linalg.norm(a[-1, :3] - a[0, :3]) > 1e-4
     assert np.array_equal(a, b)
@@ -194,15 +192,54 @@ def test_capture_failure_falls_back_to_launches(scene, images, monkeypatch, capl
     assert np.isfinite(out).all() and np.linalg.norm(out[-1, :3] - out[0, :3]) > 0
 
 
-def test_overflow_grows_the_capacity(scene, images, caplog):
+def static_reference(c: VisualCorrector, lp: np.ndarray, lq: np.ndarray) -> tuple:
+    """The static layer drawn from numpy-posed Gaussians by the plain rasterizer."""
+    from realissim.twind.render.gaussians import world_gaussians
+    from realissim.twind.render.rasterizer import rasterize
+
+    s = c.static_idx
+    sub = type(c.g)(**{k: (v[s] if isinstance(v, np.ndarray) and len(v) == len(c.g) else v)
+                       for k, v in vars(c.g).items()})
+    means, quats = world_gaussians(sub, lp, lq)
+    rgb, alpha, depth = rasterize(means, quats, c.g.scale[s], c.g.opacity[s], c.g.color[s],
+                                  np.linalg.inv(c.Ts), c.r_dyn.Ks.numpy(), c.W, c.H)
+    return rgb, alpha > 0.5
+
+
+def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images):
     twin, c = make_twin(scene, graphs=True)
-    small = Rasterizer(len(c.dyn_idx), c.C, c.W, c.H, capacity=16, capturable=True)
-    small.set_cameras(c.r_dyn.viewmats, c.r_dyn.Ks)
-    c.r_dyn = small
+    run(twin, scene, images, 1)
+    lp, lq = twin.physics.link_poses()
+    rgb, covered = static_reference(c, lp[0], lq[0])
+    bg = c.r_dyn.bg.numpy().reshape(rgb.shape).copy()  # on the CPU numpy() is a view
+    assert np.abs(bg - rgb).max() < 1e-4
+    assert np.array_equal(c.mask.numpy().reshape(covered.shape) > 0.5, covered)
+    # the robot moves: the next refinement redraws the layer (and only then)
+    q = twin.physics.state().q[0].copy()
+    q[0] += 0.3
+    q[3] += 0.2
+    twin.physics.set_state(0, q=q)
+    twin.traj.hold(q)
+    run(twin, scene, images, 1)
+    lp2, lq2 = twin.physics.link_poses()
+    rgb2, _ = static_reference(c, lp2[0], lq2[0])
+    bg2 = c.r_dyn.bg.numpy().reshape(rgb.shape)
+    assert np.abs(bg2 - bg).max() > 0.1  # the arm is somewhere else in the images
+    assert np.abs(bg2 - rgb2).max() < 1e-4
+
+
+@pytest.mark.parametrize("which", ["r_dyn", "r_static"])
+def test_overflow_grows_either_capacity(scene, images, caplog, which):
+    twin, c = make_twin(scene, graphs=True)
+    old = getattr(c, which)
+    small = Rasterizer(old.G, c.C, c.W, c.H, capacity=16, capturable=True)
+    small.set_cameras(old.viewmats, old.Ks)
+    setattr(c, which, small)
     with caplog.at_level(logging.WARNING, logger="realissim.twind.correction"):
         run(twin, scene, images, 1)
     need = small.num_intersections()
     assert need > 16 and "exceeded the capacity 16" in caplog.text
-    assert c.r_dyn is not small and c.r_dyn.capacity >= 2 * need and not c._graphs
+    new = getattr(c, which)
+    assert new is not small and new.capacity >= 2 * need and not c._graphs
     run(twin, scene, images, 1)
-    assert not c.r_dyn.overflowed()
+    assert not new.overflowed()

@@ -41,7 +41,12 @@ from realissim.protocol.messages import CameraFrame, CameraInfo
 
 from . import correction_kernels as ck
 from .physics.mujoco_backend import quat_rotate
-from .render.gaussians import GaussianDensity, build_scene_gaussians, quat_mul
+from .render.gaussians import (
+    GaussianDensity,
+    build_scene_gaussians,
+    pose_gaussians_kernel,
+    quat_mul,
+)
 from .render.rasterizer import Rasterizer
 from .scene import Scene
 from .views import raster_intrinsics
@@ -178,7 +183,8 @@ class VisualCorrector:
     LOSSES = {"l1": 0, "l2": 1, "huber": 2}
 
     def __init__(self, scene: Scene, model, idx, device: str = "cpu",
-                 density: GaussianDensity | None = None, clock=time.time):
+                 density: GaussianDensity | None = None, clock=time.time,
+                 graphs: bool | None = None):
         self.scene, self.cfg, self.clock = scene, scene.correction, clock
         self.cams = [c for c in scene.cameras if c.real]
         if not self.cams:
@@ -211,6 +217,7 @@ class VisualCorrector:
         self.ipos = model.body_ipos[body_ids].copy()
         d = self.device
         nb = len(self.bodies)
+        nd, ns = len(self.dyn_idx), len(self.static_idx)
 
         def arr(a, dtype):
             return wp.array(np.ascontiguousarray(a, np.float32), dtype=dtype, device=d)
@@ -219,21 +226,38 @@ class VisualCorrector:
         self.w_mean_local = arr(g.mean[self.dyn_idx] - self.ipos[self.dyn_slot], wp.vec3)
         self.w_quat_local = arr(g.quat[self.dyn_idx], wp.vec4)
 
-        self.w_scales_s = arr(g.scale[self.static_idx], wp.vec3)
-        self.w_opac_s = arr(g.opacity[self.static_idx], float)
-        self.w_col_s = arr(g.color[self.static_idx], wp.vec3)
+        self.w_scales_s = arr(g.scale[self.static_idx] if ns else [[1e-3] * 3], wp.vec3)
+        self.w_opac_s = arr(g.opacity[self.static_idx] if ns else [0.0], float)
+        self.w_col_s = arr(g.color[self.static_idx] if ns else np.zeros((1, 3)), wp.vec3)
         self.w_scales_d = arr(g.scale[self.dyn_idx], wp.vec3)
         self.w_opac_d = arr(g.opacity[self.dyn_idx], float)
         self.w_col_d = arr(g.color[self.dyn_idx], wp.vec3)
         self.w_slot = wp.array(self.dyn_slot.astype(np.int32), dtype=int, device=d)
-        nd, ns = len(self.dyn_idx), len(self.static_idx)
-        self.r_static = Rasterizer(max(ns, 1), self.C, self.W, self.H, device=d)
-        # on CUDA the per-tick refinement is one captured graph: the dynamic rasterizer
-        # must not read its overlap count back, so it sorts a fixed capacity (grown,
-        # and the graph re-captured, when a tick reports an overflow)
-        self._use_graphs = self.device.is_cuda
-        self.r_dyn = self._dyn_rasterizer(self.DYN_CAPACITY_PER_RECORD * self.C * nd)
+        # on CUDA the per-tick work (static layer included) is one captured graph: the
+        # rasterizers must not read their overlap counts back, so they sort a fixed
+        # capacity (grown, and the graphs re-captured, when a tick reports an overflow)
+        self._use_graphs = self.device.is_cuda if graphs is None else graphs
+        self._fixed = self._use_graphs
+        self.r_static = self._rasterizer(max(ns, 1), self.STATIC_CAPACITY_PER_RECORD
+                                         * self.C * max(ns, 1))
+        self.r_dyn = self._rasterizer(nd, self.DYN_CAPACITY_PER_RECORD * self.C * nd)
+        # host inputs go through pinned staging buffers: one async copy each per tick
+        pinned = self.device.is_cuda
         self.raw = wp.zeros(self.C * self.npix * 3, dtype=wp.uint8, device=d)  # newest frames
+        self.raw_host = wp.zeros(self.C * self.npix * 3, dtype=wp.uint8, device="cpu",
+                                 pinned=pinned)
+        self._raw_np = self.raw_host.numpy()
+        nlink = model.nbody
+        self.link_pos = wp.zeros((1, nlink), dtype=wp.vec3, device=d)
+        self.link_quat = wp.zeros((1, nlink), dtype=wp.quat, device=d)
+        self.link_pos_host = wp.zeros((1, nlink), dtype=wp.vec3, device="cpu", pinned=pinned)
+        self.link_quat_host = wp.zeros((1, nlink), dtype=wp.quat, device="cpu", pinned=pinned)
+        self._link_pos_np = self.link_pos_host.numpy()
+        self._link_quat_np = self.link_quat_host.numpy()
+        self.w_body_s = wp.array(g.body[self.static_idx].astype(np.int32) if ns else
+                                 np.zeros(1, np.int32), dtype=int, device=d)
+        self.w_mean_s = arr(g.mean[self.static_idx] if ns else np.zeros((1, 3)), wp.vec3)
+        self.w_quat_s = arr(g.quat[self.static_idx] if ns else [[1, 0, 0, 0]], wp.vec4)
         self.obs = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
         self.mask = wp.ones(self.C * self.npix, dtype=float, device=d)
         self.grad_img = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
@@ -251,12 +275,13 @@ class VisualCorrector:
         self.w_lr = arr([self.cfg.lr_pos] * 3 + [self.cfg.lr_rot] * 3, float)
         self.flags = wp.zeros(1, dtype=int, device=d)
         self.tick_in = wp.zeros(self.C + 7 * nb + 1, dtype=float, device=d)
-        self.tick_out = wp.zeros(7 * nb + 4 * self.C + 2, dtype=float, device=d)
+        self.tick_out = wp.zeros(7 * nb + 4 * self.C + 3, dtype=float, device=d)
         self._graphs: dict[str, object] = {}
         self.means_d = wp.zeros(nd, dtype=wp.vec3, device=d)
         self.quats_d = wp.zeros(nd, dtype=wp.vec4, device=d)
         self.means_s = wp.zeros(max(ns, 1), dtype=wp.vec3, device=d)
         self.quats_s = wp.zeros(max(ns, 1), dtype=wp.vec4, device=d)
+        self.static_ok = wp.zeros(1, dtype=int, device=d)  # has the static layer been drawn
         self.Ts = np.stack([c.T for c in self.cams])
         self.Ks = np.stack([c.K for c in self.cams])
         self._apply_cameras()
@@ -310,46 +335,57 @@ class VisualCorrector:
                 if img.shape != (self.H, self.W, 3):
                     continue  # the server rejects such frames with an event before this
                 # the bytes go up as they came (a quarter of float32's); a kernel converts
-                self.raw[k * n3:(k + 1) * n3].assign(np.ascontiguousarray(img).reshape(-1))
+                self._raw_np[k * n3:(k + 1) * n3] = img.reshape(-1)
                 self.frame_seq[cam.name] = (f.seq, f.stamp)
                 self._new_frames = True
             w[k] = 1.0
+        if self._new_frames:
+            wp.copy(self.raw, self.raw_host)
         return w
 
     # ------------------------------------------------------------ rendering
-    def _render_static(self, link_pos: np.ndarray, link_quat: np.ndarray) -> None:
-        s = self.static_idx
-        if len(s) == 0:
+    def _stage_links(self, link_pos: np.ndarray, link_quat: np.ndarray) -> None:
+        """Upload the link poses the static layer is posed from (async, from pinned memory)."""
+        self._link_pos_np[0] = link_pos
+        self._link_quat_np[0] = link_quat
+        wp.copy(self.link_pos, self.link_pos_host)
+        wp.copy(self.link_quat, self.link_quat_host)
+
+    def _static_ops(self) -> None:
+        """Pose the static Gaussians from the link poses, render them, make the layer."""
+        if len(self.static_idx) == 0:
             return
-        b = self.g.body[s]
-        q = link_quat[b] / np.linalg.norm(link_quat[b], axis=1, keepdims=True)
-        self.means_s.assign((link_pos[b] + quat_rotate(q, self.g.mean[s])).astype(np.float32))
-        self.quats_s.assign(quat_mul(q, self.g.quat[s]).astype(np.float32))
+        d = self.device
+        wp.launch(pose_gaussians_kernel, dim=(1, len(self.static_idx)), device=d,
+                  inputs=[self.w_body_s, self.w_mean_s, self.w_quat_s, self.link_pos,
+                          self.link_quat], outputs=[self.means_s, self.quats_s])
         rgb, alpha, depth = self.r_static.forward(self.means_s, self.quats_s, self.w_scales_s,
                                                   self.w_opac_s, self.w_col_s)
-        wp.launch(_static_layer, dim=self.C * self.npix, device=self.device,
+        wp.launch(_static_layer, dim=self.C * self.npix, device=d,
                   inputs=[rgb.flatten(), alpha.flatten(), depth.flatten()],
                   outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
 
-    DYN_CAPACITY_PER_RECORD = 16  # initial Gaussian-tile overlaps per (camera, Gaussian)
+    # initial Gaussian-tile overlaps per (camera, Gaussian) of the fixed-capacity sorts
+    DYN_CAPACITY_PER_RECORD = 16
+    STATIC_CAPACITY_PER_RECORD = 8
 
-    def _dyn_rasterizer(self, capacity: int) -> Rasterizer:
-        """The rasterizer of the corrected bodies (fixed capacity when graphs are used)."""
-        return Rasterizer(len(self.dyn_idx), self.C, self.W, self.H, device=self.device,
-                          capacity=max(capacity, 1 << 16) if self._use_graphs else None,
-                          capturable=self._use_graphs)
+    def _rasterizer(self, n: int, capacity: int) -> Rasterizer:
+        """A rasterizer of ``n`` Gaussians (fixed capacity when graphs are used)."""
+        return Rasterizer(n, self.C, self.W, self.H, device=self.device,
+                          capacity=max(capacity, 1 << 16) if self._fixed else None,
+                          capturable=self._fixed)
 
-    def _grow_dyn(self) -> None:
-        """Replace the dynamic rasterizer by one with room for the last tick's overlaps."""
-        old = self.r_dyn
+    def _grow(self, which: str) -> None:
+        """Replace a rasterizer by one with room for the last tick's overlaps."""
+        old = getattr(self, which)
         need = old.num_intersections()
         log.warning("correction: %d Gaussian-tile overlaps exceeded the capacity %d; "
                     "growing it and re-capturing", need, old.capacity)
-        new = self._dyn_rasterizer(2 * max(need, old.capacity))
+        new = self._rasterizer(old.G, 2 * max(need, old.capacity))
         new.set_cameras(old.viewmats, old.Ks)
         wp.copy(new.bg, old.bg)
         wp.copy(new.bg_depth, old.bg_depth)
-        self.r_dyn = new
+        setattr(self, which, new)
         self._graphs.clear()  # they hold the old buffers
 
     # ------------------------------------------------------------ device passes
@@ -363,13 +399,20 @@ class VisualCorrector:
     def _pack_ops(self) -> None:
         wp.launch(ck.pack_tick, dim=1, device=self.device,
                   inputs=[self.est_com, self.est_quat, self.loss, self.gain, self.flags,
-                          self.r_dyn.overflow, len(self.bodies), self.C],
+                          self.r_dyn.overflow, self.r_static.overflow, len(self.bodies),
+                          self.C],
                   outputs=[self.tick_out])
 
     def _hold_ops(self) -> None:
         """A tick without a new frame: the estimate only follows the trust region."""
         self._begin_ops()
         self._pack_ops()
+
+    def _refine_static_ops(self) -> None:
+        """A refinement after the robot moved: the static layer is redrawn first."""
+        self.r_static.overflow.zero_()
+        self._static_ops()
+        self._refine_ops()
 
     def _refine_ops(self) -> None:
         """A tick with a new frame: ``iterations`` Adam steps on the photometric loss.
@@ -435,11 +478,15 @@ class VisualCorrector:
         wp.capture_launch(graph)
 
     def _run_tick(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
-                  refine: bool) -> np.ndarray:
-        """Upload the tick's inputs, run it on the device, read its outputs (one copy each)."""
+                  refine: bool, static: bool = False) -> np.ndarray:
+        """Upload the tick's inputs, run it on the device, read its outputs (one copy each).
+
+        ``static``: redraw the static layer first (the link poses are staged)."""
         x = np.concatenate([weights, com.ravel(), quat.ravel(), [1.0 if init else 0.0]])
         self.tick_in.assign(x.astype(np.float32))
-        if refine:
+        if refine and static:
+            self._replay("refine_static", self._refine_static_ops)
+        elif refine:
             self._replay("refine", self._refine_ops)
         else:
             self._replay("hold", self._hold_ops)
@@ -476,24 +523,31 @@ class VisualCorrector:
             self.est = None  # nothing to track: start again from the twin when frames return
             self.last_info = info
             return wrench, info
-        lpos, lquat = twin.physics.link_poses()
-        if self._static_q is None or np.abs(st.q[0] - self._static_q).max() > 2e-3:
-            self._render_static(lpos[0], lquat[0])  # outside the graph: it reads back
+        # the static layer is redrawn, inside the tick's graph, when the robot has moved
+        # since it was last drawn (it is only needed by refinements)
+        refine = self._new_frames
+        static = refine and (self._static_q is None
+                             or np.abs(st.q[0] - self._static_q).max() > 2e-3)
+        if static:
+            lpos, lquat = twin.physics.link_poses()
+            self._stage_links(lpos[0], lquat[0])
             self._static_q = st.q[0].copy()
         # The estimate is not predicted with the twin's velocity: a twin moved by its
         # own correction would then carry the estimate along (positive feedback). It is
         # kept within a trust region around the twin instead. It is refined only when a
         # camera brought a new frame (cameras run at 30 Hz, the twin at 60+): in between
         # it is held and the wrench still acts.
-        refine = self._new_frames
-        out = self._run_tick(weights, com, quat, init, refine)
+        out = self._run_tick(weights, com, quat, init, refine, static)
         nc, C = len(self.bodies), self.C
         est_com = out[:3 * nc].reshape(nc, 3)
         est_quat = out[3 * nc:7 * nc].reshape(nc, 4)
         o = 7 * nc
         gains = out[o + C:o + 4 * C].reshape(C, 3)
         if refine and out[o + 4 * C + 1] > 0:
-            self._grow_dyn()  # this tick lost some overlaps; the next one will not
+            self._grow("r_dyn")  # this tick lost some overlaps; the next one will not
+        if static and out[o + 4 * C + 2] > 0:
+            self._grow("r_static")
+            self._static_q = None  # drawn with missing overlaps: draw it again
         if out[o + 4 * C] > 0 or not (np.isfinite(est_com).all() and np.isfinite(est_quat).all()):
             self.est = None
             info["_warning"] = {"reason": "non-finite correction gradient; estimate reset"}

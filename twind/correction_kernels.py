@@ -164,10 +164,11 @@ def adam_step(grad: wp.array2d(dtype=float), mask: wp.array2d(dtype=float),
 @wp.kernel(enable_backward=False)
 def pack_tick(est_com: wp.array(dtype=wp.vec3), est_quat: wp.array(dtype=wp.vec4),
               loss: wp.array(dtype=float), gain: wp.array2d(dtype=float),
-              flags: wp.array(dtype=int), overflow: wp.array(dtype=int), nb: int, C: int,
+              flags: wp.array(dtype=int), overflow: wp.array(dtype=int),
+              overflow_static: wp.array(dtype=int), nb: int, C: int,
               out: wp.array(dtype=float)):
-    """Everything the host reads per tick in one array:
-    [est COM 3nb | est quat 4nb | loss C | gain 3C | non-finite flag | raster overflow]."""
+    """Everything the host reads per tick in one array: [est COM 3nb | est quat 4nb |
+    loss C | gain 3C | non-finite flag | dynamic raster overflow | static overflow]."""
     for b in range(nb):
         for k in range(3):
             out[3 * b + k] = est_com[b][k]
@@ -180,3 +181,4 @@ def pack_tick(est_com: wp.array(dtype=wp.vec3), est_quat: wp.array(dtype=wp.vec4
             out[o + C + 3 * c + k] = gain[c, k]
     out[o + 4 * C] = float(flags[0])
     out[o + 4 * C + 1] = float(overflow[0])
+    out[o + 4 * C + 2] = float(overflow_static[0])
