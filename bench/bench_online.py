@@ -31,13 +31,21 @@ def scene_for(width: int, height: int, iterations: int):
     return parse_scene(yaml.safe_dump(d))
 
 
-def floor_model(nd: int, ns: int, C: int, npix: int, iters: int, bw: float) -> dict:
-    """Bytes per tick of the correction (the dominant traffic) and the time at ``bw``."""
+# flops per pixel-Gaussian pair visited: conic evaluation, exp and blend forward;
+# its adjoint (alpha, colour, conic, mean gradients and their block reduction) backward
+FWD_FLOPS, BWD_FLOPS = 30, 80
+
+
+def floor_model(nd: int, ns: int, C: int, npix: int, iters: int, bw: float,
+                dyn_pairs: int, static_pairs: int, flops: float) -> dict:
+    """Bytes and FLOPs per tick of the correction and the time each costs at peak."""
     per_iter = (nd * 56 * 2  # dynamic Gaussians in, gradients out
                 + C * npix * (12 * 4 + 8))  # render, obs, grad image, bg read; mask+depth
     static = ns * 56 + C * npix * 28  # static layer, when the robot moved
     total = iters * per_iter + static
-    return {"bytes_per_tick": total, "floor_us": total / bw * 1e6}
+    fl = iters * dyn_pairs * (FWD_FLOPS + BWD_FLOPS) + static_pairs * FWD_FLOPS
+    return {"bytes_per_tick": total, "floor_us": total / bw * 1e6,
+            "flops_per_tick": fl, "flop_floor_us": fl / flops * 1e6}
 
 
 def run(backend: str, device: str, args) -> dict:
@@ -83,7 +91,8 @@ def run(backend: str, device: str, args) -> dict:
     corr = twin.corrector
     parts = breakdown(twin, real, imgs, args.ticks + args.warmup)
     fl = floor_model(len(corr.dyn_idx), len(corr.static_idx), corr.C, corr.npix,
-                     args.iterations, args.bw)
+                     args.iterations, args.bw, corr.r_dyn.tile_pairs(),
+                     corr.r_static.tile_pairs(), args.flops)
     st = twin.physics.state()
     return {"backend": backend, "device": device, "ticks": args.ticks,
             "width": args.width, "height": args.height, "iterations": args.iterations,
@@ -145,6 +154,7 @@ def main() -> None:
     ap.add_argument("--move-robot", action="store_true",
                     help="sway the arm so the static layer is redrawn every tick")
     ap.add_argument("--bw", type=float, default=3.35e12, help="memory bandwidth for the floor")
+    ap.add_argument("--flops", type=float, default=67e12, help="fp32 FLOP/s for the floor")
     ap.add_argument("--out", default="bench/out/online.json")
     a = ap.parse_args()
     import warp as wp
@@ -158,6 +168,8 @@ def main() -> None:
         print(f"{r['backend']:12s} {r['device']:6s} {r['width']:>4d}x{r['height']:<4d}"
               f"{r['iterations']:3d} {r['tick_ms']:8.2f} {r['rate_hz']:7.1f} "
               f"{r['floor_us']:9.1f}  {ph}  (err {r['final_error_mm']:.2f} mm)")
+        print(f"  floor: {r['bytes_per_tick'] / 1e6:.1f} MB -> {r['floor_us']:.1f} us, "
+              f"{r['flops_per_tick'] / 1e9:.2f} GFLOP -> {r['flop_floor_us']:.1f} us")
         print(f"  static layer redrawn on {r['static_redraws']}/{r['ticks']} ticks; "
               "correct phase, median ms: " + " ".join(
             f"{k}={v:.3f}" for k, v in r["correct_parts_ms"].items()))
