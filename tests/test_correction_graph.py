@@ -26,6 +26,8 @@ from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
 
 W, H = 96, 54
+# the corrector on every warp device here: CPU always, CUDA too when the machine has one
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 TRUST_M, TRUST_RAD = VisualCorrector.TRUST_M, VisualCorrector.TRUST_RAD
 
 
@@ -142,12 +144,13 @@ def displaced() -> ResetRequest:
                                             quat_from_yaw(np.deg2rad(8)))})
 
 
-def make_twin(scene, graphs: bool) -> tuple[Twin, VisualCorrector]:
+def make_twin(scene, graphs: bool, device: str = "cpu") -> tuple[Twin, VisualCorrector]:
     """A twin whose corrector uses the capturable rasterizer; ``graphs`` replays the
     per-tick work as captured graphs (warp captures on its CPU device too)."""
     twin = Twin(scene, mode="online")
     # fixed-capacity rasterizers (no read-back of the overlap counts) either way
-    c = VisualCorrector(scene, twin.physics.model, twin.physics.idx, graphs=True)
+    c = VisualCorrector(scene, twin.physics.model, twin.physics.idx, device=device,
+                        graphs=True)
     c._use_graphs = graphs
     twin.corrector = c
     twin.apply_reset(displaced())
@@ -168,15 +171,21 @@ def run(twin, scene, images, ticks) -> np.ndarray:
     return np.array(out)
 
 
-def test_graph_replay_matches_plain_launches(scene, images):
-    plain_twin, _ = make_twin(scene, graphs=False)
-    graph_twin, c = make_twin(scene, graphs=True)
+@pytest.mark.parametrize("device", DEVICES)
+def test_graph_replay_matches_plain_launches(scene, images, device):
+    plain_twin, _ = make_twin(scene, graphs=False, device=device)
+    graph_twin, c = make_twin(scene, graphs=True, device=device)
     a = run(plain_twin, scene, images, 9)
     b = run(graph_twin, scene, images, 9)
     assert set(c._graphs) == {"refine_static", "refine", "hold"} and c._use_graphs
-    # the estimate moved (the replays did work on fresh inputs) and exactly as launched
+    # the estimate moved (the replays did work on fresh inputs) and as launched: exactly
+    # on the CPU; on CUDA the gradient atomics sum in a varying order
     assert np.linalg.norm(a[-1, :3] - a[0, :3]) > 1e-4
-    assert np.array_equal(a, b)
+    if device == "cpu":
+        assert np.array_equal(a, b)
+    else:
+        assert np.allclose(a[:, :7], b[:, :7], atol=1e-5), np.abs(a - b).max(axis=0)
+        assert np.allclose(a[:, 7:], b[:, 7:], rtol=1e-3, atol=1e-3)
 
 
 def test_capture_failure_falls_back_to_launches(scene, images, monkeypatch, caplog):
@@ -202,18 +211,22 @@ def static_reference(c: VisualCorrector, lp: np.ndarray, lq: np.ndarray) -> tupl
                        for k, v in vars(c.g).items()})
     means, quats = world_gaussians(sub, lp, lq)
     rgb, alpha, depth = rasterize(means, quats, c.g.scale[s], c.g.opacity[s], c.g.color[s],
-                                  np.linalg.inv(c.Ts), c.r_dyn.Ks.numpy(), c.W, c.H)
+                                  np.linalg.inv(c.Ts), c.r_dyn.Ks.numpy(), c.W, c.H,
+                                  device="cpu")
     return rgb, alpha > 0.5
 
 
-def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images):
-    twin, c = make_twin(scene, graphs=True)
+@pytest.mark.parametrize("device", DEVICES)
+def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images, device):
+    twin, c = make_twin(scene, graphs=True, device=device)
     run(twin, scene, images, 1)
     lp, lq = twin.physics.link_poses()
     rgb, covered = static_reference(c, lp[0], lq[0])
     bg = c.r_dyn.bg.numpy().reshape(rgb.shape).copy()  # on the CPU numpy() is a view
-    assert np.abs(bg - rgb).max() < 1e-4
-    assert np.array_equal(c.mask.numpy().reshape(covered.shape) > 0.5, covered)
+    tol = 1e-4 if device == "cpu" else 2e-3  # CUDA's exp and FMAs round differently
+    assert np.abs(bg - rgb).max() < tol
+    differ = (c.mask.numpy().reshape(covered.shape) > 0.5) != covered
+    assert differ.mean() <= (0 if device == "cpu" else 1e-3)
     # the robot moves: the next refinement redraws the layer (and only then)
     q = twin.physics.state().q[0].copy()
     q[0] += 0.3
@@ -225,7 +238,7 @@ def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images
     rgb2, _ = static_reference(c, lp2[0], lq2[0])
     bg2 = c.r_dyn.bg.numpy().reshape(rgb.shape)
     assert np.abs(bg2 - bg).max() > 0.1  # the arm is somewhere else in the images
-    assert np.abs(bg2 - rgb2).max() < 1e-4
+    assert np.abs(bg2 - rgb2).max() < tol
 
 
 @pytest.mark.parametrize("which", ["r_dyn", "r_static"])

@@ -32,13 +32,23 @@ def small_scene(tmp_path) -> str:
     return str(path)
 
 
+BLOCK_OFFSET = (0.012, 0.006, 5.0)  # the lab's block vs the twin's start: x, y (m), yaw (deg)
+
+
 def push_trajectory(scene) -> Trajectory:
-    """Down behind the stem, push it 7 cm along +y, lift: 10 s of 64 waypoints."""
+    """Down behind the stem, push it 7 cm along +y, lift: 10 s of 64 waypoints.
+
+    The push is centred on the rear face of the lab block's stem (where a policy
+    watching the real block would push): a push at its corner made the pusher slide off
+    on some runs, and whether the block moved 1 or 8 cm then depended on timing."""
     m, idx = build_model(scene)
     kin = ToolKinematics(m, idx, scene.robot.tool.tip_offset)
     q0 = scene.robot.q_init
-    tips = polyline([kin.tip(q0), [0.55, -0.23, 0.06], [0.55, -0.23, 0.0125],
-                     [0.55, -0.08, 0.0125], [0.55, -0.08, 0.06]], 64)
+    rear = -scene.bodies[0].shape["stem"][1]  # the stem's rear face, block frame (y)
+    x = (scene.bodies[0].init.pos[0] + BLOCK_OFFSET[0]
+         - rear * math.sin(math.radians(BLOCK_OFFSET[2])))
+    tips = polyline([kin.tip(q0), [x, -0.23, 0.06], [x, -0.23, 0.0125],
+                     [x, -0.08, 0.0125], [x, -0.08, 0.06]], 64)
     q = kin.solve_path(tips, q0)
     return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), 10.0, id="push")
 
@@ -61,7 +71,7 @@ def run_loop(tmp_path, correction: bool) -> dict:
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "realissim.clients.lab.main", *common, "--lockstep",
              "--width", str(W), "--height", str(H), "--no-shadows", "--fps", "30",
-             "--block-offset", "0.012", "0.006", "5"],
+             "--block-offset", *map(str, BLOCK_OFFSET)],
             stdout=logs["lab"], stderr=subprocess.STDOUT, env=env))
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "realissim.clients.follower.main", "--lab", *common,
@@ -87,9 +97,11 @@ def run_loop(tmp_path, correction: bool) -> dict:
             e = yaw_from_quat(m.bodies.quat[0]) - yaw_from_quat(lab_q)
             dyaw.append(abs(math.degrees(math.atan2(math.sin(e), math.cos(e)))))
             moved.append(np.linalg.norm(lab_p[:2] - tr[0].bodies.pos[0, :2]))
+        every = max(len(dp) // 15, 1)  # a coarse error history, for the printout
         return {"median_mm": 1e3 * float(np.median(dp)), "median_deg": float(np.median(dyaw)),
                 "final_mm": 1e3 * float(dp[-1]), "lab_moved_mm": 1e3 * float(max(moved)),
-                "n": len(dp)}
+                "n": len(dp), "history_mm": [round(1e3 * float(x), 1) for x in dp[::every]],
+                "lab_moved_history_mm": [round(1e3 * float(x), 1) for x in moved[::every]]}
     finally:
         for p in procs:
             p.terminate()

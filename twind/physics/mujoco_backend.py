@@ -29,12 +29,17 @@ class MujocoPhysics:
         self.nbody = len(scene.bodies)
         self.substeps = scene.physics.substeps
         self.datas = [mujoco.MjData(self.model) for _ in range(nworld)]
+        # the tick reads the state twice (the correction, then the published state):
+        # it is computed once per change; step/set_state/reset invalidate it
+        self._state: TwinState | None = None
+        self._links: tuple[np.ndarray, np.ndarray] | None = None
         self._ipos = self.model.body_ipos[self.idx.body_ids].copy()  # COM in the body frame
         for w in range(nworld):
             self.reset(w)
 
     def reset(self, world: int) -> None:
         """Put world ``world`` back at the scene's initial robot q and body poses."""
+        self._state = self._links = None
         d = self.datas[world]
         mujoco.mj_resetData(self.model, d)
         q0 = self.scene.robot.q_init
@@ -48,6 +53,7 @@ class MujocoPhysics:
     def step(self, q_des: np.ndarray, wrench: np.ndarray | None = None) -> None:
         """Advance every world one tick toward ``q_des`` with ``wrench`` on the free bodies."""
         q_des = np.broadcast_to(np.asarray(q_des, np.float64), (self.nworld, 7))
+        self._state = self._links = None
         ids = self.idx.body_ids
         for w, d in enumerate(self.datas):
             d.ctrl[:] = q_des[w]
@@ -59,7 +65,12 @@ class MujocoPhysics:
             mujoco.mj_kinematics(self.model, d)  # link poses of the state after the step
 
     def state(self) -> TwinState:
-        """A copy of the state of every world."""
+        """A copy of the state of every world (shared until the next change: read only)."""
+        if self._state is None:
+            self._state = self._read_state()
+        return self._state
+
+    def _read_state(self) -> TwinState:
         n, b = self.nworld, self.nbody
         idx = self.idx
         qpos = np.stack([d.qpos for d in self.datas])
@@ -80,6 +91,7 @@ class MujocoPhysics:
                   body_pos: np.ndarray | None = None, body_quat: np.ndarray | None = None
                   ) -> None:
         """Teleport one world; all velocities are zeroed and q' follows q."""
+        self._state = self._links = None
         d = self.datas[world]
         if q is not None:
             d.qpos[self.idx.arm_qpos] = q
@@ -94,7 +106,8 @@ class MujocoPhysics:
         mujoco.mj_forward(self.model, d)
 
     def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """World positions and quaternions of every model body, per world."""
-        pos = np.stack([d.xpos.copy() for d in self.datas])
-        quat = np.stack([d.xquat.copy() for d in self.datas])
-        return pos, quat
+        """World positions and quaternions of every model body, per world (read only)."""
+        if self._links is None:
+            self._links = (np.stack([d.xpos.copy() for d in self.datas]),
+                           np.stack([d.xquat.copy() for d in self.datas]))
+        return self._links
