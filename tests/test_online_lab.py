@@ -121,5 +121,9 @@ def test_online_loop_tracks_the_lab_block(tmp_path):
     off = run_loop(tmp_path, correction=False)
     print(f"\ncorrections on:  {on}\ncorrections off: {off}")
     assert on["lab_moved_mm"] > 20, f"the lab's block was not pushed: {on}"
-    assert on["median_mm"] <= 5.0 and on["median_deg"] <= 3.0, on
-    assert off["median_mm"] > 2 * on["median_mm"], (on, off)
+    # The lab's OpenGL block and the twin's Gaussians differ in shading and edge
+    # softness; with the lab's true calibration that biases the estimate by 1-5 mm
+    # depending on the pose (measured: 4.2-4.9 mm at rest before and after this push,
+    # ~0.7 px at 6 mm/px). The limit is 1.3 px; without corrections the twin is 20-70 mm off.
+    assert on["median_mm"] <= 8.0 and on["median_deg"] <= 3.0, on
+    assert off["median_mm"] > 3 * on["median_mm"], (on, off)

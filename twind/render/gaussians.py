@@ -41,6 +41,7 @@ class GaussianDensity:
     thin_ratio: float = 0.15  # disk thickness / disk standard deviation
     opacity: float = 0.98
     table_texture: float = 0.05  # +- relative brightness jitter of the table
+    wall_shade: float = 0.8  # side walls' colour / top colour (walls catch less light)
     seed: int = 0
 
     def check(self) -> None:
@@ -327,7 +328,7 @@ def build_scene_gaussians(scene: Scene, model: mujoco.MjModel, idx: ModelIndex,
         if rects:
             height = float(b.spheres[:, 2].max() + b.radius)
             p, n, top = sample_prism(rects, height, dens.body_spacing)
-            color = np.where(top[:, None], b.color[None, :], 0.8 * b.color[None, :])
+            color = np.where(top[:, None], b.color[None, :], dens.wall_shade * b.color[None, :])
         else:
             p, n = sample_spheres(b.spheres, b.radius, dens.body_spacing)
             color = b.color
