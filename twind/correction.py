@@ -3,7 +3,8 @@
 Per tick, for the bodies that take visual forces:
 
 1. the static layer (table, robot, pusher, bodies without visual forces) is
-   rendered once per camera and re-rendered only when the robot moved; it is the
+   rendered once per camera and re-rendered (posed from the link poses on the
+   device) only when the robot moved and a refinement needs it; it is the
    opaque background (colour + depth) of every later render, so occlusion by the
    arm is handled and only the corrected bodies' Gaussians are rasterized per
    iteration;
@@ -18,9 +19,10 @@ Per tick, for the bodies that take visual forces:
    overcoming static friction, clamped to ``max_force``/``max_torque``.
 
 The estimate, its Adam moments and the whole refinement live on the device
-(``correction_kernels.py``): per tick the host uploads the new frames' bytes and
-the twin's pose, runs the refinement (on CUDA one captured graph, replayed) and
-reads back one small array (estimate, losses, gains, flags) for the PID.
+(``correction_kernels.py``): per tick the host uploads the new frames' bytes, the
+twin's pose and, when the robot moved, the link poses (from pinned buffers), runs
+the tick (on CUDA one captured graph, replayed: static layer, refinement or hold)
+and reads back one small array (estimate, losses, gains, flags) for the PID.
 
 Offline mode never calls it. A camera whose newest frame is older than
 ``stale_s`` is ignored; with no fresh camera the wrench is zero.
