@@ -137,6 +137,55 @@ def test_frames_convert_like_numpy():
     assert np.array_equal(obs.numpy().reshape(ref.shape), ref)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kind", ["l1", "l2", "huber"])
+def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
+    from realissim.twind.correction import _gain_sums, _photometric
+
+    rng = np.random.default_rng(7)
+    C, npix, huber = 2, 3001, 0.05  # npix not a multiple of the reduction width
+    render, obs = rng.uniform(0, 1, (C, npix, 3)), rng.uniform(0, 1, (C, npix, 3))
+    mask = (rng.uniform(size=(C, npix)) > 0.3).astype(float)
+    gain, weight = rng.uniform(0.7, 1.3, (C, 3)), np.array([1.0, 0.5])
+
+    def dev(a, dtype):
+        return wp.array(np.asarray(a, np.float32).reshape(-1, *([3] if dtype is wp.vec3 else [])),
+                        dtype=dtype, device=device)
+
+    r_w, o_w, m_w = dev(render, wp.vec3), dev(obs, wp.vec3), dev(mask, float)
+    ro, rr = (wp.zeros((C, 3), dtype=float, device=device) for _ in "ab")
+    wp.launch(_gain_sums, dim=(C, 1024), device=device, inputs=[r_w, o_w, npix, m_w],
+              outputs=[ro, rr])
+    rm = render * mask[..., None]
+    assert np.allclose(ro.numpy(), (rm * obs).sum(1), rtol=1e-4)
+    assert np.allclose(rr.numpy(), (rm * rm).sum(1), rtol=1e-4)
+
+    grad = wp.zeros(C * npix, dtype=wp.vec3, device=device)
+    loss = wp.zeros(C, dtype=float, device=device)
+    wp.launch(_photometric, dim=(C, 1024), device=device,
+              inputs=[r_w, o_w, npix, m_w, wp.array(gain.astype(np.float32), dtype=float,
+                                                    device=device),
+                      wp.array(weight.astype(np.float32), dtype=float, device=device),
+                      VisualCorrector.LOSSES[kind], huber], outputs=[grad, loss])
+    e = gain[:, None] * render - obs
+    if kind == "l1":
+        val, g = np.abs(e), gain[:, None] * np.sign(e)
+    elif kind == "l2":
+        val, g = e * e, 2 * gain[:, None] * e
+    else:
+        small = np.abs(e) < huber
+        val = np.where(small, 0.5 * e * e / huber, np.abs(e) - 0.5 * huber)
+        g = gain[:, None] * np.where(small, e / huber, np.sign(e))
+    ref_loss = (mask[..., None] * val).sum((1, 2)) / npix
+    ref_grad = g * (weight[:, None] * mask / npix)[..., None]
+    assert np.allclose(loss.numpy(), ref_loss, rtol=1e-4)
+
+    # float32 may put an |error| within a rounding of the Huber threshold on the other side
+    sure = np.abs(np.abs(e) - huber) > 1e-5 if kind == "huber" else np.ones(e.shape, bool)
+    assert np.allclose(grad.numpy().reshape(C, npix, 3)[sure], ref_grad[sure], rtol=1e-4,
+                       atol=1e-8)  # float32 cancellation where the error is ~0
+
+
 # ---------------------------------------------------------------- the corrector
 def displaced() -> ResetRequest:
     off = 0.015 * np.array([math.cos(0.7), math.sin(0.7), 0.0])
@@ -245,7 +294,7 @@ def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images
 def test_overflow_grows_either_capacity(scene, images, caplog, which):
     twin, c = make_twin(scene, graphs=True)
     old = getattr(c, which)
-    small = Rasterizer(old.G, c.C, c.W, c.H, capacity=16, capturable=True)
+    small = Rasterizer(old.G, c.C, c.W, c.H, capacity=16, capturable=True, device=c.device)
     small.set_cameras(old.viewmats, old.Ks)
     setattr(c, which, small)
     with caplog.at_level(logging.WARNING, logger="realissim.twind.correction"):

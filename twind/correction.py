@@ -77,17 +77,29 @@ def _static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
         mask[i] = 0.0
 
 
+# Per-camera sums (exposure fit, loss) are reduced by REDUCE_THREADS threads per camera,
+# each looping over its share of the pixels: one atomic per thread instead of one per
+# pixel, which serialized on a handful of addresses (2.8 ms per tick on an H100).
+REDUCE_THREADS = 1024
+
+
 @wp.kernel(enable_backward=False)
 def _gain_sums(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), npix: int,
                mask: wp.array(dtype=float), ro: wp.array2d(dtype=float),
                rr: wp.array2d(dtype=float)):
-    i = wp.tid()
-    c = i // npix
-    r = render[i] * mask[i]
-    o = obs[i]
-    for k in range(3):
-        wp.atomic_add(ro, c, k, r[k] * o[k])
-        wp.atomic_add(rr, c, k, r[k] * r[k])
+    c, t = wp.tid()
+    s_ro = wp.vec3(0.0)
+    s_rr = wp.vec3(0.0)
+    i = t
+    while i < npix:
+        k = c * npix + i
+        r = render[k] * mask[k]
+        s_ro += wp.cw_mul(r, obs[k])
+        s_rr += wp.cw_mul(r, r)
+        i += REDUCE_THREADS
+    for j in range(3):
+        wp.atomic_add(ro, c, j, s_ro[j])
+        wp.atomic_add(rr, c, j, s_rr[j])
 
 
 @wp.kernel(enable_backward=False)
@@ -95,32 +107,35 @@ def _photometric(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), 
                  mask: wp.array(dtype=float), gain: wp.array2d(dtype=float),
                  weight: wp.array(dtype=float), loss_kind: int, huber: float,
                  grad: wp.array(dtype=wp.vec3), loss: wp.array(dtype=float)):
-    i = wp.tid()
-    c = i // npix
-    m = mask[i]
-    w = weight[c] * m / float(npix)
-    r = render[i]
-    o = obs[i]
-    g = wp.vec3(0.0)
+    c, t = wp.tid()
     total = float(0.0)  # noqa: UP018 - warp needs a typed mutable local
-    for k in range(3):
-        a = gain[c, k]
-        e = a * r[k] - o[k]
-        if loss_kind == 0:  # L1
-            total += wp.abs(e)
-            g[k] = a * wp.sign(e)
-        elif loss_kind == 1:  # L2
-            total += e * e
-            g[k] = 2.0 * a * e
-        else:  # Huber
-            if wp.abs(e) < huber:
-                total += 0.5 * e * e / huber
-                g[k] = a * e / huber
-            else:
-                total += wp.abs(e) - 0.5 * huber
-                g[k] = a * wp.sign(e)
-    grad[i] = g * w
-    wp.atomic_add(loss, c, m * total / float(npix))
+    i = t
+    while i < npix:
+        k = c * npix + i
+        m = mask[k]
+        w = weight[c] * m / float(npix)
+        r = render[k]
+        o = obs[k]
+        g = wp.vec3(0.0)
+        for j in range(3):
+            a = gain[c, j]
+            e = a * r[j] - o[j]
+            if loss_kind == 0:  # L1
+                total += m * wp.abs(e)
+                g[j] = a * wp.sign(e)
+            elif loss_kind == 1:  # L2
+                total += m * e * e
+                g[j] = 2.0 * a * e
+            else:  # Huber
+                if wp.abs(e) < huber:
+                    total += m * 0.5 * e * e / huber
+                    g[j] = a * e / huber
+                else:
+                    total += m * (wp.abs(e) - 0.5 * huber)
+                    g[j] = a * wp.sign(e)
+        grad[k] = g * w
+        i += REDUCE_THREADS
+    wp.atomic_add(loss, c, total / float(npix))
 
 
 @wp.kernel(enable_backward=False)
@@ -436,13 +451,13 @@ class VisualCorrector:
             if it == 0:  # exposure compensation from the first render of the tick
                 self.ro.zero_()
                 self.rr.zero_()
-                wp.launch(_gain_sums, dim=n, device=d,
+                wp.launch(_gain_sums, dim=(self.C, REDUCE_THREADS), device=d,
                           inputs=[flat, self.obs, self.npix, self.mask],
                           outputs=[self.ro, self.rr])
                 wp.launch(ck.exposure_gain, dim=(self.C, 3), device=d,
                           inputs=[self.ro, self.rr], outputs=[self.gain])
             self.loss.zero_()
-            wp.launch(_photometric, dim=n, device=d,
+            wp.launch(_photometric, dim=(self.C, REDUCE_THREADS), device=d,
                       inputs=[flat, self.obs, self.npix, self.mask, self.gain, self.weight,
                               kind, 0.05],
                       outputs=[self.grad_img, self.loss])
