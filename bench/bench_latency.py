@@ -10,6 +10,11 @@
   follower's 1 kHz cycle quantizes it by up to 1 ms).
 
     python bench/bench_latency.py --seconds 10 --out bench/out/latency.json
+    python bench/bench_latency.py --device cuda --rate 240 --width 480 --height 270 \
+        --configs shm-corr    # the real daemon at 240 Hz with correction on a GPU
+
+Also reported: the rate of ``state`` at the client, the daemon's tick time and
+overruns (from ``sync``) over the measured window.
 """
 
 from __future__ import annotations
@@ -41,7 +46,8 @@ def _stats(x: list[float]) -> dict:
             "mean": float(a.mean())}
 
 
-def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = True) -> dict:
+def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = True,
+        device: str = "cpu", rate: float | None = None) -> dict:
     """One configuration: twind + lab (real time) + follower --fake, measured for ``seconds``.
 
     Without correction the twin keeps its 60 Hz on any machine, which is what the
@@ -65,7 +71,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     scene.write_text(with_real_cameras(load_scene("pusht").source, w, h))
     log = open(f"/tmp/{twin}.log", "w")
     procs = [subprocess.Popen([py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene),
-                               "--listen", ep, "--twin", twin, *flag,
+                               "--listen", ep, "--twin", twin, *flag, "--device", device,
+                               *(["--rate", str(rate)] if rate else []),
                                *([] if correction else ["--no-correction"])], stdout=log,
                               stderr=subprocess.STDOUT, env=env)]
     time.sleep(2.0)
@@ -73,6 +80,9 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     stamps: dict[int, float] = {}
     frames: dict[tuple[str, int], float] = {}
     ages, cam_to_state, q_to_follower = [], [], []
+    ticks: list[float] = []
+    overruns: list[int] = []
+    n_states = [0]
     lock = threading.Lock()
     last_used: dict[str, float] = {}
 
@@ -91,6 +101,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     def on_sync(smp):
         m = Sync.decode(smp.payload.to_bytes())
         with lock:
+            ticks.append(m.tick_ms)
+            overruns.append(m.overruns)
             for c in m.cameras.values():
                 if c.get("used"):
                     ages.append(c["age_ms"])
@@ -99,6 +111,7 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
         m = State.decode(smp.payload.to_bytes())
         now = time.time()
         with lock:
+            n_states[0] += 1
             if last_used:
                 newest = max(last_used.values())
                 cam_to_state.append((now - newest) * 1e3)
@@ -122,14 +135,16 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     procs.append(subprocess.Popen([py, "-m", "realissim.clients.follower.main", "--fake",
                                    *common, "--publish-hz", "1000"],
                                   stdout=log, stderr=subprocess.STDOUT, env=env))
-    time.sleep(5.0)  # start-up
+    time.sleep(5.0 if device == "cpu" else 25.0)  # start-up (CUDA: kernel builds, capture)
     with lock:
-        ages.clear()
-        cam_to_state.clear()
-        q_to_follower.clear()
+        for a in (ages, cam_to_state, q_to_follower, ticks, overruns):
+            a.clear()
+        n_states[0] = 0
     time.sleep(seconds)
     with lock:
-        out = {"shm": shm, "correction": correction, "size": f"{w}x{h}",
+        out = {"shm": shm, "correction": correction, "size": f"{w}x{h}", "device": device,
+               "state_rate_hz": n_states[0] / seconds, "tick_ms": _stats(ticks),
+               "overruns_in_window": (overruns[-1] - overruns[0]) if overruns else -1,
                "frame_age_at_correction_ms": _stats(ages),
                "capture_to_state_at_client_ms": _stats(cam_to_state),
                "twin_tick_to_follower_ms": _stats(q_to_follower)}
@@ -153,13 +168,20 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--width", type=int, default=96)
     ap.add_argument("--height", type=int, default=54)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--rate", type=float, default=None, help="tick rate (default: scene)")
+    ap.add_argument("--configs", default="shm-corr,shm-nocorr,noshm-corr,noshm-nocorr")
     ap.add_argument("--out", default="bench/out/latency.json")
     a = ap.parse_args()
-    res = [run(shm, a.seconds, (a.width, a.height), corr)
-           for shm in (True, False) for corr in (True, False)]
+    res = [run(c.startswith("shm"), a.seconds, (a.width, a.height), c.endswith("-corr"),
+               a.device, a.rate) for c in a.configs.split(",")]
     print(f"{'shm':5s} {'corr':5s} {'frame age at correction':>26s} {'capture->state':>18s} "
           f"{'tick->follower':>18s}   (ms, p50 / p95)")
     for r in res:
+        print(f"  {r['device']} {r['size']}: state at the client {r['state_rate_hz']:.1f} Hz, "
+              f"tick p50 {r['tick_ms'].get('p50', float('nan')):.2f} ms "
+              f"p95 {r['tick_ms'].get('p95', float('nan')):.2f} ms, "
+              f"{r['overruns_in_window']} overruns in the window")
         cols = [r[k] for k in ("frame_age_at_correction_ms", "capture_to_state_at_client_ms",
                                "twin_tick_to_follower_ms")]
         print(f"{str(r['shm']):5s} {str(r['correction']):5s} " + " ".join(
