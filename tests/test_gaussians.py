@@ -241,3 +241,39 @@ def test_stl_reader_binary_and_ascii(tmp_path):
     (tmp_path / "bad.stl").write_text("not a mesh")
     with pytest.raises(ValueError, match="STL"):
         read_stl(str(tmp_path / "bad.stl"))
+
+
+def test_scene_renderer_matches_numpy_posing_and_the_plain_rasterizer(cell):
+    from realissim.twind.views import SceneRenderer, raster_intrinsics
+
+    scene, phys, g = cell
+    cams = [c for c in scene.cameras if c.real]
+    q = scene.robot.q_init.copy()
+    q[0] += 0.4
+    phys.set_state(0, q=q)
+    lp, lq = phys.link_poses()
+    imgs = SceneRenderer(scene, phys.model, phys.idx, cams, gaussians=g).render(lp[0], lq[0])
+    means, quats = world_gaussians(g, lp[0], lq[0])
+    rgb, _, _ = rasterize(means, quats, g.scale, g.opacity, g.color,
+                          np.linalg.inv(np.stack([c.T for c in cams])),
+                          raster_intrinsics(np.stack([c.K for c in cams])), cams[0].width,
+                          cams[0].height, background=np.full(3, 0.9), device="cpu")
+    ref = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+    assert imgs.dtype == np.uint8 and imgs.shape == ref.shape
+    diff = np.abs(imgs.astype(int) - ref)
+    assert diff.max() <= 2 and (diff > 0).mean() < 0.01  # float32 posing rounds differently
+    phys.reset(0)
+
+
+def test_virtual_cameras_of_one_rate_take_turns(cell):
+    from realissim.twind.renders import VirtualCameras
+
+    scene, phys, _ = cell
+    vc = VirtualCameras(scene, phys.model, phys.idx)
+    names = [c.name for c, *_ in vc.cams]
+    assert len(names) >= 2
+    due = [vc.due(seq) for seq in range(1, 61)]
+    assert max(len(d) for d in due) == 1  # never two renders in one tick
+    for c, _, every, _ in vc.cams:  # and each keeps its rate
+        ticks = [s for s, d in zip(range(1, 61), due) if c.name in d]
+        assert np.all(np.diff(ticks) == every) and len(ticks) == 60 // every

@@ -5,10 +5,22 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .physics.mujoco_backend import quat_rotate
-from .render.gaussians import GaussianDensity, SceneGaussians, build_scene_gaussians, quat_mul
+from .render.gaussians import (
+    GaussianDensity,
+    GaussianPoser,
+    SceneGaussians,
+    build_scene_gaussians,
+)
 from .render.rasterizer import Rasterizer
 from .scene import CameraConfig, Scene
+
+
+@wp.kernel(enable_backward=False)
+def _to_uint8(rgb: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.uint8)):
+    i = wp.tid()
+    c = rgb[i]
+    for k in range(3):
+        out[3 * i + k] = wp.uint8(int(wp.clamp(c[k], 0.0, 1.0) * 255.0 + 0.5))
 
 
 def raster_intrinsics(K: np.ndarray) -> np.ndarray:
@@ -47,11 +59,10 @@ class SceneRenderer:
         g = self.g
         self.r = Rasterizer(len(g), len(cams), self.W, self.H, device=d)
         self.r.set_background(np.ones(3) * 0.9)
-        self.scales = wp.array(g.scale.astype(np.float32), dtype=wp.vec3, device=d)
-        self.opac = wp.array(g.opacity.astype(np.float32), dtype=float, device=d)
-        self.cols = wp.array(g.color.astype(np.float32), dtype=wp.vec3, device=d)
-        self.means = wp.zeros(len(g), dtype=wp.vec3, device=d)
-        self.quats = wp.zeros(len(g), dtype=wp.vec4, device=d)
+        # posed on the device and converted to bytes there: a render reads back 1 byte a
+        # channel and costs the tick no per-Gaussian host work
+        self.poser = GaussianPoser(g, 1, d)
+        self.out = wp.zeros(len(cams) * self.W * self.H * 3, dtype=wp.uint8, device=d)
         self.link_ids = {model.body(i).name: i for i in range(model.nbody)}
 
     def camera_poses(self, link_pos: np.ndarray, link_quat: np.ndarray) -> np.ndarray:
@@ -67,11 +78,11 @@ class SceneRenderer:
 
     def render(self, link_pos: np.ndarray, link_quat: np.ndarray) -> np.ndarray:
         """(C, H, W, 3) uint8 images of the scene with bodies at the given poses."""
-        g = self.g
-        q = link_quat[g.body] / np.linalg.norm(link_quat[g.body], axis=1, keepdims=True)
-        self.means.assign((link_pos[g.body] + quat_rotate(q, g.mean)).astype(np.float32))
-        self.quats.assign(quat_mul(q, g.quat).astype(np.float32))
+        p = self.poser
+        means, quats = p.update(link_pos[None], link_quat[None])
         self.r.set_cameras(np.linalg.inv(self.camera_poses(link_pos, link_quat)),
                            raster_intrinsics(np.stack([c.K for c in self.cams])))
-        rgb, _, _ = self.r.forward(self.means, self.quats, self.scales, self.opac, self.cols)
-        return (np.clip(rgb.numpy(), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        rgb, _, _ = self.r.forward(means, quats, p.scales, p.opacities, p.colors)
+        wp.launch(_to_uint8, dim=rgb.size, inputs=[rgb.flatten()], outputs=[self.out],
+                  device=self.device)
+        return self.out.numpy().reshape(len(self.cams), self.H, self.W, 3)
