@@ -305,3 +305,41 @@ def test_overflow_grows_either_capacity(scene, images, caplog, which):
     assert new is not small and new.capacity >= 2 * need and not c._graphs
     run(twin, scene, images, 1)
     assert not new.overflowed()
+
+
+def test_camera_mask_rectangles_and_image(tmp_path):
+    import cv2
+
+    from realissim.twind.correction import camera_mask
+    from realissim.twind.scene import CameraMask
+
+    m = camera_mask(CameraMask(ignore=[(0.0, 0.0, 0.5, 0.25)]), 8, 4)
+    assert m[0, :4].sum() == 0 and m[0, 4:].all() and m[1:].all()
+    img = np.full((40, 80), 255, np.uint8)
+    img[:, 60:] = 0  # the right quarter is ignored
+    cv2.imwrite(str(tmp_path / "m.png"), img)
+    m = camera_mask(CameraMask(image=str(tmp_path / "m.png")), 8, 4)
+    assert m[:, :6].all() and not m[:, 6:].any()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_masked_pixels_do_not_count(scene, images, device):
+    """A person in a masked region of one camera changes neither its loss nor the estimate."""
+    import copy
+
+    from realissim.twind.scene import CameraMask
+
+    masked = copy.deepcopy(scene)
+    masked.correction.masks = {"front": CameraMask(ignore=[(0.3, 0.3, 0.8, 0.9)])}
+    spoiled = images.copy()
+    v0, v1, u0, u1 = int(0.3 * H) + 1, int(0.9 * H) - 1, int(0.3 * W) + 1, int(0.8 * W) - 1
+    spoiled[0, v0:v1, u0:u1] = np.random.default_rng(0).integers(0, 256, (v1 - v0, u1 - u0, 3))
+    out = {}
+    for name, sc, imgs in (("clean", masked, images), ("spoiled", masked, spoiled),
+                           ("unmasked", scene, spoiled)):
+        twin, c = make_twin(sc, graphs=True, device=device)
+        run(twin, sc, imgs, 3)
+        out[name] = (c.last_info["front"]["error"], twin.corrector.est[0].com.copy())
+    assert out["spoiled"][0] == pytest.approx(out["clean"][0], rel=1e-4, abs=1e-7)
+    assert np.allclose(out["spoiled"][1], out["clean"][1], atol=1e-6)
+    assert out["unmasked"][0] > 1.5 * out["clean"][0]  # the same frames count when unmasked

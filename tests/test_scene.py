@@ -34,6 +34,14 @@ def test_shipped_scene_by_name():
     (("cameras", 0, "fovy_deg"), "wide", "cameras[0].fovy_deg: must be a finite number"),
     (("bodies", 0, "colour"), [1, 0, 0], "bodies[0].colour: unknown field"),
     (("physics", "cone"), "round", "physics.cone: must be one of"),
+    (("correction", "masks"), {"top": {"ignore": []}},
+     "correction.masks.top: 'top' is not a real camera"),
+    (("correction", "masks"), {"front": {"ignore": [[0.5, 0.0, 0.4, 1.0]]}},
+     "correction.masks.front.ignore[0]: need [u0, v0, u1, v1]"),
+    (("correction", "masks"), {"front": {"image": "no/such.png"}},
+     "correction.masks.front.image: no such file"),
+    (("correction", "masks"), {"front": {"ignroe": []}},
+     "correction.masks.front.ignroe: unknown field"),
 ])
 def test_bad_field_is_named(path, value, message):
     d = _pusht()
@@ -60,3 +68,21 @@ def test_spheres_from_file(tmp_path):
 def test_unknown_scene_lists_shipped():
     with pytest.raises(SceneError, match="shipped: .*pusht.yaml"):
         load_scene("nosuch.yaml")
+
+
+def test_masks_and_resized_cameras(tmp_path):
+    from realissim.twind.scene import with_real_cameras
+
+    d = _pusht()
+    (tmp_path / "m.png").write_bytes(b"")  # existence is checked when parsing
+    d["correction"]["masks"] = {"front": {"ignore": [[0.0, 0.0, 1.0, 0.25]], "image": "m.png"}}
+    s = parse_scene(yaml.safe_dump(d), str(tmp_path / "s.yaml"), tmp_path)
+    m = s.correction.masks["front"]
+    assert m.ignore == [(0.0, 0.0, 1.0, 0.25)] and m.image == str(tmp_path / "m.png")
+    # a resized real camera is the same lens: K scales about the pixel-centre convention
+    full = load_scene("pusht").camera("front")
+    small = parse_scene(with_real_cameras(load_scene("pusht").source, 192, 108)).camera("front")
+    s_ = 192 / full.width
+    assert small.K[0, 0] == pytest.approx(full.K[0, 0] * s_)
+    assert small.K[0, 2] == pytest.approx((full.K[0, 2] + 0.5) * s_ - 0.5)
+    assert small.K[1, 2] == pytest.approx((full.K[1, 2] + 0.5) * s_ - 0.5)

@@ -50,7 +50,7 @@ from .render.gaussians import (
     quat_mul,
 )
 from .render.rasterizer import Rasterizer
-from .scene import Scene
+from .scene import CameraMask, Scene
 from .views import raster_intrinsics
 
 log = logging.getLogger(__name__)
@@ -63,15 +63,16 @@ class CorrectionError(ValueError):
 # ---------------------------------------------------------------- kernels
 @wp.kernel(enable_backward=False)
 def _static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
-                  depth: wp.array(dtype=float), bg: wp.array(dtype=wp.vec3),
-                  bg_depth: wp.array(dtype=float), mask: wp.array(dtype=float)):
+                  depth: wp.array(dtype=float), user_mask: wp.array(dtype=float),
+                  bg: wp.array(dtype=wp.vec3), bg_depth: wp.array(dtype=float),
+                  mask: wp.array(dtype=float)):
     i = wp.tid()
     bg[i] = rgb[i]
     # pixels the scene's Gaussians do not cover (beyond the table) are not compared:
-    # the twin has no model of what is there
+    # the twin has no model of what is there; nor are those the scene's masks leave out
     if alpha[i] > 0.5:
         bg_depth[i] = depth[i]
-        mask[i] = 1.0
+        mask[i] = user_mask[i]
     else:
         bg_depth[i] = wp.inf
         mask[i] = 0.0
@@ -159,6 +160,27 @@ def _pose_grad(gid_body: wp.array(dtype=int), means: wp.array(dtype=wp.vec3),
     for k in range(3):
         wp.atomic_add(out, b, k, gm[k])
         wp.atomic_add(out, b, 3 + k, gt[k])
+
+
+def camera_mask(m: CameraMask | None, width: int, height: int) -> np.ndarray:
+    """(H, W) float mask of one camera: 1 where pixels are compared, 0 where left out."""
+    out = np.ones((height, width), np.float32)
+    if m is None:
+        return out
+    for u0, v0, u1, v1 in m.ignore:
+        # a pixel is left out when its centre lies in the rectangle
+        xs = (np.arange(width) + 0.5) / width
+        ys = (np.arange(height) + 0.5) / height
+        out[np.ix_((ys >= v0) & (ys < v1), (xs >= u0) & (xs < u1))] = 0.0
+    if m.image is not None:
+        import cv2
+
+        img = cv2.imread(m.image, cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise CorrectionError(f"correction.masks: cannot read the image {m.image!r}")
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_NEAREST)
+        out *= (img > 127).astype(np.float32)
+    return out
 
 
 # ---------------------------------------------------------------- rotations
@@ -277,6 +299,9 @@ class VisualCorrector:
         self.w_quat_s = arr(g.quat[self.static_idx] if ns else [[1, 0, 0, 0]], wp.vec4)
         self.obs = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
         self.mask = wp.ones(self.C * self.npix, dtype=float, device=d)
+        self.user_mask = arr(np.concatenate([camera_mask(self.cfg.masks.get(c.name), self.W,
+                                                         self.H).ravel() for c in self.cams]),
+                             float)
         self.grad_img = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
         self.loss = wp.zeros(self.C, dtype=float, device=d)
         self.ro = wp.zeros((self.C, 3), dtype=float, device=d)
@@ -379,7 +404,7 @@ class VisualCorrector:
         rgb, alpha, depth = self.r_static.forward(self.means_s, self.quats_s, self.w_scales_s,
                                                   self.w_opac_s, self.w_col_s)
         wp.launch(_static_layer, dim=self.C * self.npix, device=d,
-                  inputs=[rgb.flatten(), alpha.flatten(), depth.flatten()],
+                  inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask],
                   outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
 
     # initial Gaussian-tile overlaps per (camera, Gaussian) of the fixed-capacity sorts

@@ -227,6 +227,19 @@ class CameraConfig:
 
 
 @dataclass
+class CameraMask:
+    """Pixels of one real camera the correction leaves out (people, cables, screens...).
+
+    ``ignore``: rectangles (u0, v0, u1, v1) as fractions of the image width and height,
+    so they survive resizing; ``image``: a mask file (white = compare, black = ignore),
+    resized to the camera's size.
+    """
+
+    ignore: list[tuple[float, float, float, float]] = field(default_factory=list)
+    image: str | None = None
+
+
+@dataclass
 class CorrectionConfig:
     """Visual-force correction settings (used in online mode).
 
@@ -250,6 +263,7 @@ class CorrectionConfig:
     max_force: float = 20.0
     max_torque: float = 1.0
     stale_s: float = 0.5
+    masks: dict[str, CameraMask] = field(default_factory=dict)  # by real camera name
 
 
 @dataclass
@@ -476,8 +490,10 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         num = {k: c.num(k, getattr(d, k), lo=0) for k in (
             "lr_pos", "lr_rot", "kp_force", "ki_force", "kd_force", "kp_torque", "ki_torque",
             "kd_torque", "integral_limit", "max_force", "max_torque", "stale_s")}
+        masks = _masks(c, base_dir, [k.name for k in cams if k.real]) if c.has("masks") else {}
         corr = CorrectionConfig(iterations=c.int("iterations", d.iterations, lo=0),
-                                loss=c.str("loss", d.loss, choices=("l1", "l2", "huber")), **num)
+                                loss=c.str("loss", d.loss, choices=("l1", "l2", "huber")),
+                                masks=masks, **num)
         c.done()
     scene = Scene(name=r.str("name", Path(path).stem or "scene"), physics=phys, ground=ground,
                   bodies=bodies, robot=robot, cameras=cams, correction=corr, source=text,
@@ -489,15 +505,53 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     return scene
 
 
+def _masks(c: _Reader, base_dir: Path, real: list[str]) -> dict[str, CameraMask]:
+    raw = c.raw("masks")
+    if not isinstance(raw, dict):
+        raise SceneError(f"{c.path}.masks: must be a mapping of real camera names")
+    out = {}
+    for name in raw:
+        r = _Reader(raw[name], f"{c.path}.masks.{name}")
+        if name not in real:
+            raise SceneError(f"{r.path}: {name!r} is not a real camera (real cameras: {real})")
+        rects = r.raw("ignore", [])
+        if not isinstance(rects, list):
+            raise SceneError(f"{r.path}.ignore: must be a list of [u0, v0, u1, v1]")
+        ignore = []
+        for i, q in enumerate(rects):
+            a = np.asarray(q, dtype=np.float64) if isinstance(q, list) else np.zeros(0)
+            if (a.shape != (4,) or not np.isfinite(a).all() or (a < 0).any() or (a > 1).any()
+                    or a[0] >= a[2] or a[1] >= a[3]):
+                raise SceneError(f"{r.path}.ignore[{i}]: need [u0, v0, u1, v1], fractions of "
+                                 f"the image in [0, 1] with u0 < u1 and v0 < v1, got {q!r}")
+            ignore.append(tuple(float(x) for x in a))
+        image = None
+        if r.has("image"):
+            f = Path(r.str("image"))
+            f = f if f.is_absolute() else base_dir / f
+            if not f.is_file():
+                raise SceneError(f"{r.path}.image: no such file {str(f)!r}")
+            image = str(f)
+        r.done()
+        out[name] = CameraMask(ignore, image)
+    return out
+
+
 def with_real_cameras(source: str, width: int, height: int) -> str:
-    """Scene YAML text with every real camera resized (fovy kept): small renders for CPUs."""
+    """Scene YAML text with every real camera resized: the same lens delivering smaller
+    images (K rescaled as a camera's lower-resolution mode, or the lab, does it)."""
     d = yaml.safe_load(source)
     for c in d.get("cameras", []):
         if c.get("real"):
+            if "fovy_deg" in c:  # made explicit: fovy at the new size is another lens
+                f = 0.5 * c["height"] / math.tan(math.radians(c.pop("fovy_deg")) / 2)
+                c["intrinsics"] = [f, f, c["width"] / 2, c["height"] / 2]
             if "intrinsics" in c:
                 fx, fy, cx, cy = c["intrinsics"]
                 sx, sy = width / c["width"], height / c["height"]
-                c["intrinsics"] = [fx * sx, fy * sy, cx * sx, cy * sy]
+                # OpenCV pixel centres are integers: the image edge is at -0.5
+                c["intrinsics"] = [fx * sx, fy * sy, (cx + 0.5) * sx - 0.5,
+                                   (cy + 0.5) * sy - 0.5]
             c["width"], c["height"] = width, height
     return yaml.safe_dump(d, sort_keys=False)
 

@@ -95,3 +95,8 @@ correction:
   max_force: 5.0      # N (a few times the block's friction)
   max_torque: 0.3     # N m
   stale_s: 0.5        # frames older than this are ignored
+  # masks: pixels a camera's correction leaves out (a person, a cable, a screen), per
+  # real camera: rectangles as fractions [u0, v0, u1, v1] of the image, and/or a mask
+  # image (white = compare, black = ignore; a path relative to this file), e.g.
+  #   masks:
+  #     front: {ignore: [[0.0, 0.0, 1.0, 0.1]], image: masks/front.png}
