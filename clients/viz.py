@@ -611,6 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         rec.set_sinks(rr.FileSink(args.save))
     else:
         rec.set_sinks(rr.GrpcServerSink(bind_ip=args.bind, port=args.port))
+        # a viewer cannot connect to the wildcard address: print one it can use locally
         host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
         print(f"realissim-viz: serving on {args.bind}:{args.port}; open it with\n"
               f"  rerun rerun+http://{host}:{args.port}/proxy", flush=True)

@@ -140,7 +140,7 @@ def test_frames_convert_like_numpy():
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("kind", ["l1", "l2", "huber"])
 def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
-    from realissim.twind.correction import _gain_sums, _photometric
+    from realissim.twind.correction import REDUCE_THREADS, _gain_sums, _photometric
 
     rng = np.random.default_rng(7)
     C, npix, huber = 2, 3001, 0.05  # npix not a multiple of the reduction width
@@ -154,7 +154,7 @@ def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
 
     r_w, o_w, m_w = dev(render, wp.vec3), dev(obs, wp.vec3), dev(mask, float)
     ro, rr = (wp.zeros((C, 3), dtype=float, device=device) for _ in "ab")
-    wp.launch(_gain_sums, dim=(C, 1024), device=device, inputs=[r_w, o_w, npix, m_w],
+    wp.launch(_gain_sums, dim=(C, REDUCE_THREADS), device=device, inputs=[r_w, o_w, npix, m_w],
               outputs=[ro, rr])
     rm = render * mask[..., None]
     assert np.allclose(ro.numpy(), (rm * obs).sum(1), rtol=1e-4)
@@ -162,7 +162,7 @@ def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
 
     grad = wp.zeros(C * npix, dtype=wp.vec3, device=device)
     loss = wp.zeros(C, dtype=float, device=device)
-    wp.launch(_photometric, dim=(C, 1024), device=device,
+    wp.launch(_photometric, dim=(C, REDUCE_THREADS), device=device,
               inputs=[r_w, o_w, npix, m_w, wp.array(gain.astype(np.float32), dtype=float,
                                                     device=device),
                       wp.array(weight.astype(np.float32), dtype=float, device=device),

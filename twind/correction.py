@@ -276,7 +276,7 @@ class VisualCorrector:
         # rasterizers must not read their overlap counts back, so they sort a fixed
         # capacity (grown, and the graphs re-captured, when a tick reports an overflow)
         self._use_graphs = self.device.is_cuda if graphs is None else graphs
-        self._fixed = self._use_graphs
+        self._fixed = self._use_graphs  # stays set if a capture fails and graphs go off
         self.r_static = self._rasterizer(max(ns, 1), self.STATIC_CAPACITY_PER_RECORD
                                          * self.C * max(ns, 1))
         self.r_dyn = self._rasterizer(nd, self.DYN_CAPACITY_PER_RECORD * self.C * nd)
@@ -452,7 +452,6 @@ class VisualCorrector:
 
     def _refine_static_ops(self) -> None:
         """A refinement after the robot moved: the static layer is redrawn first."""
-        self.r_static.overflow.zero_()
         self._static_ops()
         self._refine_ops()
 
