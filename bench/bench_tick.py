@@ -40,6 +40,7 @@ def run_backend(backend: str, device: str, ticks: int, scene_name: str) -> dict:
     twin = Twin(scene, backend=backend, device=dev)
     session = open_session("router", listen=[f"tcp/127.0.0.1:{_port()}"])
     server = TwinServer(twin, session, Keys("bench"), scene.physics.rate, backend, dev)
+    server.open()
     phases: dict[str, list[float]] = {}
     total = []
     try:

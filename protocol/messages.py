@@ -16,6 +16,7 @@ import numpy as np
 from .codec import DecodeError, decode, encode
 from .keys import SCHEMA_VERSION
 from .limits import DOF, Q_MAX, Q_MIN
+from .poses import quat_normalize
 
 MODES = ("online", "offline")
 # Joint targets may sit this far outside the datasheet limits (numerical slack
@@ -107,10 +108,11 @@ def check_joint_limits(q: np.ndarray, name: str = "q") -> None:
 
 def _quat(d: dict, name: str, where: str = "") -> np.ndarray:
     q = _arr(d, name, (4,), where=where)
-    n = np.linalg.norm(q)
-    if n < 1e-6:
-        raise ProtocolError(f"{where}field '{name}' is a zero quaternion")
-    return q / n
+    try:
+        # scaled before the norm: 1e200 components must not overflow to a zero quaternion
+        return quat_normalize(q, eps=1e-300)
+    except ValueError as e:
+        raise ProtocolError(f"{where}field '{name}': {e}") from None
 
 
 # ---------------------------------------------------------------- base class

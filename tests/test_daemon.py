@@ -195,4 +195,42 @@ def test_liveliness_token(twin):
     d, s, _, _ = twin
     tokens = [str(r.ok.key_expr) for r in s.liveliness().get(d.keys.alive_all, timeout=3)
               if r.ok is not None]
-    assert d.keys.alive("twind") in tokens
+    mine = [t for t in tokens if t.startswith(f"{d.keys.root}/alive/twind/")]
+    assert len(mine) == 1, tokens  # one twind, its token id unique to the process
+
+
+@pytest.mark.parametrize("pose, why", [
+    ({"pos": [0.5, 0.0, 0.0], "quat": [1e200, 1e200, 0.0, 0.0]}, None),  # huge but valid
+    ({"pos": [50.0, 0.0, 0.0], "quat": [1, 0, 0, 0]}, "outside the scene"),
+    ({"pos": [0.5, 0.0, -3.0], "quat": [1, 0, 0, 0]}, "outside the scene"),
+    ({"pos": [0.5, 0.0, 1e300], "quat": [1, 0, 0, 0]}, "outside the scene"),
+])
+def test_absurd_resets_are_bounded_or_rejected(twin, pose, why):
+    d, s, states, events = twin
+    seq0 = states.wait_for(lambda m: True).seq
+    ans = request(s, d.keys.ctl_reset, {"bodies": {"tblock": pose}})
+    if why is None:
+        # a quaternion of huge components normalises (no overflow to NaN) and is applied
+        assert ans["ok"], ans
+        q = np.asarray(ans["body_quat"][0])
+        assert np.allclose(q, np.array([1, 1, 0, 0]) / np.sqrt(2), atol=1e-9)
+    else:
+        assert ans["ok"] is False and why in ans["reason"], ans
+    st = states.wait_for(lambda m: m.seq > seq0 + 5)
+    assert np.all(np.isfinite(st.bodies.pos)) and np.all(np.isfinite(st.q))
+    assert np.all(st.q <= Q_MAX) and abs(st.bodies.pos[0, 0]) < 2.0
+
+
+def test_second_twind_with_the_same_name_refuses_to_start(daemon):
+    from .conftest import Daemon
+
+    d, _ = daemon
+    second = Daemon("--connect", d.endpoint, twin=d.twin, listen=False)
+    try:
+        second.proc.wait(30)
+    except Exception:
+        second.stop()
+        raise AssertionError("the second twind kept running:\n" + second.output()[-2000:])
+    assert second.proc.returncode == 3, second.output()[-2000:]
+    assert "another twind already serves" in second.output()
+    second.stop()

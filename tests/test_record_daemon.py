@@ -6,6 +6,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 
 from realissim.protocol.messages import RecordRequest, State, Trajectory
 from realissim.twind.dataset import load_recording
@@ -44,11 +45,24 @@ def test_kill9_leaves_readable_recording(tmp_path):
     assert np.ptp(rec.q[:, 0]) > 0.1  # the trajectory is in the recording
 
 
-def test_ctl_record_round_trips_published_states(tmp_path, daemon):
-    d, s = daemon
+@pytest.fixture()
+def record_daemon(tmp_path):
+    """A twind whose ctl/record folder is ``tmp_path``."""
+    d = Daemon("--record-dir", str(tmp_path))
+    s = d.client()
+    try:
+        d.wait_ready(s)
+        yield d, s
+    finally:
+        s.close()
+        assert d.stop() == 0, d.output()[-3000:]
+
+
+def test_ctl_record_round_trips_published_states(tmp_path, record_daemon):
+    d, s = record_daemon
     states = Collector(s, d.keys.state, State.decode)
     path = tmp_path / "demo.mcap"
-    ans = request(s, d.keys.ctl_record, RecordRequest("start", str(path), note="unit test"))
+    ans = request(s, d.keys.ctl_record, RecordRequest("start", "demo.mcap", note="unit test"))
     assert ans["ok"], ans
     s.put(d.keys.cmd_trajectory, Trajectory(_swing(SCENE.robot.q_init), 1.0).encode())
     time.sleep(1.5)
@@ -67,3 +81,29 @@ def test_ctl_record_round_trips_published_states(tmp_path, daemon):
         assert np.array_equal(rec.body_pos[i], m.bodies.pos)
         assert rec.t[i] == m.sim_time
     assert request(s, d.keys.ctl_record, RecordRequest("stop"))["ok"] is False
+
+
+def test_ctl_record_stays_inside_its_folder(tmp_path, record_daemon):
+    d, s = record_daemon
+    outside = tmp_path.parent / f"outside-{d.twin}"
+    (tmp_path / "dangling.mcap").symlink_to(outside / "x.mcap")
+    (tmp_path / "taken.mcap").write_bytes(b"keep")
+    ans = request(s, d.keys.ctl_record, RecordRequest("start", "good.mcap"))
+    assert ans["ok"], ans
+    bad = ["../escape.mcap", str(outside / "abs.mcap"), "a/b.mcap", "..", ".hidden.mcap",
+           "dangling.mcap", "taken.mcap", "nul\x00.mcap"]
+    for path in bad:
+        ans = request(s, d.keys.ctl_record, RecordRequest("start", path))
+        assert ans["ok"] is False and "cannot start" in ans["reason"], (path, ans)
+    # the refused requests left the running recording alone
+    st = request(s, d.keys.ctl_record, RecordRequest("status"))
+    assert st["ok"] and st["recording"] and st["path"].endswith("good.mcap"), st
+    assert request(s, d.keys.ctl_record, RecordRequest("stop"))["ok"]
+    assert not outside.exists()
+    assert (tmp_path / "taken.mcap").read_bytes() == b"keep"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling.mcap", "good.mcap",
+                                                          "taken.mcap"]
+    # a sub-folder name gets a fresh file inside it
+    ans = request(s, d.keys.ctl_record, RecordRequest("start", "session1"))
+    assert ans["ok"] and ans["path"].startswith(str(tmp_path / "session1")), ans
+    assert request(s, d.keys.ctl_record, RecordRequest("stop"))["ok"]

@@ -39,7 +39,7 @@ def _open_router(args):
 
 def cmd_serve(args) -> int:
     """Run the twin daemon until SIGINT/SIGTERM (or --duration)."""
-    from .server import TwinServer
+    from .server import TwinConflict, TwinServer
     from .twin import Twin
 
     try:
@@ -57,22 +57,45 @@ def cmd_serve(args) -> int:
     if not args.no_correction and any(c.real for c in scene.cameras):
         from .correction import VisualCorrector
 
-        twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx,
+        twin.corrector = VisualCorrector(scene, twin.model.mjm, twin.model.idx,
                                          device=args.device)
-    session, listen = _open_router(args)
-    renders = None
+    if args.start_from:
+        from .core import StateFileError
+
+        try:
+            twin.load(args.start_from)
+        except (StateFileError, OSError) as e:
+            print(f"twind: --start-from: {e}", file=sys.stderr)
+            return 2
     if args.renders == "on" or (args.renders == "auto" and args.device == "cuda"):
         from .renders import VirtualCameras
 
-        renders = VirtualCameras(scene, twin.physics.model, twin.physics.idx, args.device)
+        twin.renders = VirtualCameras(scene, twin.model.mjm, twin.model.idx, args.device)
+    lockstep = None
+    if args.lockstep is not None:
+        from .lockstep import Lockstep
+
+        try:
+            lockstep = Lockstep(args.lockstep)
+        except ValueError as e:
+            print(f"twind: --lockstep: {e}", file=sys.stderr)
+            return 2
+    session, listen = _open_router(args)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
-                        record_dir=args.record, lockstep=args.lockstep, renders=renders)
-    _install_signals(server.stop)
-    if args.record:
-        server.start_recording(args.record)
-    log.info("twind serving scene %s (%s) as rs/%s at %g Hz on %s, backend %s, device %s",
-             scene.name, scene.path, args.twin, rate, listen or "config", backend, args.device)
+                        record_dir=args.record or args.record_dir, lockstep=lockstep)
     try:
+        server.open()
+    except TwinConflict as e:
+        print(f"twind: {e}", file=sys.stderr)
+        session.close()
+        return 3
+    _install_signals(server.stop)
+    try:
+        if args.record:
+            server.start_recording()
+        log.info("twind serving scene %s (%s) as rs/%s at %g Hz on %s, backend %s, device %s%s",
+                 scene.name, scene.path, args.twin, rate, listen or "config", backend,
+                 args.device, f", lockstep (lag {args.lockstep:g} s)" if lockstep else "")
         server.run(args.duration)
     finally:
         server.close()
@@ -144,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", metavar="DIR", default=None,
                    help="record from the start into DIR (one MCAP file per recording; "
                    "ctl/record starts new ones there)")
+    s.add_argument("--record-dir", metavar="DIR", default="recordings",
+                   help="the only folder ctl/record may write into (default ./recordings; "
+                   "--record sets it too)")
+    s.add_argument("--start-from", metavar="STATE", default=None,
+                   help="continue from a saved twin state (.npz written by Twin.save / "
+                   "TwinState.save) instead of the scene's initial state")
     add_session_args(s, default_mode="router")
     s.set_defaults(fn=cmd_serve)
 

@@ -1,18 +1,25 @@
-"""twind's Zenoh side: subscribers validate input into an inbox, the tick publishes.
+"""twind's Zenoh side: translate between the wire and the twin, nothing more.
 
 Callbacks run on Zenoh's threads and only validate and enqueue; the tick thread
 drains the inbox at the start of every tick, so the twin is mutated by one thread
-and input can never stall or crash the loop.
+and input can never stall or crash the loop. The tick's output is published and
+fed to the recorder (a sink); pacing against a simulated world is the injected
+``lockstep`` policy. Every Zenoh handle is declared on entering the server's
+``with`` block and undeclared on leaving it.
 """
 
 from __future__ import annotations
 
 import importlib.metadata as md
 import logging
+import os
 import queue
+import re
+import socket
 import threading
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from typing import Any
 
 import zenoh
@@ -33,9 +40,11 @@ from realissim.protocol.messages import (
     reply,
 )
 
+from .lockstep import FreeRun, Lockstep
 from .loop import RateLoop
+from .record_paths import RecordPathError, resolve_record_path
 from .recording import Recorder, RecordingError, new_recording_path
-from .twin import CommandError, Twin
+from .twin import CommandError, TickOutput, Twin
 
 log = logging.getLogger("twind")
 
@@ -47,8 +56,12 @@ def _version(pkg: str) -> str:
         return "not installed"
 
 
+class TwinConflict(RuntimeError):
+    """Another twind already serves this twin name on the same Zenoh network."""
+
+
 class EventLimiter:
-    """At most ``rate`` events per second; the rest are counted and reported later."""
+    """At most ``rate`` events per second (burst ``rate``); the rest are counted."""
 
     def __init__(self, rate: float = 50.0):
         self.rate, self.tokens, self.last, self.suppressed = rate, rate, time.monotonic(), 0
@@ -64,12 +77,18 @@ class EventLimiter:
         return False
 
 
+def instance_id() -> str:
+    """This process's liveliness id: host and pid, as one key chunk."""
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
+
+
 class TwinServer:
-    """Serves one Twin on a Zenoh session at a fixed rate."""
+    """Serves one Twin on a Zenoh session at a fixed rate; use as a context manager."""
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
                  backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
-                 lockstep: float | None = None, renders=None):
+                 lockstep: Lockstep | float | None = None, renders=None):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -79,53 +98,89 @@ class TwinServer:
         self.presence: dict[str, bool] = {}
         self._limiter = EventLimiter()
         self._ev_lock = threading.Lock()
-        self._declared: list[Any] = []
+        self._scope: ExitStack | None = None
         self.last_timing: dict[str, float] = {}
         self.record_dir = record_dir or "recordings"
         self.recorder: Recorder | None = None
-        # lockstep: before each tick wait (up to LOCKSTEP_WAIT_S) until every real camera
-        # has a frame no older than this many seconds of sim time
-        self.lockstep = lockstep
-        self.renders = renders  # VirtualCameras or None
+        if isinstance(lockstep, int | float) and not isinstance(lockstep, bool):
+            lockstep = Lockstep(float(lockstep))
+        self.pacing: Lockstep | FreeRun = lockstep or FreeRun()
+        if renders is not None and twin.renders is None:
+            twin.renders = renders
+        if isinstance(self.pacing, Lockstep) and twin.corrector is not None:
+            use_sim_clock = getattr(twin.corrector, "use_sim_clock", None)
+            if use_sim_clock is not None:
+                use_sim_clock()
+            else:
+                twin.corrector.sim_clock = True
         self._render_pubs: dict[str, Any] = {}
-        if lockstep is not None and twin.corrector is not None:
-            twin.corrector.sim_clock = True
         self._record_frames = False
-        self._declare()
+        self._last_state: bytes | None = None
+        self.ident = instance_id()
 
     # ------------------------------------------------------------ wiring
-    def _declare(self) -> None:
+    def __enter__(self) -> TwinServer:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Refuse to start beside a twind of the same name, then declare every handle."""
+        others = self._other_twinds()
+        if others:
+            raise TwinConflict(f"another twind already serves rs/{self.keys.twin} ({others[0]}); "
+                               "stop it or choose another name with --twin")
         s, k = self.session, self.keys
         cc = zenoh.CongestionControl
-        self.pub_state = s.declare_publisher(k.state, congestion_control=cc.DROP)
-        self.pub_q = s.declare_publisher(k.robot_q, express=True, congestion_control=cc.BLOCK,
-                                         priority=zenoh.Priority.REAL_TIME)
-        self.pub_sync = s.declare_publisher(k.sync, congestion_control=cc.DROP)
-        self.pub_events = s.declare_publisher(k.events, congestion_control=cc.BLOCK)
-        self._declared += [self.pub_state, self.pub_q, self.pub_sync, self.pub_events]
-        self._declared.append(s.declare_subscriber(k.cmd_trajectory, self._on_trajectory))
-        self._declared.append(s.declare_subscriber(k.camera_rgb_all, self._on_frame))
-        self._declared.append(s.declare_subscriber(k.camera_info_all, self._on_camera_info))
-        self._declared.append(s.declare_queryable(k.scene, self._on_scene))
-        self._declared.append(s.declare_queryable(k.info, self._on_info))
-        self._declared.append(s.declare_queryable(k.ctl_reset, self._on_reset))
-        self._declared.append(s.declare_queryable(k.ctl_mode, self._on_mode))
-        self._declared.append(s.declare_queryable(k.ctl_record, self._on_record))
-        self._declared.append(s.liveliness().declare_token(k.alive("twind")))
-        self._declared.append(s.liveliness().declare_subscriber(k.alive_all, self._on_presence,
-                                                                history=True))
+        scope = ExitStack()
+        self._scope = scope
+
+        def declare(handle):
+            scope.callback(_undeclare, handle)
+            return handle
+
+        self.pub_state = declare(s.declare_publisher(k.state, congestion_control=cc.DROP))
+        self.pub_q = declare(s.declare_publisher(k.robot_q, express=True,
+                                                 congestion_control=cc.BLOCK,
+                                                 priority=zenoh.Priority.REAL_TIME))
+        self.pub_sync = declare(s.declare_publisher(k.sync, congestion_control=cc.DROP))
+        self.pub_events = declare(s.declare_publisher(k.events, congestion_control=cc.BLOCK))
+        declare(s.declare_subscriber(k.cmd_trajectory, self._on_trajectory))
+        declare(s.declare_subscriber(k.camera_rgb_all, self._on_frame))
+        declare(s.declare_subscriber(k.camera_info_all, self._on_camera_info))
+        declare(s.declare_queryable(k.scene, self._on_scene))
+        declare(s.declare_queryable(k.info, self._on_info))
+        declare(s.declare_queryable(k.ctl_reset, self._on_reset))
+        declare(s.declare_queryable(k.ctl_mode, self._on_mode))
+        declare(s.declare_queryable(k.ctl_record, self._on_record))
+        declare(s.liveliness().declare_token(k.alive("twind", self.ident)))
+        declare(s.liveliness().declare_subscriber(k.alive_all, self._on_presence, history=True))
+        self._declare = declare
+
+    def _other_twinds(self, timeout: float = 0.3) -> list[str]:
+        try:
+            replies = self.session.liveliness().get(f"{self.keys.root}/alive/twind/*",
+                                                    timeout=timeout)
+            return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        except Exception as e:  # a session without liveliness support: nothing to compare
+            log.debug("liveliness query failed: %s", e)
+            return []
 
     def event(self, kind: str, reason: str, source: str = "", level: str = "info",
               **detail: Any) -> None:
-        """Publish an event and log it (rate-limited so a flood cannot stall anything)."""
-        getattr(log, "warning" if level in ("warning", "error") else "info")(
-            "%s: %s%s", kind, f"[{source}] " if source else "", reason)
+        """Publish an event and log it; both are rate-limited so a flood stalls nothing."""
         with self._ev_lock:
             if not self._limiter.allow():
                 return
             if self._limiter.suppressed:
                 detail["suppressed_before"] = self._limiter.suppressed
                 self._limiter.suppressed = 0
+        getattr(log, "warning" if level in ("warning", "error") else "info")(
+            "%s: %s%s%s", kind, f"[{source}] " if source else "", reason,
+            f" ({detail['suppressed_before']} earlier events suppressed)"
+            if "suppressed_before" in detail else "")
         try:
             self.pub_events.put(Event(kind, reason, source, level, time.time(), detail).encode())
         except Exception as e:  # a closing session must not take the tick down
@@ -137,7 +192,7 @@ class TwinServer:
     def _parse(self, cls: type[Message], sample: zenoh.Sample) -> Any:
         try:
             return cls.decode(sample.payload.to_bytes())
-        except ProtocolError as e:
+        except (ProtocolError, DecodeError, ValueError, TypeError) as e:
             self._reject(str(sample.key_expr), e)
             return None
 
@@ -214,9 +269,6 @@ class TwinServer:
         except Exception as e:
             log.debug("query reply failed: %s", e)
 
-    def _query_body(self, query: zenoh.Query) -> bytes | None:
-        return query.payload.to_bytes() if query.payload is not None else None
-
     def _on_scene(self, query: zenoh.Query) -> None:
         self._answer(query, reply(True, **self.static_scene()))
 
@@ -226,12 +278,12 @@ class TwinServer:
     def _apply_in_tick(self, query: zenoh.Query, cls: type[Message],
                        apply: Callable[[Any], dict]) -> None:
         """Validate a control query, run it in the tick thread, answer with the outcome."""
-        body = self._query_body(query)
         try:
+            body = query.payload.to_bytes() if query.payload is not None else None
             if body is None:
                 raise ProtocolError(f"{cls.KIND}: query needs a msgpack payload")
             req = cls.decode(body)
-        except ProtocolError as e:
+        except (ProtocolError, DecodeError, ValueError, TypeError) as e:
             self._reject(str(query.key_expr), e)
             self._answer(query, reply(False, reason=str(e)))
             return
@@ -245,7 +297,8 @@ class TwinServer:
             except CommandError as e:
                 self._reject(str(query.key_expr), e)
                 result.update(ok=False, reason=str(e))
-            done.set()
+            finally:
+                done.set()
 
         self.inbox.put(job)
         if not done.wait(2.0):
@@ -255,10 +308,9 @@ class TwinServer:
 
     def _on_reset(self, query: zenoh.Query) -> None:
         def apply(req: ResetRequest) -> dict:
+            seq = self.twin.seq  # the last state published before the reset
             self.twin.apply_reset(req)
-            st = self.twin.physics.state()
-            return {"seq": self.twin.seq, "q": st.q[0], "body_pos": st.body_pos[0],
-                    "body_quat": st.body_quat[0]}
+            return {"seq": seq, **self.twin.pose()}
 
         self._apply_in_tick(query, ResetRequest, apply)
 
@@ -282,17 +334,24 @@ class TwinServer:
 
     def start_recording(self, path: str | None = None, note: str = "",
                         with_frames: bool = False) -> dict:
-        """Start a new MCAP file (closing any open one as unlabelled); runs in the tick thread."""
+        """Start a new MCAP file inside the record folder (closing any open one as unlabelled).
+
+        ``path``: a file name (``name.mcap``) or sub-folder name inside the record folder,
+        or empty for a fresh name; anything else is refused before the running
+        recording is touched. Runs in the tick thread.
+        """
+        try:
+            target = resolve_record_path(self.record_dir, path, new_recording_path)
+        except (RecordPathError, RecordingError, OSError) as e:
+            raise CommandError(f"ctl/record: cannot start: {e}") from None
         if self.recorder is not None:
             self.stop_recording(None, "superseded by a new recording")
         try:
-            target = path if path and path.endswith(".mcap") else new_recording_path(
-                path or self.record_dir)
-            st = self.twin.physics.state()
+            pose = self.twin.pose()
             self.recorder = Recorder(target, self.twin.scene, {
                 "operator_note": note, "twin": self.keys.twin, "backend": self.backend,
-                "start_q": st.q[0].tolist(), "start_body_pos": st.body_pos[0].tolist(),
-                "start_body_quat": st.body_quat[0].tolist()},
+                "start_q": pose["q"].tolist(), "start_body_pos": pose["body_pos"].tolist(),
+                "start_body_quat": pose["body_quat"].tolist()},
                 start_time=self.twin.sim_time())
         except (RecordingError, OSError) as e:
             raise CommandError(f"ctl/record: cannot start: {e}") from None
@@ -341,8 +400,9 @@ class TwinServer:
         return {"schema": SCHEMA_VERSION, "twin": self.keys.twin, "scene": self.twin.scene.name,
                 "scene_hash": self.twin.scene.hash, "rate": self.loop.rate,
                 "backend": self.backend, "device": self.device, "mode": self.twin.mode,
-                "seq": self.twin.seq, "uptime_s": time.time() - self.started,
-                "overruns": self.loop.overruns,
+                "seq": self.twin.seq, "sim_time": self.twin.sim_time(),
+                "lockstep": self.pacing.lag, "uptime_s": time.time() - self.started,
+                "overruns": self.loop.overruns, "id": self.ident,
                 "versions": {p: _version(p) for p in ("realissim", "eclipse-zenoh", "mujoco",
                                                        "mujoco-warp", "warp-lang", "numpy")}}
 
@@ -359,77 +419,78 @@ class TwinServer:
                 log.exception("command failed")
                 self.event("error", f"command failed: {type(e).__name__}: {e}", level="error")
 
-    LOCKSTEP_WAIT_S = 5.0
+    def _republish(self) -> None:
+        if self._last_state is not None:
+            self.pub_state.put(self._last_state)
 
-    def _frames_ready(self) -> bool:
-        assert self.lockstep is not None
-        need = self.twin.sim_time() - self.lockstep - 1e-9
-        frames = self.twin.frames
-        return all(c.name in frames and frames[c.name].sim_time >= need
-                   for c in self.twin.scene.cameras if c.real)
+    def _pace(self) -> None:
+        """Lockstep: hold the tick until the simulated world has caught up with the twin."""
+        if isinstance(self.pacing, FreeRun):
+            return
+        ok = self.pacing.wait(lambda: self.twin.frames_ready(self.pacing.lag), self._drain,
+                              self.stop_event, self._republish)
+        if not ok:
+            self.event("warning", f"lockstep: no fresh frames within {self.pacing.timeout:g} s "
+                       f"at sim time {self.twin.sim_time():.3f}; ticking without them",
+                       "twind", "warning")
 
-    def _wait_for_frames(self) -> None:
-        """Lockstep: hold the tick until the stand-in world has caught up with the twin."""
-        end = time.monotonic() + self.LOCKSTEP_WAIT_S
-        while not self.stop_event.is_set():
-            self._drain()
-            if self.twin.mode != "online" or self._frames_ready():
-                return
-            if time.monotonic() > end:
-                self.event("warning", f"lockstep: no fresh frames within "
-                           f"{self.LOCKSTEP_WAIT_S:g} s at sim time {self.twin.sim_time():.3f}; "
-                           "ticking without them", "twind", "warning")
-                return
-            time.sleep(0.002)
+    def publish_initial(self) -> None:
+        """Publish the state before the first tick (seq 0), so a lockstep world sees the clock."""
+        out = self.twin.tick_preview()
+        self._publish(out)
 
     def tick_once(self) -> None:
-        """One tick: drain input, advance the twin, publish."""
-        if self.lockstep is not None:
-            self._wait_for_frames()
-        timing: dict[str, float] = {}
+        """One tick: (lockstep wait), drain input, advance the twin, publish, record."""
+        self._pace()
         t0 = time.perf_counter()
         self._drain()
         t1 = time.perf_counter()
-        out = self.twin.tick(timing)
+        out = self.twin.tick()
         t2 = time.perf_counter()
-        state = out.state.encode()
-        self.pub_q.put(out.robot_q.encode())
-        self.pub_state.put(state)
-        t3 = time.perf_counter()
-        timing.update(inbox=(t1 - t0) * 1e3, publish=(t3 - t2) * 1e3)
-        lp = self.loop
-        wrenches = {n: self.twin.wrench[0, i] for i, n in enumerate(self.twin.body_names)}
-        sync = Sync(out.state.seq, time.time(), lp.period * 1e3, (t3 - t0) * 1e3, timing,
-                    lp.overruns, out.cameras, wrenches).encode()
-        self.pub_sync.put(sync)
+        state, sync = self._publish(out, t0, t1, t2)
         if self.recorder is not None:
             self.recorder.write_state(state, out.state.sim_time)
             self.recorder.write_sync(sync)
-        if self.renders is not None:
-            self._publish_renders(out.state)
-        self.last_timing = timing
+        for w in out.warnings:
+            self.event("warning", w, "twind", "warning")
+        for cam, img in out.renders.items():
+            self._publish_render(cam, img, out)
+        self.last_timing = out.timing
 
-    def _publish_renders(self, state) -> None:
-        due = self.renders.due(state.seq)
-        if not due:
-            return
-        lpos, lquat = self.twin.physics.link_poses()
-        for cam in due:
-            img = self.renders.render(cam, lpos[0], lquat[0])
-            pub = self._render_pubs.get(cam)
-            if pub is None:
-                pub = self.session.declare_publisher(
-                    self.keys.render(cam), congestion_control=zenoh.CongestionControl.DROP)
-                self._render_pubs[cam] = pub
-                self._declared.append(pub)
-            pub.put(CameraFrame.from_image(img, state.seq, time.time(),
-                                           sim_time=state.sim_time,
-                                           state_seq=state.seq).encode())
+    def _publish(self, out: TickOutput, t0: float | None = None, t1: float | None = None,
+                 t2: float | None = None) -> tuple[bytes, bytes]:
+        state = out.state.encode()
+        self.pub_q.put(out.robot_q.encode())
+        self.pub_state.put(state)
+        self._last_state = state
+        t3 = time.perf_counter()
+        timing = out.timing
+        if t0 is not None:
+            timing.update(inbox=(t1 - t0) * 1e3, publish=(t3 - t2) * 1e3)
+        lp = self.loop
+        sync = Sync(out.state.seq, time.time(), lp.period * 1e3,
+                    (t3 - t0) * 1e3 if t0 is not None else 0.0, timing, lp.overruns,
+                    out.cameras, out.wrenches).encode()
+        self.pub_sync.put(sync)
+        return state, sync
+
+    def _publish_render(self, cam: str, img, out: TickOutput) -> None:
+        pub = self._render_pubs.get(cam)
+        if pub is None:
+            pub = self._declare(self.session.declare_publisher(
+                self.keys.render(cam), congestion_control=zenoh.CongestionControl.DROP))
+            self._render_pubs[cam] = pub
+        st = out.state
+        pub.put(CameraFrame.from_image(img, st.seq, time.time(), sim_time=st.sim_time,
+                                       state_seq=st.seq).encode())
 
     def run(self, duration: float | None = None) -> None:
         """Tick at the fixed rate until stopped (signal, ``stop()``) or ``duration`` s."""
+        if self._scope is None:
+            raise RuntimeError("TwinServer.run outside its `with` block (call open() first)")
         self.event("info", f"twind started: scene {self.twin.scene.name}, "
                    f"{self.loop.rate:g} Hz, backend {self.backend}", "twind")
+        self.publish_initial()
         end = None if duration is None else time.perf_counter() + duration
         self.loop.run(self.tick_once, self.stop_event,
                       lambda: end is not None and time.perf_counter() >= end,
@@ -445,15 +506,21 @@ class TwinServer:
 
     def close(self) -> None:
         """Finish any recording, undeclare everything; the caller closes the session."""
+        if self._scope is None:
+            return
         self.event("info", "twind stopping", "twind")
         if self.recorder is not None:
             self.stop_recording(None, "twind stopped")
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._declared.clear()
+        scope, self._scope = self._scope, None
+        self._render_pubs.clear()
+        scope.close()
+
+
+def _undeclare(handle: Any) -> None:
+    try:
+        handle.undeclare()
+    except Exception as e:  # an already closed session has undeclared it
+        log.debug("undeclare failed: %s", e)
 
 
 def parse_payload(payload: bytes) -> Any:
@@ -479,4 +546,4 @@ def request(session: zenoh.Session, key: str, msg: Message | dict | None = None,
     raise TimeoutError(f"no answer from {key} within {timeout} s (is twind running?)")
 
 
-__all__ = ["TwinServer", "request"]
+__all__ = ["TwinConflict", "TwinServer", "request"]

@@ -1,4 +1,14 @@
-"""The active trajectory: q'_desired advances through m waypoints over horizon H."""
+"""The active trajectory of every world: q'_desired advances through m waypoints over horizon H.
+
+Waypoint k is reached at (k + 1) * H / m seconds after the start; between
+waypoints q' is interpolated linearly (the paper moves q' to the next waypoint
+every H/m; interpolating avoids 30 Hz steps in the drive targets). When the
+last waypoint is reached it is held and the trajectory is marked done. A new
+trajectory starts from the q' in force when it arrives.
+
+``TrajectoryBatch`` holds this for N worlds as plain arrays (it is part of the
+saved twin state); ``TrajectoryFollower`` is the one-world view of it.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +16,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from realissim.protocol.limits import DOF
+
+# the arrays that make up a batch, in save order
+FIELDS = ("q_hold", "waypoints", "m", "horizon", "t0", "last_q", "last_index", "last_progress",
+          "last_done")
+
 
 @dataclass
 class TrajectoryPoint:
-    """Where the active trajectory is at one instant."""
+    """Where one world's trajectory is at one instant."""
 
     q_des: np.ndarray
     index: int  # waypoint being approached, -1 when no trajectory ever ran
@@ -17,57 +33,148 @@ class TrajectoryPoint:
     done: bool
 
 
-class TrajectoryFollower:
-    """Holds q'_desired; a new trajectory starts from the q' in force when it arrives.
+@dataclass
+class TrajectoryPoints:
+    """Where every world's trajectory is at one instant (arrays over worlds)."""
 
-    Waypoint k is reached at (k + 1) * H / m seconds after the start; between
-    waypoints q' is interpolated linearly (the paper moves q' to the next waypoint
-    every H/m; interpolating avoids 30 Hz steps in the drive targets). When the
-    last waypoint is reached it is held and the trajectory is marked done.
-    """
+    q_des: np.ndarray  # (N, 7)
+    index: np.ndarray  # (N,) int
+    progress: np.ndarray  # (N,)
+    done: np.ndarray  # (N,) bool
+
+    def world(self, i: int) -> TrajectoryPoint:
+        """The point of world ``i``."""
+        return TrajectoryPoint(self.q_des[i].copy(), int(self.index[i]),
+                               float(self.progress[i]), bool(self.done[i]))
+
+
+class TrajectoryBatch:
+    """The trajectories of N worlds; ``m == 0`` marks a world that holds ``q_hold``."""
+
+    def __init__(self, q_init: np.ndarray, nworld: int = 1, capacity: int = 32):
+        q0 = np.broadcast_to(np.asarray(q_init, np.float64), (nworld, DOF))
+        self.nworld = nworld
+        self.q_hold = q0.copy()
+        self.waypoints = np.zeros((nworld, capacity, DOF + 1))
+        self.m = np.zeros(nworld, np.int64)
+        self.horizon = np.ones(nworld)
+        self.t0 = np.zeros(nworld)
+        self.ids = [""] * nworld
+        self.last_q = q0.copy()
+        self.last_index = np.full(nworld, -1, np.int64)
+        self.last_progress = np.zeros(nworld)
+        self.last_done = np.ones(nworld, bool)
+
+    # ------------------------------------------------------------ commands
+    def start(self, world: int, waypoints: np.ndarray, horizon: float, now: float,
+              ident: str = "") -> None:
+        """Begin a trajectory in ``world`` at sim time ``now`` from its current q'."""
+        w = np.asarray(waypoints, np.float64)
+        if w.ndim != 2 or w.shape[1] != DOF + 1 or len(w) < 1:
+            raise ValueError(f"waypoints must be (m >= 1, {DOF + 1}), got {w.shape}")
+        if len(w) > self.waypoints.shape[1]:
+            grown = np.zeros((self.nworld, len(w), DOF + 1))
+            grown[:, : self.waypoints.shape[1]] = self.waypoints
+            self.waypoints = grown
+        self.q_hold[world] = self.last_q[world]
+        self.waypoints[world, : len(w)] = w
+        self.m[world] = len(w)
+        self.horizon[world] = float(horizon)
+        self.t0[world] = now
+        self.ids[world] = ident
+
+    def hold(self, world: int, q: np.ndarray) -> None:
+        """Cancel ``world``'s trajectory and hold ``q`` (after a reset)."""
+        self.q_hold[world] = q
+        self.m[world] = 0
+        self.last_q[world] = q
+        self.last_index[world] = -1
+        self.last_progress[world] = 0.0
+        self.last_done[world] = True
+
+    # ------------------------------------------------------------ evaluation
+    def at(self, now: np.ndarray) -> TrajectoryPoints:
+        """q'_desired of every world at sim times ``now`` (N,); finished trajectories end."""
+        now = np.broadcast_to(np.asarray(now, np.float64), (self.nworld,))
+        q = self.q_hold.copy()
+        index, progress = self.last_index.copy(), self.last_progress.copy()
+        done = np.ones(self.nworld, bool)
+        act = np.nonzero(self.m > 0)[0]
+        if len(act):
+            m = self.m[act]
+            s = (now[act] - self.t0[act]) / (self.horizon[act] / m)
+            fin = s >= m
+            k = np.where(fin, m - 1, np.maximum(0, np.floor(s)).astype(np.int64))
+            k = np.minimum(k, m - 1)
+            frac = np.clip(s - k, 0.0, 1.0)[:, None]
+            wp = self.waypoints[act]
+            rows = np.arange(len(act))
+            target = wp[rows, k, :DOF]
+            before = wp[rows, np.maximum(k - 1, 0), :DOF]
+            prev = np.where((k == 0)[:, None], self.q_hold[act], before)
+            moving = prev + frac * (target - prev)
+            q[act] = np.where(fin[:, None], target, moving)
+            index[act] = k
+            progress[act] = wp[rows, k, DOF]
+            done[act] = fin
+            ended = act[fin]
+            self.q_hold[ended] = q[ended]
+            self.m[ended] = 0
+        self.last_q, self.last_index, self.last_progress, self.last_done = (
+            q.copy(), index, progress, done)
+        return TrajectoryPoints(q, index.copy(), progress.copy(), done.copy())
+
+    # ------------------------------------------------------------ state
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every field as arrays (for saving); ids as a unicode array."""
+        out = {f: np.array(getattr(self, f)) for f in FIELDS}
+        out["ids"] = np.array(self.ids, dtype=str)
+        return out
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Replace every world from ``arrays`` (as written by :meth:`arrays`)."""
+        n = len(arrays["m"])
+        if n != self.nworld:
+            raise ValueError(f"trajectory state holds {n} worlds, this batch {self.nworld}")
+        for f in FIELDS:
+            setattr(self, f, np.array(arrays[f]))
+        self.ids = [str(s) for s in arrays["ids"]]
+
+    def copy_world(self, src: TrajectoryBatch, i: int, worlds: np.ndarray) -> None:
+        """Copy world ``i`` of ``src`` into ``worlds`` of this batch."""
+        if src.waypoints.shape[1] > self.waypoints.shape[1]:
+            grown = np.zeros((self.nworld, src.waypoints.shape[1], DOF + 1))
+            grown[:, : self.waypoints.shape[1]] = self.waypoints
+            self.waypoints = grown
+        for f in FIELDS:
+            mine, theirs = getattr(self, f), getattr(src, f)
+            if f == "waypoints":
+                mine[worlds] = 0.0
+                mine[worlds, : theirs.shape[1]] = theirs[i]
+            else:
+                mine[worlds] = theirs[i]
+        for j in np.atleast_1d(worlds):
+            self.ids[int(j)] = src.ids[i]
+
+
+class TrajectoryFollower:
+    """One world's trajectory (world 0 of a batch of one)."""
 
     def __init__(self, q_init: np.ndarray):
-        self.q_hold = np.asarray(q_init, np.float64).copy()
-        self.waypoints: np.ndarray | None = None
-        self.horizon = 1.0
-        self.t0 = 0.0
-        self.id = ""
-        self._last = TrajectoryPoint(self.q_hold.copy(), -1, 0.0, True)
+        self.batch = TrajectoryBatch(q_init, 1)
+
+    @property
+    def id(self) -> str:
+        return self.batch.ids[0]
 
     def start(self, waypoints: np.ndarray, horizon: float, now: float, ident: str = "") -> None:
         """Begin a trajectory at sim time ``now`` from the current q'_desired."""
-        self.q_hold = self._last.q_des.copy()
-        self.waypoints = np.asarray(waypoints, np.float64)
-        self.horizon = float(horizon)
-        self.t0 = now
-        self.id = ident
+        self.batch.start(0, waypoints, horizon, now, ident)
 
     def hold(self, q: np.ndarray) -> None:
         """Cancel any trajectory and hold ``q`` (after a reset)."""
-        self.q_hold = np.asarray(q, np.float64).copy()
-        self.waypoints = None
-        self._last = TrajectoryPoint(self.q_hold.copy(), -1, 0.0, True)
+        self.batch.hold(0, q)
 
     def at(self, now: float) -> TrajectoryPoint:
         """q'_desired at sim time ``now``."""
-        w = self.waypoints
-        if w is None:
-            self._last = TrajectoryPoint(self.q_hold.copy(), self._last.index,
-                                         self._last.progress, True)
-            return self._last
-        m = len(w)
-        dt = self.horizon / m
-        s = (now - self.t0) / dt
-        if s >= m:
-            k, q = m - 1, w[-1, :7].copy()
-            done = True
-        else:
-            k = max(0, int(np.floor(s)))
-            frac = min(max(s - k, 0.0), 1.0)
-            prev = self.q_hold if k == 0 else w[k - 1, :7]
-            q = prev + frac * (w[k, :7] - prev)
-            done = False
-        self._last = TrajectoryPoint(q, k, float(w[k, 7]), done)
-        if done:
-            self.q_hold, self.waypoints = q.copy(), None
-        return self._last
+        return self.batch.at(np.array([now])).world(0)

@@ -1,18 +1,22 @@
-"""The twin core: one tick = commands in, correction, physics, trajectory, messages out.
+"""The online twin: world 0 of the batched core, with commands, correction and renders.
 
-It knows nothing of Zenoh: the server hands it validated commands and takes the
-messages it produces, so the same core serves the online daemon and tests.
+One tick = commands applied, correction, ``core.step``, the messages to publish.
+It knows nothing of Zenoh: the server hands it validated commands and publishes
+the ``TickOutput`` it returns, so the same object serves the daemon and tests.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from realissim.protocol.limits import Q_MAX, Q_MIN
 from realissim.protocol.messages import (
     BodyState,
     CameraFrame,
@@ -22,11 +26,13 @@ from realissim.protocol.messages import (
     State,
     Trajectory,
 )
+from realissim.protocol.poses import quat_normalize
 
-from .physics import make_physics
-from .physics.mujoco_backend import quat_rotate
+from .core import Control, TwinModel, TwinState, build, load_state, make_state, step
 from .scene import Scene
-from .trajectory import TrajectoryFollower
+from .trajectory import TrajectoryPoint
+
+log = logging.getLogger(__name__)
 
 
 class Corrector(Protocol):
@@ -36,43 +42,83 @@ class Corrector(Protocol):
         """Return (wrench (B, 6) world frame at each COM, per-camera info for ``sync``)."""
 
 
+class Renders(Protocol):
+    """Virtual cameras rendered from the twin's link poses."""
+
+    def due(self, seq: int) -> list[str]:
+        """Cameras to render after tick ``seq``."""
+
+    def render(self, name: str, link_pos: np.ndarray, link_quat: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 image of camera ``name``."""
+
+
 class CommandError(ValueError):
     """A well-formed command that cannot be applied to this scene (unknown body...)."""
 
 
+# How far outside the ground plane (m) and above it a reset may put a body.
+RESET_MARGIN_M = 0.5
+RESET_MAX_HEIGHT_M = 2.0
+
+
 @dataclass
 class TickOutput:
-    """Messages one tick produced."""
+    """Everything one tick produced for the server to publish and record."""
 
     state: State
     robot_q: RobotQ
     cameras: dict[str, dict] = field(default_factory=dict)  # correction info per camera
+    wrenches: dict[str, np.ndarray] = field(default_factory=dict)  # correction per body
+    timing: dict[str, float] = field(default_factory=dict)  # ms per phase
+    renders: dict[str, np.ndarray] = field(default_factory=dict)  # virtual cameras due
+    warnings: list[str] = field(default_factory=list)  # to publish as events
 
 
 class Twin:
-    """The twin of one scene: physics world 0 is the online twin."""
+    """The online twin: one world of the core, corrected from cameras in online mode."""
 
     def __init__(self, scene: Scene, backend: str = "mujoco", device: str = "cpu",
                  mode: str = "online", corrector: Corrector | None = None,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, renders: Renders | None = None,
+                 model: TwinModel | None = None):
         self.scene = scene
-        self.physics = make_physics(scene, backend, 1, device)
+        self.model = model or build(scene, backend, device)
+        self.state: TwinState = make_state(self.model, 1)
         self.mode = mode
         self.corrector = corrector
+        self.renders = renders
         self.clock = clock
-        self.seq = 0
-        self.traj = TrajectoryFollower(scene.robot.q_init)
-        self.body_names = [b.name for b in scene.bodies]
-        self.wrench = np.zeros((1, len(scene.bodies), 6))
-        self.external = np.zeros((len(scene.bodies), 6))  # user wrench, e.g. tests, held
+        self.body_names = list(self.model.body_names)
+        self.wrench = np.zeros((1, self.model.nbody, 6))  # last correction
+        self.external = np.zeros((self.model.nbody, 6))  # user wrench, e.g. tests, held
         self.frames: dict[str, CameraFrame] = {}
-        self._tip = np.array([0.0, 0.0, scene.robot.tool.tip_offset])
-        self._sim_time = 0.0
+        self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    # ------------------------------------------------------------ read access
+    @property
+    def physics(self):
+        """The physics backend of the online world (read it, do not step it)."""
+        return self.state.physics
+
+    @property
+    def seq(self) -> int:
+        """Number of the last completed tick."""
+        return int(self.state.seq[0])
+
+    def sim_time(self) -> float:
+        """Sim time of the last completed tick."""
+        return float(self.state.times()[0])
+
+    def pose(self) -> dict:
+        """Robot q and body origin poses now (the ``ctl/reset`` answer's fields)."""
+        st = self.physics.state()
+        return {"q": st.q[0].copy(), "body_pos": st.body_pos[0].copy(),
+                "body_quat": st.body_quat[0].copy()}
 
     # ------------------------------------------------------------ commands
     def apply_trajectory(self, t: Trajectory) -> None:
         """Start following a validated trajectory from now."""
-        self.traj.start(t.waypoints, t.horizon, self._sim_time, t.id)
+        self.state.start_trajectory(0, t.waypoints, t.horizon, t.id)
 
     def apply_reset(self, r: ResetRequest) -> None:
         """Teleport bodies and/or the robot; the trajectory is cancelled."""
@@ -80,32 +126,51 @@ class Twin:
         if unknown:
             raise CommandError(f"ctl/reset: unknown body {unknown[0]!r} "
                                f"(scene bodies: {self.body_names})")
-        st = self.physics.state()
-        pos, quat = st.body_pos[0].copy(), st.body_quat[0].copy()
-        q = st.q[0].copy()
+        cur = self.pose()
+        pos, quat, q = cur["body_pos"], cur["body_quat"], cur["q"]
         if r.to_initial:
             pos = np.array([b.init.pos for b in self.scene.bodies]).reshape(pos.shape)
             quat = np.array([b.init.quat for b in self.scene.bodies]).reshape(quat.shape)
             q = self.scene.robot.q_init.copy()
         for name, pose in r.bodies.items():
             k = self.body_names.index(name)
-            pos[k], quat[k] = pose.pos, pose.quat
+            pos[k] = self._check_position(name, pose.pos)
+            try:
+                quat[k] = quat_normalize(pose.quat)
+            except ValueError as e:
+                raise CommandError(f"ctl/reset: bodies.{name}.quat: {e}") from None
         if r.q is not None:
-            q = r.q
-        self.physics.set_state(0, q=q, body_pos=pos, body_quat=quat)
-        self.traj.hold(q)
+            q = np.asarray(r.q, np.float64)
+            if np.any(q < Q_MIN - 1e-9) or np.any(q > Q_MAX + 1e-9):
+                raise CommandError("ctl/reset: q outside the Franka joint limits")
+        self.state.reset_world(0, q=q, body_pos=pos, body_quat=quat)
         self.external[:] = 0.0
+        self._last_good = None
         reset = getattr(self.corrector, "reset", None)
         if reset is not None:
             reset()
+
+    def _check_position(self, name: str, p: np.ndarray) -> np.ndarray:
+        g = self.scene.ground
+        half = np.asarray(g.size, np.float64)  # the plane's half extents about the origin
+        lo = np.array([*(-half - RESET_MARGIN_M), g.z - 0.05])
+        hi = np.array([*(half + RESET_MARGIN_M), g.z + RESET_MAX_HEIGHT_M])
+        p = np.asarray(p, np.float64)
+        if not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
+            raise CommandError(f"ctl/reset: bodies.{name}.pos {p.tolist()} is outside the "
+                               f"scene (x, y, z within {lo.round(3).tolist()} .. "
+                               f"{hi.round(3).tolist()})")
+        return p
 
     def apply_mode(self, m: ModeRequest) -> bool:
         """Switch online/offline; returns True if the mode changed."""
         changed = m.mode != self.mode
         self.mode = m.mode
         if m.mode == "offline":
-            self.frames.clear()
             self.wrench[:] = 0.0
+            reset = getattr(self.corrector, "reset", None)
+            if reset is not None:
+                reset()
         return changed
 
     def apply_frame(self, cam: str, frame: CameraFrame) -> None:
@@ -114,13 +179,34 @@ class Twin:
         if old is None or frame.stamp >= old.stamp:
             self.frames[cam] = frame
 
+    def frames_ready(self, lag: float) -> bool:
+        """Lockstep: every real camera has a frame at most ``lag`` s of sim time behind."""
+        need = self.sim_time() - lag - 1e-9
+        return all(c.name in self.frames and self.frames[c.name].sim_time >= need
+                   for c in self.scene.cameras if c.real)
+
     def set_external_wrench(self, body: str, wrench: np.ndarray) -> None:
         """Hold an external wrench (world frame, at the COM) on ``body`` until reset."""
-        self.external[self.body_names.index(body)] = wrench
+        self.external[self.model.body_index(body)] = wrench
+
+    def save(self, path: str | Path) -> Path:
+        """Write the online world's state to a file (``core.load_state`` reads it)."""
+        return self.state.save(path)
+
+    def load(self, path: str | Path) -> None:
+        """Continue from a saved state (world 0 of the file); the correction starts afresh."""
+        src = load_state(self.model, path)
+        self.state.copy_world(src, 0, [0])
+        self._last_good = None
+        reset = getattr(self.corrector, "reset", None)
+        if reset is not None:
+            reset()
 
     # ------------------------------------------------------------ the tick
-    def tick(self, timing: dict[str, float]) -> TickOutput:
+    def tick(self, timing: dict[str, float] | None = None) -> TickOutput:
         """Advance the twin by one period and return the messages to publish."""
+        timing = {} if timing is None else timing
+        warnings: list[str] = []
         t0 = time.perf_counter()
         cams: dict = {}
         if self.mode == "online" and self.corrector is not None:
@@ -132,25 +218,72 @@ class Twin:
         # q' for this tick is where the trajectory is at the tick's start. (Evaluating at
         # its end would let per-tick trajectories move the robot, but the scripted expert
         # is tuned to this schedule: send trajectories at most every second tick.)
-        point = self.traj.at(self._sim_time)
-        self.physics.step(point.q_des[None], self.wrench + self.external[None])
+        pts = step(self.model, self.state, Control(wrench=self.wrench + self.external[None]))
         t2 = time.perf_counter()
-        st = self.physics.state()
-        self._sim_time = float(st.time[0])
-        lpos, lquat = self.physics.link_poses()
-        b = self.physics.idx.tool_body
-        ee = lpos[0, b] + quat_rotate(lquat[0, b], self._tip)
-        now = self.clock()
-        self.seq += 1
-        state = State(self.seq, self._sim_time, now, self.mode, st.q[0], st.qd[0], point.q_des,
-                      BodyState(self.body_names, st.body_pos[0], st.body_quat[0],
-                                st.body_linvel[0], st.body_angvel[0]),
-                      ee, self.traj.id, point.index, point.progress, point.done)
-        rq = RobotQ(self.seq, now, self._sim_time, st.q[0], self.mode)
+        obs = self.state.observe()
+        if self._unstable(obs):
+            warnings.append(self._recover())
+            obs = self.state.observe()
+        state, rq = self._messages(obs, pts.world(0))
         t3 = time.perf_counter()
+        renders: dict[str, np.ndarray] = {}
+        if self.renders is not None:
+            for cam in self.renders.due(state.seq):
+                renders[cam] = self.renders.render(cam, obs.link_pos[0], obs.link_quat[0])
+        t4 = time.perf_counter()
         timing.update(correct=(t1 - t0) * 1e3, physics=(t2 - t1) * 1e3, state=(t3 - t2) * 1e3)
-        return TickOutput(state, rq, cams)
+        if renders:
+            timing["render"] = (t4 - t3) * 1e3
+        wrenches = {n: self.wrench[0, i].copy() for i, n in enumerate(self.body_names)}
+        return TickOutput(state, rq, cams, wrenches, timing, renders, warnings)
 
-    def sim_time(self) -> float:
-        """Sim time of the last completed tick."""
-        return self._sim_time
+    def tick_preview(self) -> TickOutput:
+        """The messages of the current state without advancing it (the state before tick 1)."""
+        obs = self.state.observe()
+        tr = self.state.traj
+        point = TrajectoryPoint(tr.last_q[0].copy(), int(tr.last_index[0]),
+                                float(tr.last_progress[0]), bool(tr.last_done[0]))
+        state, rq = self._messages(obs, point)
+        return TickOutput(state, rq, wrenches={n: self.wrench[0, i].copy()
+                                               for i, n in enumerate(self.body_names)})
+
+    def _messages(self, obs, point: TrajectoryPoint) -> tuple[State, RobotQ]:
+        now = self.clock()
+        seq, sim_time = self.seq, float(obs.time[0])
+        state = State(seq, sim_time, now, self.mode, obs.q[0], obs.qd[0], point.q_des,
+                      BodyState(self.body_names, obs.body_pos[0], obs.body_quat[0],
+                                obs.body_linvel[0], obs.body_angvel[0]),
+                      obs.ee_pos[0], self.state.traj.ids[0], point.index, point.progress,
+                      point.done)
+        q = obs.q[0]
+        if np.any(q < Q_MIN) or np.any(q > Q_MAX):
+            # contacts can press a joint a little past its limit; the follower must never
+            # be told to go there
+            q = np.clip(q, Q_MIN, Q_MAX)
+        return state, RobotQ(seq, now, sim_time, q, self.mode)
+
+    def _unstable(self, obs) -> bool:
+        bad = bool(self.physics.unstable()[0])
+        finite = (np.isfinite(obs.q[0]).all() and np.isfinite(obs.body_pos[0]).all()
+                  and np.isfinite(obs.body_quat[0]).all())
+        if finite and not bad:
+            self._last_good = (obs.q[0].copy(), obs.body_pos[0].copy(), obs.body_quat[0].copy())
+        return bad or not finite
+
+    def _recover(self) -> str:
+        """Put the world back at its last good pose, at rest (the physics diverged)."""
+        if self._last_good is None:
+            q = self.scene.robot.q_init.copy()
+            pos = np.array([b.init.pos for b in self.scene.bodies])
+            quat = np.array([b.init.quat for b in self.scene.bodies])
+            where = "the scene's initial state"
+        else:
+            q, pos, quat = self._last_good
+            where = "its last good pose, at rest"
+        self.state.reset_world(0, q=q, body_pos=pos, body_quat=quat)
+        self.physics.unstable()  # the recovery itself is not a new instability
+        reset = getattr(self.corrector, "reset", None)
+        if reset is not None:
+            reset()
+        log.warning("physics diverged at tick %d; world restored to %s", self.seq, where)
+        return f"physics diverged at tick {self.seq}; the world was restored to {where}"

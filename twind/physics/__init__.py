@@ -11,14 +11,17 @@ __all__ = ["BACKENDS", "Physics", "TwinState", "make_physics"]
 
 
 def make_physics(scene: Scene, backend: str = "mujoco", nworld: int = 1,
-                 device: str = "cpu") -> Physics:
-    """Build a physics backend by name for ``nworld`` worlds of ``scene``."""
+                 device: str = "cpu", built=None) -> Physics:
+    """Build a physics backend by name for ``nworld`` worlds of ``scene``.
+
+    ``built``: the ``(MjModel, ModelIndex)`` of ``build_model(scene)`` when already made.
+    """
     if backend == "mujoco":
         from .mujoco_backend import MujocoPhysics
 
-        return MujocoPhysics(scene, nworld)
+        return MujocoPhysics(scene, nworld, built=built)
     if backend == "mujoco-warp":
         from .warp_backend import WarpPhysics
 
-        return WarpPhysics(scene, nworld, device=device)
+        return WarpPhysics(scene, nworld, device=device, built=built)
     raise ValueError(f"unknown physics backend {backend!r}; choose one of {list(BACKENDS)}")

@@ -5,7 +5,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import mujoco
 import numpy as np
+
+# The part of MuJoCo's state that, with the model, determines every later step
+# exactly (MuJoCo's integration state less what the tick rewrites or never uses:
+# applied forces are set every tick, no mocap bodies, equality or plugins here).
+# Both backends read and write this same layout, so states move between them.
+EXACT_STATE = int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS
+                  | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_ACT
+                  | mujoco.mjtState.mjSTATE_WARMSTART | mujoco.mjtState.mjSTATE_CTRL)
 
 
 @dataclass
@@ -43,6 +52,9 @@ class Physics(Protocol):
         the body's centre of mass; it is held for the whole tick.
         """
 
+    def times(self) -> np.ndarray:
+        """Sim time of every world (N,)."""
+
     def state(self) -> TwinState:
         """A copy of the current state of every world."""
 
@@ -53,3 +65,9 @@ class Physics(Protocol):
 
     def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """World poses of every model body: positions (N, nbody_model, 3), quats (N, ., 4)."""
+
+    def get_exact(self) -> np.ndarray:
+        """(N, S) float64 exact state of every world, in the ``EXACT_STATE`` layout."""
+
+    def set_exact(self, worlds, rows: np.ndarray) -> None:
+        """Write exact state rows into ``worlds``; stepping continues from there."""

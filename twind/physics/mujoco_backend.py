@@ -5,16 +5,11 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from realissim.protocol.poses import quat_rotate
+
 from ..scene import Scene
-from .base import TwinState
-from .model import build_model
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4), (w, x, y, z)."""
-    w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+from .base import EXACT_STATE, TwinState
+from .model import ModelIndex, build_model
 
 
 class MujocoPhysics:
@@ -22,9 +17,10 @@ class MujocoPhysics:
 
     name = "mujoco"
 
-    def __init__(self, scene: Scene, nworld: int = 1):
+    def __init__(self, scene: Scene, nworld: int = 1,
+                 built: tuple[mujoco.MjModel, ModelIndex] | None = None):
         self.scene = scene
-        self.model, self.idx = build_model(scene)
+        self.model, self.idx = built or build_model(scene)
         self.nworld = nworld
         self.nbody = len(scene.bodies)
         self.substeps = scene.physics.substeps
@@ -36,6 +32,19 @@ class MujocoPhysics:
         self._ipos = self.model.body_ipos[self.idx.body_ids].copy()  # COM in the body frame
         for w in range(nworld):
             self.reset(w)
+        self._warned = self._warning_counts()
+
+    def _warning_counts(self) -> np.ndarray:
+        bad = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+               mujoco.mjtWarning.mjWARN_BADQVEL)
+        return np.array([sum(d.warning[int(k)].number for k in bad) for d in self.datas])
+
+    def unstable(self) -> np.ndarray:
+        """(N,) bool: worlds MuJoCo found unstable (and reset to its defaults) since last asked."""
+        counts = self._warning_counts()
+        out = counts != self._warned
+        self._warned = counts
+        return out
 
     def reset(self, world: int) -> None:
         """Put world ``world`` back at the scene's initial robot q and body poses."""
@@ -63,6 +72,10 @@ class MujocoPhysics:
             for _ in range(self.substeps):
                 mujoco.mj_step(self.model, d)
             mujoco.mj_kinematics(self.model, d)  # link poses of the state after the step
+
+    def times(self) -> np.ndarray:
+        """Sim time of every world (N,)."""
+        return np.array([d.time for d in self.datas])
 
     def state(self) -> TwinState:
         """A copy of the state of every world (shared until the next change: read only)."""
@@ -111,3 +124,27 @@ class MujocoPhysics:
             self._links = (np.stack([d.xpos.copy() for d in self.datas]),
                            np.stack([d.xquat.copy() for d in self.datas]))
         return self._links
+
+    # ------------------------------------------------------------ exact state
+    def exact_size(self) -> int:
+        """Length of one world's exact state vector (see ``base.EXACT_STATE``)."""
+        return int(mujoco.mj_stateSize(self.model, EXACT_STATE))
+
+    def get_exact(self) -> np.ndarray:
+        """(N, S) float64: everything MuJoCo needs to continue each world exactly."""
+        out = np.empty((self.nworld, self.exact_size()))
+        for w, d in enumerate(self.datas):
+            mujoco.mj_getState(self.model, d, out[w], EXACT_STATE)
+        return out
+
+    def set_exact(self, worlds, rows: np.ndarray) -> None:
+        """Write exact state rows (len(worlds), S) into ``worlds`` (continues bit for bit)."""
+        self._state = self._links = None
+        rows = np.atleast_2d(np.asarray(rows, np.float64))
+        for w, row in zip(np.atleast_1d(worlds), rows):
+            d = self.datas[int(w)]
+            mujoco.mj_setState(self.model, d, np.ascontiguousarray(row), EXACT_STATE)
+            d.xfrc_applied[:] = 0.0
+            # derived quantities (link poses) of the restored state; mj_step recomputes all
+            # of them from the integration state, so this does not change what follows
+            mujoco.mj_kinematics(self.model, d)

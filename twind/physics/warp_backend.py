@@ -21,7 +21,7 @@ from realissim.protocol.limits import DOF
 
 from ..scene import Scene
 from .base import TwinState
-from .model import build_model
+from .model import ModelIndex, build_model
 
 # Most contacts one geom pair can produce, by MuJoCo geom type names (mujoco-warp's
 # primitive colliders return at most this many; convex/mesh pairs get a margin).
@@ -137,7 +137,8 @@ class WarpPhysics:
     name = "mujoco-warp"
 
     def __init__(self, scene: Scene, nworld: int = 1, device: str = "cuda",
-                 graph: bool = True, nconmax: int | None = None, njmax: int | None = None):
+                 graph: bool = True, nconmax: int | None = None, njmax: int | None = None,
+                 built: tuple[mujoco.MjModel, ModelIndex] | None = None):
         if isinstance(nworld, bool) or not isinstance(nworld, int | np.integer) or nworld < 1:
             raise ValueError(f"nworld must be a positive integer, got {nworld!r}")
         wp.init()
@@ -146,7 +147,7 @@ class WarpPhysics:
         except (RuntimeError, ValueError) as e:
             raise ValueError(f"device {device!r} is not available to warp: {e}") from None
         self.scene = scene
-        self.model, self.idx = build_model(scene)
+        self.model, self.idx = built or build_model(scene)
         if self.model.nu != DOF:
             raise ValueError(f"model has {self.model.nu} actuators, expected {DOF} arm drives")
         self.nworld = int(nworld)
@@ -322,6 +323,10 @@ class WarpPhysics:
                              f"{self.device}, got {a.dtype.__name__} {tuple(a.shape)} on "
                              f"{a.device}")
 
+    def times(self) -> np.ndarray:
+        """Sim time of every world (N,), kept in float64 on the host."""
+        return self._time.copy()
+
     def state(self) -> TwinState:
         """A copy of the state of every world (one device->host copy, shared with link_poses)."""
         n, b = self.nworld, self.nbody
@@ -366,6 +371,46 @@ class WarpPhysics:
         links = self._fetch()[:, 14 + 13 * self.nbody :].reshape(self.nworld, self._nlink, 7)
         links = links.astype(np.float64)
         return np.ascontiguousarray(links[..., :3]), np.ascontiguousarray(links[..., 3:])
+
+    # ------------------------------------------------------------ exact state
+    def _exact_parts(self) -> list:
+        d = self.data
+        return [d.qpos, d.qvel, d.act, d.qacc_warmstart, d.ctrl]
+
+    def get_exact(self) -> np.ndarray:
+        """(N, S) float64 in MuJoCo's ``EXACT_STATE`` layout: time, qpos, qvel, act,
+        qacc_warmstart, ctrl (the device holds float32)."""
+        parts = [self._time[:, None]]
+        parts += [a.numpy().reshape(self.nworld, -1).astype(np.float64)
+                  for a in self._exact_parts()]
+        return np.concatenate(parts, axis=1)
+
+    def set_exact(self, worlds, rows: np.ndarray) -> None:
+        """Write exact state rows (len(worlds), S) into ``worlds``."""
+        rows = np.atleast_2d(np.asarray(rows, np.float64))
+        worlds = [self._check_world(int(w)) for w in np.atleast_1d(worlds)]
+        m = self.model
+        sizes = [m.nq, m.nv, m.na, m.nv, m.nu]
+        if rows.shape != (len(worlds), 1 + sum(sizes)):
+            raise ValueError(f"exact state rows must be ({len(worlds)}, {1 + sum(sizes)}), "
+                             f"got {rows.shape}")
+        self._host_fresh = False
+        with wp.ScopedDevice(self.device):
+            for w, row in zip(worlds, rows):
+                self._time[w] = row[0]
+                o = 1
+                for arr, n in zip(self._exact_parts(), sizes):
+                    if n:
+                        arr[w].assign(row[o:o + n].astype(np.float32))
+                    o += n
+                self.data.xfrc_applied[w].zero_()
+            mjw.kinematics(self.mjw_model, self.data)
+
+    def unstable(self) -> np.ndarray:
+        """(N,) bool: worlds whose state is no longer finite."""
+        st = self.state()
+        return ~(np.isfinite(st.q).all(1) & np.isfinite(st.body_pos).all((1, 2))
+                 & np.isfinite(st.body_quat).all((1, 2)))
 
     def overflow(self) -> np.ndarray:
         """mujoco-warp's per-world overflow bitmask (``mujoco_warp.OverflowType``); 0 = none."""

@@ -1,0 +1,123 @@
+"""The lockstep contract as protocol/README.md states it, driven by a minimal world client."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from realissim.protocol.keys import Keys
+from realissim.protocol.messages import CameraFrame, ModeRequest, ResetRequest, State, Trajectory
+from realissim.twind.scene import load_scene, with_real_cameras
+from realissim.twind.server import request
+
+from .conftest import Collector, Daemon
+
+W, H = 64, 36
+
+
+def _scene_file(tmp_path) -> str:
+    src = with_real_cameras(load_scene("pusht").source, W, H)
+    path = tmp_path / "small.yaml"
+    path.write_text(src)
+    return str(path)
+
+
+class World:
+    """A lockstep world written from the README: answer each state with one frame per camera
+    stamped with that state's sim_time."""
+
+    def __init__(self, session, keys: Keys, cams: list[str]):
+        self.s, self.keys, self.cams = session, keys, cams
+        self.pubs = {c: session.declare_publisher(keys.camera_rgb(c)) for c in cams}
+        self.seen: list[tuple[int, float]] = []
+        self.img = np.full((H, W, 3), 90, np.uint8)
+        self.sub = session.declare_subscriber(keys.state, self._on_state)
+        self.traj_pub = session.declare_publisher(keys.cmd_trajectory)
+        self.n = 0
+        self.command_at = 10  # after this state, before its frames: a trajectory
+
+    def _on_state(self, sample) -> None:
+        st = State.decode(sample.payload.to_bytes())
+        if self.seen and st.seq <= self.seen[-1][0]:
+            return  # a republished state while the twin waits: answered already
+        self.seen.append((st.seq, st.sim_time))
+        if st.seq == self.command_at:
+            q = np.tile(st.q, (32, 1))
+            q[:, 0] += 0.2 * np.linspace(0, 1, 32)
+            self.traj_pub.put(Trajectory(np.column_stack([q, np.linspace(0, 1, 32)]),
+                                         0.2).encode())
+        for c in self.cams:
+            self.n += 1
+            self.pubs[c].put(CameraFrame.from_image(self.img, self.n, time.time(),
+                                                    sim_time=st.sim_time).encode())
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.traj_pub.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
+
+
+@pytest.mark.parametrize("mode", ["online", "offline"])
+def test_lockstep_world_drives_the_twin_repeatably(tmp_path, mode):
+    """The twin waits for the world's frames in either mode: every tick advances exactly one
+    period, the first tick comes at once (the state before tick 1 is published), and two runs
+    give the same states."""
+    scene = _scene_file(tmp_path)
+    runs = []
+    for _ in range(2):
+        d = Daemon("--scene", scene, "--lockstep", "--mode", mode, "--rate", "240",
+                   "--no-correction")
+        s = d.client()
+        try:
+            cams = [c.name for c in load_scene(scene).cameras if c.real]
+            world = World(s, d.keys, cams)
+            states = Collector(s, d.keys.state, State.decode)
+            t0 = time.monotonic()
+            st = states.wait_for(lambda m: m.seq >= 60, timeout=60)
+            first_tick_s = time.monotonic() - t0
+            world.close()
+            assert first_tick_s < 30, "lockstep handshake stalled"
+            # without the world's frames the twin runs at most `lag` (0.05 s = 12 ticks) ahead
+            # of the newest frame, then holds (free running it would tick 240 times a second)
+            held = max(m.seq for m in states.snapshot())
+            time.sleep(1.0)
+            assert max(m.seq for m in states.snapshot()) <= held + 13
+            seqs = sorted({m.seq: m for m in states.snapshot()}.items())
+            times = np.array([m.sim_time for _, m in seqs if m.seq <= 60])
+            assert np.allclose(np.diff(times), 1 / 240, atol=1e-9), "a tick ran without frames"
+            assert st.mode == mode
+            runs.append({k: (m.sim_time, m.q.copy()) for k, m in seqs if k <= 60})
+            ans = request(s, d.keys.info)
+            assert ans["lockstep"] == pytest.approx(0.05)
+            states.close()
+        finally:
+            s.close()
+            d.stop()
+    common = sorted(set(runs[0]) & set(runs[1]))
+    assert len(common) > 50
+    # the world's trajectory moved the arm, at the same tick in both runs
+    assert np.ptp([runs[0][k][1][0] for k in common]) > 0.01
+    for k in common:
+        assert runs[0][k][0] == runs[1][k][0] and np.array_equal(runs[0][k][1], runs[1][k][1])
+
+
+def test_lockstep_twin_holds_without_frames_and_reset_answers(tmp_path):
+    d = Daemon("--scene", _scene_file(tmp_path), "--lockstep", "--mode", "offline",
+               "--no-correction")
+    s = d.client()
+    try:
+        states = Collector(s, d.keys.state, State.decode)
+        # no world: the twin republishes its state before tick 1 while it waits (up to 5 s)
+        first = states.wait_for(lambda m: True, timeout=30)
+        assert first.seq == 0 and first.sim_time == 0.0
+        ans = request(s, d.keys.ctl_mode, ModeRequest("offline"))
+        assert ans["ok"]
+        ans = request(s, d.keys.ctl_reset, ResetRequest(to_initial=True))
+        assert ans["ok"] and ans["seq"] == 0  # the last state published before the reset
+        states.close()
+    finally:
+        s.close()
+        assert d.stop() == 0
