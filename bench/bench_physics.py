@@ -139,6 +139,35 @@ def bench_warp(scene, n: int, targets: np.ndarray, device: str, warmup: int) -> 
     return res
 
 
+def bench_core(scene, n: int, targets: np.ndarray, device: str, warmup: int) -> dict | None:
+    """Time the twin core's ``step(model, state, control)`` + ``observe()`` on mujoco-warp."""
+    try:
+        from realissim.twind.core import Control, build, make_state, step
+    except ImportError:  # a checkout from before the batched core
+        return None
+    model = build(scene, "mujoco-warp", device)
+    t0 = time.perf_counter()
+    st = make_state(model, n)
+    setup_s = time.perf_counter() - t0
+    ticks = targets.shape[0]
+    sel = np.arange(n) % NVAR
+    qs = [np.ascontiguousarray(targets[i, sel]) for i in range(ticks)]
+    wrench = np.zeros((n, model.nbody, 6))
+    for i in range(warmup):
+        step(model, st, Control(q_des=qs[i % ticks], wrench=wrench))
+        st.observe()
+    tick_ms = []
+    for i in range(ticks):
+        t = time.perf_counter()
+        step(model, st, Control(q_des=qs[i], wrench=wrench))
+        st.observe()
+        tick_ms.append((time.perf_counter() - t) * 1e3)
+    final = st.observe()
+    return {"engine": "core (mujoco-warp)", "device": str(st.physics.device), "nworld": n,
+            "ticks": ticks, "setup_s": setup_s, "tick_ms": _stats(tick_ms),
+            "finite": bool(np.isfinite(final.body_pos).all())}
+
+
 def bench_rollout(scene, n: int, targets: np.ndarray, threads: int) -> dict:
     """Time mujoco.rollout: one call of ``substeps`` steps per tick for all ``n`` worlds."""
     import mujoco
@@ -239,6 +268,9 @@ def main(argv: list[str] | None = None) -> dict:
     for n in worlds:
         r = bench_warp(scene, n, targets, a.device, a.warmup)
         rows.append(r)
+        c = bench_core(scene, n, targets, a.device, a.warmup)
+        if c is not None:
+            rows.append(c)
         if not a.no_rollout:
             rows.append(bench_rollout(scene, n, targets, a.threads))
     for r in rows:
@@ -246,12 +278,14 @@ def main(argv: list[str] | None = None) -> dict:
         r["x_realtime"] = r["ticks_per_s"] * r["nworld"] / rate
     for n in worlds:
         w = [r for r in rows if r["nworld"] == n]
-        if len(w) == 2:
-            w[0]["speedup_vs_rollout"] = w[1]["tick_ms"]["mean"] / w[0]["tick_ms"]["mean"]
+        cpu = [r for r in w if r["engine"] == "mujoco.rollout"]
+        for r in w:
+            if cpu and r is not cpu[0]:
+                r["speedup_vs_rollout"] = cpu[0]["tick_ms"]["mean"] / r["tick_ms"]["mean"]
 
     print(f"\nphysics: {scene.name}, {scene.physics.substeps} substeps per 1/{rate:g} s tick, "
           f"{a.ticks} ticks, {_card(a.device)}")
-    hdr = (f"{'engine':<15}{'device':<18}{'N':>6}{'ms/tick':>10}{'p99':>9}{'step-only':>11}"
+    hdr = (f"{'engine':<20}{'device':<18}{'N':>6}{'ms/tick':>10}{'p99':>9}{'step-only':>11}"
            f"{'ticks/s':>10}{'x real':>10}{'vs CPU':>8}{'GPU MiB':>9}")
     print(hdr)
     print("-" * len(hdr))
@@ -259,7 +293,7 @@ def main(argv: list[str] | None = None) -> dict:
         so = f"{r['step_only_ms']:.2f}" if "step_only_ms" in r else "-"
         sp = f"{r['speedup_vs_rollout']:.2f}" if "speedup_vs_rollout" in r else "-"
         mem = r.get("gpu_mib_free_drop")
-        print(f"{r['engine']:<15}{r['device'][:17]:<18}{r['nworld']:>6}"
+        print(f"{r['engine']:<20}{r['device'][:17]:<18}{r['nworld']:>6}"
               f"{r['tick_ms']['mean']:>10.2f}{r['tick_ms']['p99']:>9.2f}{so:>11}"
               f"{r['ticks_per_s']:>10.1f}{r['x_realtime']:>10.1f}{sp:>8}"
               f"{(f'{mem:.0f}' if mem is not None else '-'):>9}")
