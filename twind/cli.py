@@ -63,8 +63,8 @@ def cmd_serve(args) -> int:
         from .core import StateFileError
 
         try:
-            twin.load(args.start_from)
-        except (StateFileError, OSError) as e:
+            twin.load(args.start_from, args.start_index)
+        except (StateFileError, OSError, IndexError) as e:
             print(f"twind: --start-from: {e}", file=sys.stderr)
             return 2
     if args.renders == "on" or (args.renders == "auto" and args.device == "cuda"):
@@ -172,7 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "--record sets it too)")
     s.add_argument("--start-from", metavar="STATE", default=None,
                    help="continue from a saved twin state (.npz written by Twin.save / "
-                   "TwinState.save) instead of the scene's initial state")
+                   "TwinState.save, twind eval --save-failures) instead of the scene's "
+                   "initial state")
+    s.add_argument("--start-index", type=int, default=0, metavar="K",
+                   help="which world of a multi-state --start-from file (default 0)")
     add_session_args(s, default_mode="router")
     s.set_defaults(fn=cmd_serve)
 
@@ -194,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run the dashboard: a .rrd path to save, or 'serve'")
     dm.set_defaults(fn=lambda a: __import__("realissim.twind.demo",
                                             fromlist=["run_demo"]).run_demo(a))
+
+    from . import eval_cli
+
+    eval_cli.add_parser(sub)
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.set_defaults(fn=cmd_scenes)

@@ -193,10 +193,12 @@ class Twin:
         """Write the online world's state to a file (``core.load_state`` reads it)."""
         return self.state.save(path)
 
-    def load(self, path: str | Path) -> None:
-        """Continue from a saved state (world 0 of the file); the correction starts afresh."""
+    def load(self, path: str | Path, index: int = 0) -> None:
+        """Continue from world ``index`` of a saved state; the correction starts afresh."""
         src = load_state(self.model, path)
-        self.state.copy_world(src, 0, [0])
+        if not 0 <= index < src.nworld:
+            raise IndexError(f"{path} holds {src.nworld} states; index {index} is out of range")
+        self.state.copy_world(src, index, [0])
         self._last_good = None
         reset = getattr(self.corrector, "reset", None)
         if reset is not None:

@@ -1,0 +1,137 @@
+"""Offline evaluation on the batched core: batching changes nothing, holding still never wins,
+failure states come back exactly, reports hold one point per policy."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from realissim.protocol.limits import Q_MAX, Q_MIN
+from realissim.twind.core import build, load_state
+from realissim.twind.eval_cli import load_starts
+from realissim.twind.evaluate import (
+    Chunk,
+    EvalConfig,
+    HoldStill,
+    episodes_for,
+    evaluate,
+    save_failures,
+    wilson,
+)
+from realissim.twind.kinematics import ToolKinematics, polyline
+from realissim.twind.scene import load_scene
+from realissim.twind.twin import Twin
+
+SCENE = load_scene("pusht")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build(SCENE)
+
+
+class Pusher:
+    """A deterministic scripted policy: from each world's first state it plans one push
+    through the block along +y (offset by the world's seed), sent as one 4 s chunk, so the
+    pusher hits the block in every episode (contacts make batching mistakes visible)."""
+
+    period = 10
+
+    def __init__(self, kin):
+        self.kin = kin
+
+    def reset(self, nworld, seeds):
+        self.offsets = [np.random.default_rng(s).uniform(-0.01, 0.01) for s in seeds]
+        self.sent = [False] * nworld
+
+    def act(self, states):
+        out = []
+        for w, s in enumerate(states):
+            if s is None or self.sent[w]:
+                out.append(None)
+                continue
+            self.sent[w] = True
+            bx, by = s.bodies.pos[0, :2] + [self.offsets[w], 0.0]
+            tips = polyline([s.ee_pos, [bx, by - 0.20, 0.06], [bx, by - 0.20, 0.0125],
+                             [bx, by - 0.05, 0.0125]], 48)
+            q = np.clip(self.kin.solve_path(tips, s.q), Q_MIN, Q_MAX)
+            out.append(Chunk(np.column_stack([q, np.linspace(0, 0.5, len(q))]), 4.0, "push"))
+        return out
+
+
+STARTS = [(0.50, 0.05, 0.1), (0.58, -0.06, -0.25), (0.46, 0.10, 0.3)]
+
+
+@pytest.fixture(scope="module")
+def kin(model):
+    return ToolKinematics(model.mjm, model.idx, SCENE.robot.tool.tip_offset)
+
+
+def test_batching_does_not_change_outcomes(model, kin):
+    eps = episodes_for(STARTS, 2, seed=5)
+    cfg = EvalConfig(max_sim_s=4.5, stuck_s=2.0)
+    one = evaluate(model, Pusher(kin), eps, nworld=1, config=cfg)
+    many = evaluate(model, Pusher(kin), eps, nworld=8, config=cfg)
+    assert [o.__dict__ for o in one.outcomes] == [o.__dict__ for o in many.outcomes]
+    assert len(one.failures) == len(many.failures)
+    for a, b in zip(one.failures, many.failures):
+        assert np.array_equal(a, b)
+    # the pushes really moved the blocks: every episode ended elsewhere than it began
+    for o in one.outcomes:
+        x, y, yaw = STARTS[o.start]
+        start_err = np.linalg.norm(np.array([x, y]) - [0.55, 0.10])
+        start_yaw = abs(np.degrees(yaw) - 45.0)
+        assert abs(o.pos_err - start_err) > 0.005 or abs(o.yaw_err_deg - start_yaw) > 1.0, o
+
+
+def test_holding_still_never_succeeds_and_its_stuck_states_reload_exactly(model, tmp_path):
+    eps = episodes_for(STARTS, 1)
+    res = evaluate(model, HoldStill(), eps, nworld=3,
+                   config=EvalConfig(max_sim_s=1.5, stuck_s=0.5))
+    s = res.summary()
+    assert s["success"]["k"] == 0 and s["progress_success"]["k"] == 0
+    assert s["success"]["wilson95"][0] == 0.0 and s["success"]["wilson95"][1] > 0.3
+    assert all(o.stuck for o in res.outcomes) and len(res.failures) == 3
+    path = tmp_path / "failures.npz"
+    assert save_failures(model, res, path) == 3
+    back = load_state(model, path)
+    assert np.array_equal(back.physics.get_exact(), np.array(res.failures))
+    # a twin started from failure state k starts exactly there
+    for k in range(3):
+        twin = Twin(SCENE, mode="offline")
+        twin.load(path, k)
+        assert np.array_equal(twin.physics.get_exact()[0], res.failures[k])
+        first = twin.tick_preview().state
+        assert np.array_equal(first.bodies.pos, back.observe().body_pos[k])
+
+
+def test_wilson_interval():
+    lo, hi = wilson(57, 100)
+    assert lo == pytest.approx(0.472, abs=1e-3) and hi == pytest.approx(0.662, abs=1e-3)
+    assert wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == 1.0
+
+
+def test_shipped_starts_and_cli_report(tmp_path):
+    starts = load_starts("pusht")
+    assert len(starts) == 20
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--policy", "hold",
+                        "--policy", "hold", "--repeats", "1", "--envs", "20",
+                        "--max-sim-s", "0.5", "--out", str(tmp_path), "--no-progress"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert len(doc["policies"]) == 2
+    for p in doc["policies"]:
+        assert p["summary"]["episodes"] == 20 and len(p["outcomes"]) == 20
+        lo, hi = p["summary"]["success"]["wilson95"]
+        assert lo == 0.0 and 0.1 < hi < 0.2
+    assert (tmp_path / "report.png").stat().st_size > 1000
+    bad = tmp_path / "bad.starts"
+    bad.write_text("starts: [[0.5, 0.1]]\n")
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--starts", str(bad)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "starts[0] must be [x, y, yaw_deg]" in r.stderr

@@ -1,0 +1,136 @@
+"""``twind eval``: offline evaluation of policies and checkpoint sweeps on N worlds."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from importlib import resources
+from pathlib import Path
+
+import yaml
+
+STARTS_SUFFIX = ".starts"
+
+
+def load_starts(spec: str) -> list[tuple[float, float, float]]:
+    """Start poses (x, y, yaw rad) from a starts file, or a shipped one by scene name."""
+    import math
+
+    p = Path(spec)
+    if not p.exists():
+        name = spec.removesuffix(STARTS_SUFFIX).removesuffix(".yaml")
+        shipped = resources.files("realissim.twind.scenes") / f"{name}{STARTS_SUFFIX}"
+        if not shipped.is_file():
+            raise FileNotFoundError(f"starts file {spec!r} not found (no file, no shipped "
+                                    f"{name}{STARTS_SUFFIX})")
+        text, where = shipped.read_text(), f"shipped {name}{STARTS_SUFFIX}"
+    else:
+        text, where = p.read_text(), str(p)
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{where}: not valid YAML: {e}") from None
+    rows = doc.get("starts") if isinstance(doc, dict) else None
+    if not isinstance(rows, list) or not rows:
+        raise ValueError(f"{where}: needs a non-empty 'starts' list of [x, y, yaw_deg]")
+    out = []
+    for i, r in enumerate(rows):
+        if not (isinstance(r, list) and len(r) == 3 and all(isinstance(v, int | float)
+                                                            and not isinstance(v, bool)
+                                                            for v in r)):
+            raise ValueError(f"{where}: starts[{i}] must be [x, y, yaw_deg], got {r!r}")
+        out.append((float(r[0]), float(r[1]), math.radians(float(r[2]))))
+    return out
+
+
+def make_policy(spec: str, model, device: str):
+    """A policy from its command-line name: ``hold``, ``expert`` or a checkpoint path."""
+    from .evaluate import HoldStill
+
+    if spec == "hold":
+        return HoldStill(), None
+    if spec == "expert":
+        from realissim.policy.batched import ExpertPolicy
+
+        return ExpertPolicy.from_scene_description(model.scene.describe()), None
+    path = Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(f"policy {spec!r}: not 'hold', 'expert' or a checkpoint file")
+    from realissim.policy.cfm import load_checkpoint_policy
+
+    pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash)
+    step = getattr(pol, "step", None)
+    if step is None:
+        m = re.search(r"(\d+)", path.stem)
+        step = int(m.group(1)) if m else None
+    return pol, step
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    """The ``eval`` subcommand."""
+    e = sub.add_parser("eval", help="evaluate policies offline on N worlds (no Zenoh)",
+                       description="Run every policy on the same seeded episodes (starts x "
+                       "repeats) in batches of --envs worlds; print a table and write "
+                       "report.json and report.png (success vs training step for sweeps).")
+    e.add_argument("--scene", default="pusht.yaml", help="scene file or shipped name")
+    e.add_argument("--policy", "--checkpoint", dest="policies", action="append", default=[],
+                   metavar="SPEC", help="'hold', 'expert' or a checkpoint; repeat for a sweep")
+    e.add_argument("--starts", default="pusht", help="starts file (default: shipped pusht)")
+    e.add_argument("--repeats", type=int, default=3, help="episodes per start (default 3)")
+    e.add_argument("--envs", type=int, default=20, help="worlds stepped together (default 20)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    e.add_argument("--max-sim-s", type=float, default=30.0, help="episode length (sim s)")
+    e.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default="mujoco")
+    e.add_argument("--device", default="cpu", help="warp device of mujoco-warp / the policy")
+    e.add_argument("--out", default="eval-out", help="report folder (default ./eval-out)")
+    e.add_argument("--save-failures", metavar="FILE", default=None,
+                   help="write the states where episodes got stuck (start states for "
+                   "`twind serve --start-from`)")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.set_defaults(fn=cmd_eval)
+    return e
+
+
+def cmd_eval(args) -> int:
+    """Run the evaluation described by ``args``."""
+    from .core import build
+    from .evaluate import EvalConfig, episodes_for, evaluate, save_failures
+    from .report import Entry, table, write_report
+    from .scene import SceneError, load_scene
+
+    if args.repeats < 1 or args.envs < 1 or args.max_sim_s <= 0:
+        print("twind eval: --repeats and --envs must be >= 1, --max-sim-s > 0", file=sys.stderr)
+        return 2
+    try:
+        scene = load_scene(args.scene)
+        starts = load_starts(args.starts)
+    except (SceneError, FileNotFoundError, ValueError) as e:
+        print(f"twind eval: {e}", file=sys.stderr)
+        return 2
+    model = build(scene, args.backend, args.device)
+    episodes = episodes_for(starts, args.repeats, args.seed)
+    cfg = EvalConfig(max_sim_s=args.max_sim_s)
+    entries = []
+    failures = None
+    for spec in args.policies or ["hold"]:
+        try:
+            policy, step = make_policy(spec, model, args.device)
+        except (FileNotFoundError, ValueError, ImportError) as e:
+            print(f"twind eval: {e}", file=sys.stderr)
+            return 2
+        print(f"evaluating {spec}: {len(episodes)} episodes on {args.envs} worlds "
+              f"({args.backend})", file=sys.stderr)
+        res = evaluate(model, policy, episodes, args.envs, cfg,
+                       progress=not args.no_progress and sys.stderr.isatty())
+        entries.append(Entry(spec, step, res))
+        failures = res if failures is None or len(res.failures) > len(failures.failures) \
+            else failures
+    print(table(entries))
+    paths = write_report(entries, args.out)
+    print(f"wrote {paths['json']} and {paths['png']}")
+    if args.save_failures and failures is not None:
+        n = save_failures(model, failures, args.save_failures)
+        print(f"saved {n} stuck states to {args.save_failures}" if n else
+              "no episode got stuck: no failure states saved")
+    return 0

@@ -1,0 +1,290 @@
+"""Offline evaluation: many episodes of a policy on N worlds of the batched core, no Zenoh.
+
+The same core, trajectory following and model as the daemon: episodes start from
+given block poses, a policy is asked for a chunk every ``period`` ticks per world
+(one call for all worlds), and each episode ends when it succeeds (held), when the
+policy's own progress passes ``stop_progress``, or at ``max_sim_s``. Outcomes are
+scored two ways (the paper's): the policy's progress and the ground truth (block
+within ``pos_tol``/``yaw_tol`` of its goal). States where an episode got stuck are
+kept as exact world states, to be saved as start states of later runs.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from realissim.protocol.messages import BodyState, State
+from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
+
+from .core import Control, TwinModel, TwinState, make_state, step
+
+
+@dataclass
+class Chunk:
+    """One command of a policy: m waypoints x (q' (7), progress) over ``horizon`` s."""
+
+    waypoints: np.ndarray
+    horizon: float = 1.0
+    ident: str = ""
+
+
+class Policy(Protocol):
+    """A policy evaluated offline: one call decides for every active world."""
+
+    period: int  # ticks between two calls
+
+    def reset(self, nworld: int, seeds: Sequence[int]) -> None:
+        """New episodes begin in all ``nworld`` worlds (``seeds`` one per world)."""
+
+    def act(self, states: Sequence[State | None]) -> list[Chunk | None]:
+        """A chunk (or None: keep the current one) for each world; None states are inactive."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode to run: a start pose of the block and a seed."""
+
+    start: int  # index into the start list
+    repeat: int
+    seed: int
+    pose: tuple[float, float, float]  # x, y, yaw (rad)
+
+
+@dataclass
+class Outcome:
+    """How one episode ended."""
+
+    start: int
+    repeat: int
+    seed: int
+    success: bool  # ground truth: within tolerance of the goal (held for settle_s)
+    progress_success: bool  # the policy's own progress passed stop_progress
+    sim_time: float
+    pos_err: float  # m, at the end
+    yaw_err_deg: float
+    max_progress: float
+    stuck: bool  # no improvement for stuck_s while far from the goal
+
+
+@dataclass
+class EvalConfig:
+    """Episode limits and success criteria."""
+
+    body: str = "tblock"
+    max_sim_s: float = 30.0
+    pos_tol: float = 0.01
+    yaw_tol_deg: float = 5.0
+    settle_s: float = 0.3
+    stop_progress: float = 0.9
+    stuck_s: float = 8.0  # no improvement of the pose error for this long = stuck
+    stuck_far: float = 0.02  # ... while farther than this (m, pose cost) from the goal
+
+
+@dataclass
+class EvalResult:
+    """Outcomes of all episodes and the states where some got stuck."""
+
+    outcomes: list[Outcome]
+    wall_s: float
+    sim_s: float  # simulated seconds summed over episodes
+    world_ticks: int
+    failures: list[np.ndarray] = field(default_factory=list)  # exact state rows
+    failure_info: list[dict] = field(default_factory=list)
+
+    def summary(self, z: float = 1.96) -> dict:
+        """Success rates with Wilson intervals, overall and per start."""
+        out = {"episodes": len(self.outcomes), "wall_s": self.wall_s,
+               "x_realtime": self.sim_s / max(self.wall_s, 1e-9),
+               "world_ticks_per_s": self.world_ticks / max(self.wall_s, 1e-9)}
+        for key in ("success", "progress_success"):
+            k = sum(getattr(o, key) for o in self.outcomes)
+            out[key] = {"k": k, "n": len(self.outcomes), "rate": k / max(len(self.outcomes), 1),
+                        "wilson95": wilson(k, len(self.outcomes), z)}
+        per: dict[int, list[Outcome]] = {}
+        for o in self.outcomes:
+            per.setdefault(o.start, []).append(o)
+        out["per_start"] = {s: {"k": sum(o.success for o in os_), "n": len(os_),
+                                "k_progress": sum(o.progress_success for o in os_)}
+                            for s, os_ in sorted(per.items())}
+        return out
+
+    def to_json(self) -> dict:
+        """Everything as plain JSON types."""
+        return {"summary": self.summary(), "outcomes": [asdict(o) for o in self.outcomes],
+                "failures": self.failure_info}
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``k`` of ``n``."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def episodes_for(starts: Sequence[Sequence[float]], repeats: int, seed: int = 0) -> list[Episode]:
+    """``repeats`` episodes of each start pose, seeded ``seed + index``."""
+    eps = []
+    for r in range(repeats):
+        for i, p in enumerate(starts):
+            x, y, yaw = (float(v) for v in p)
+            eps.append(Episode(i, r, seed + r * len(starts) + i, (x, y, yaw)))
+    return eps
+
+
+def world_state(model: TwinModel, st: TwinState, obs, pts, w: int) -> State:
+    """The ``State`` message world ``w`` would publish (what policies see)."""
+    return State(int(st.seq[w]), float(obs.time[w]), 0.0, "offline", obs.q[w], obs.qd[w],
+                 pts.q_des[w], BodyState(list(model.body_names), obs.body_pos[w],
+                                         obs.body_quat[w], obs.body_linvel[w],
+                                         obs.body_angvel[w]),
+                 obs.ee_pos[w], st.traj.ids[w], int(pts.index[w]), float(pts.progress[w]),
+                 bool(pts.done[w]))
+
+
+class _Progress:
+    """A one-line progress bar on stderr (episodes done / total, rate)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled, self.t0, self.done = total, enabled, time.perf_counter(), 0
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if self.enabled:
+            dt = time.perf_counter() - self.t0
+            bar = "#" * int(30 * self.done / max(self.total, 1))
+            print(f"\r  [{bar:<30}] {self.done}/{self.total} episodes, {dt:6.1f} s",
+                  end="" if self.done < self.total else "\n", file=sys.stderr, flush=True)
+
+
+def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nworld: int = 8,
+             config: EvalConfig | None = None, progress: bool = False,
+             on_batch: Callable[[int, int], None] | None = None) -> EvalResult:
+    """Run ``episodes`` in batches of ``nworld`` worlds with ``policy``; see the module doc."""
+    cfg = config or EvalConfig()
+    b = model.body_index(cfg.body)
+    body = model.scene.bodies[b]
+    if body.goal is None:
+        raise ValueError(f"body {cfg.body!r} has no goal_pose in the scene")
+    goal = np.array([*body.goal.pos[:2], yaw_from_quat(body.goal.quat)])
+    rho = 0.115  # m per rad: the pose cost weighs 1 rad like 11.5 cm (PushT's block size)
+    ticks_max = int(math.ceil(cfg.max_sim_s / model.dt))
+    settle = int(math.ceil(cfg.settle_s / model.dt))
+    stuck_ticks = int(math.ceil(cfg.stuck_s / model.dt))
+    outcomes: list[Outcome] = []
+    failures, failure_info = [], []
+    bar = _Progress(len(episodes), progress)
+    t_wall = time.perf_counter()
+    world_ticks = 0
+    sim_s = 0.0
+    for b0 in range(0, len(episodes), nworld):
+        batch = list(episodes[b0:b0 + nworld])
+        n = len(batch)
+        st = make_state(model, n)
+        q0 = model.scene.robot.q_init
+        for w, ep in enumerate(batch):
+            pos = np.array([b_.init.pos for b_ in model.scene.bodies])
+            quat = np.array([b_.init.quat for b_ in model.scene.bodies])
+            pos[b] = [ep.pose[0], ep.pose[1], body.init.pos[2]]
+            quat[b] = quat_from_yaw(ep.pose[2])
+            st.reset_world(w, q=q0, body_pos=pos, body_quat=quat)
+        policy.reset(n, [ep.seed for ep in batch])
+        active = np.ones(n, bool)
+        held = np.zeros(n, np.int64)
+        best = np.full(n, np.inf)
+        best_tick = np.zeros(n, np.int64)
+        max_prog = np.zeros(n)
+        stuck = np.zeros(n, bool)
+        ended = [None] * n
+        pts = st.traj.at(st.times())  # the q' in force before the first tick
+        obs = st.observe()
+        for tick in range(ticks_max + 1):
+            pose = np.column_stack([obs.body_pos[:, b, :2],
+                                    [yaw_from_quat(q) for q in obs.body_quat[:, b]]])
+            dp = np.linalg.norm(pose[:, :2] - goal[:2], axis=1)
+            dy = np.abs((pose[:, 2] - goal[2] + np.pi) % (2 * np.pi) - np.pi)
+            within = (dp < cfg.pos_tol) & (dy < math.radians(cfg.yaw_tol_deg))
+            held = np.where(within, held + 1, 0)
+            cost = dp + rho * dy
+            better = cost < best - 1e-3
+            best = np.where(better, cost, best)
+            best_tick = np.where(better, tick, best_tick)
+            max_prog = np.maximum(max_prog, np.where(pts.index >= 0, pts.progress, 0.0))
+            for w in np.nonzero(active)[0]:
+                if not stuck[w] and tick - best_tick[w] >= stuck_ticks and cost[w] > cfg.stuck_far:
+                    stuck[w] = True
+                    failures.append(st.physics.get_exact()[w].copy())
+                    failure_info.append({"start": batch[w].start, "repeat": batch[w].repeat,
+                                         "seed": batch[w].seed, "sim_time": float(obs.time[w]),
+                                         "pose": pose[w].tolist(), "cost": float(cost[w])})
+                done = (held[w] > settle or max_prog[w] > cfg.stop_progress
+                        or tick >= ticks_max)
+                if done:
+                    active[w] = False
+                    ended[w] = Outcome(batch[w].start, batch[w].repeat, batch[w].seed,
+                                       bool(held[w] > settle or within[w]),
+                                       bool(max_prog[w] > cfg.stop_progress),
+                                       float(obs.time[w]), float(dp[w]),
+                                       float(math.degrees(dy[w])), float(max_prog[w]),
+                                       bool(stuck[w]))
+                    sim_s += float(obs.time[w])
+                    bar.update(1)
+            if not active.any():
+                break
+            if tick % max(1, policy.period) == 0:
+                states = [world_state(model, st, obs, pts, w) if active[w] else None
+                          for w in range(n)]
+                for w, c in enumerate(policy.act(states)):
+                    if c is not None and active[w]:
+                        st.start_trajectory(w, c.waypoints, c.horizon, c.ident)
+            pts = step(model, st, Control())
+            obs = st.observe()
+            world_ticks += n
+        outcomes += ended
+        if on_batch is not None:
+            on_batch(b0 + n, len(episodes))
+    return EvalResult(outcomes, time.perf_counter() - t_wall, sim_s, world_ticks,
+                      failures, failure_info)
+
+
+class HoldStill:
+    """A policy that never moves the robot (its success rate must be 0)."""
+
+    period = 30
+
+    def reset(self, nworld: int, seeds: Sequence[int]) -> None:
+        """Nothing to reset."""
+
+    def act(self, states: Sequence[State | None]) -> list[Chunk | None]:
+        """Hold the current q' in every active world."""
+        out: list[Chunk | None] = []
+        for s in states:
+            if s is None:
+                out.append(None)
+                continue
+            w = np.column_stack([np.tile(s.q_des, (32, 1)), np.zeros(32)])
+            out.append(Chunk(w, 1.0, "hold"))
+        return out
+
+
+def save_failures(model: TwinModel, result: EvalResult, path) -> int:
+    """Write the stuck states as one multi-world state file (start states of later runs)."""
+    if not result.failures:
+        return 0
+    st = make_state(model, len(result.failures))
+    st.physics.set_exact(np.arange(len(result.failures)), np.array(result.failures))
+    q = st.physics.state().q
+    for w in range(st.nworld):
+        st.traj.hold(w, q[w])  # the arm holds where it was, no trajectory
+    st.save(path)
+    return len(result.failures)
