@@ -230,7 +230,8 @@ def test_second_twind_with_the_same_name_refuses_to_start(daemon):
         second.proc.wait(30)
     except Exception:
         second.stop()
-        raise AssertionError("the second twind kept running:\n" + second.output()[-2000:])
+        raise AssertionError("the second twind kept running:\n"
+                             + second.output()[-2000:]) from None
     assert second.proc.returncode == 3, second.output()[-2000:]
     assert "another twind already serves" in second.output()
     second.stop()
