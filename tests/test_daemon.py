@@ -225,7 +225,7 @@ def test_second_twind_with_the_same_name_refuses_to_start(daemon):
     from .conftest import Daemon
 
     d, _ = daemon
-    second = Daemon("--connect", d.endpoint, twin=d.twin, listen=False)
+    second = Daemon("--connect", d.endpoint, twin=d.twin)  # its own port, linked to the first
     try:
         second.proc.wait(30)
     except Exception:
