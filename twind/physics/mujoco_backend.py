@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import mujoco
 import numpy as np
 
@@ -17,14 +20,24 @@ class MujocoPhysics:
 
     name = "mujoco"
 
+    # below this many worlds per thread a thread pool costs more than it saves
+    WORLDS_PER_THREAD = 4
+
     def __init__(self, scene: Scene, nworld: int = 1,
-                 built: tuple[mujoco.MjModel, ModelIndex] | None = None):
+                 built: tuple[mujoco.MjModel, ModelIndex] | None = None,
+                 threads: int | None = None):
         self.scene = scene
         self.model, self.idx = built or build_model(scene)
         self.nworld = nworld
         self.nbody = len(scene.bodies)
         self.substeps = scene.physics.substeps
         self.datas = [mujoco.MjData(self.model) for _ in range(nworld)]
+        if threads is None:
+            threads = min(os.cpu_count() or 1, nworld // self.WORLDS_PER_THREAD)
+        self.threads = max(1, int(threads))
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        bounds = np.linspace(0, nworld, self.threads + 1).astype(int)
+        self._ranges = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
         # the tick reads the state twice (the correction, then the published state):
         # it is computed once per change; step/set_state/reset invalidate it
         self._state: TwinState | None = None
@@ -69,9 +82,32 @@ class MujocoPhysics:
             d.xfrc_applied[:] = 0.0
             if wrench is not None:
                 d.xfrc_applied[ids] = wrench[w]
-            for _ in range(self.substeps):
-                mujoco.mj_step(self.model, d)
-            mujoco.mj_kinematics(self.model, d)  # link poses of the state after the step
+        if self._pool is None:
+            for d in self.datas:
+                self._advance(d)
+        else:
+            # worlds are independent and mj_step releases the GIL: the same steps, in parallel
+            list(self._pool.map(self._advance_range, self._ranges))
+
+    def _advance(self, d: mujoco.MjData) -> None:
+        for _ in range(self.substeps):
+            mujoco.mj_step(self.model, d)
+        mujoco.mj_kinematics(self.model, d)  # link poses of the state after the step
+
+    def _advance_range(self, r: range) -> None:
+        for w in r:
+            self._advance(self.datas[w])
+
+    def close(self) -> None:
+        """Stop the worker threads (stepping continues on the calling thread)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __del__(self) -> None:
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False)
 
     def times(self) -> np.ndarray:
         """Sim time of every world (N,)."""
