@@ -160,3 +160,18 @@ def test_load_refuses_another_scene(model, tmp_path):
         load_state(model, tmp_path / "junk.npz")
     back = load_state(model, path)
     assert back.nworld == 2 and np.array_equal(back.physics.get_exact(), st.physics.get_exact())
+
+
+def test_start_many_equals_starting_each_world():
+    rng = np.random.default_rng(1)
+    a, b = TrajectoryBatch(np.zeros(7), 5), TrajectoryBatch(np.zeros(7), 5)
+    wp = np.concatenate([rng.normal(0, 0.2, (3, 40, 7)), np.tile(np.linspace(0, 1, 40),
+                                                                (3, 1))[..., None]], axis=2)
+    worlds, now = np.array([4, 0, 2]), np.array([0.1, 0.2, 0.3])
+    a.start_many(worlds, wp, 0.8, now, "p")
+    for k, w in enumerate(worlds):
+        b.start(int(w), wp[k], 0.8, float(now[k]), "p")
+    for t in np.linspace(0.0, 1.5, 40):
+        pa, pb = a.at(np.full(5, t)), b.at(np.full(5, t))
+        assert np.array_equal(pa.q_des, pb.q_des) and np.array_equal(pa.done, pb.done)
+    assert a.ids == b.ids

@@ -209,10 +209,11 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
         pts = st.traj.at(st.times())  # the q' in force before the first tick
         obs = st.observe()
         for tick in range(ticks_max + 1):
-            pose = np.column_stack([obs.body_pos[:, b, :2],
-                                    [yaw_from_quat(q) for q in obs.body_quat[:, b]]])
-            dp = np.linalg.norm(pose[:, :2] - goal[:2], axis=1)
-            dy = np.abs((pose[:, 2] - goal[2] + np.pi) % (2 * np.pi) - np.pi)
+            bq = obs.body_quat[:, b]
+            yaw = np.arctan2(2 * (bq[:, 0] * bq[:, 3] + bq[:, 1] * bq[:, 2]),
+                             1 - 2 * (bq[:, 2] ** 2 + bq[:, 3] ** 2))
+            dp = np.linalg.norm(obs.body_pos[:, b, :2] - goal[:2], axis=1)
+            dy = np.abs((yaw - goal[2] + np.pi) % (2 * np.pi) - np.pi)
             within = (dp < cfg.pos_tol) & (dy < math.radians(cfg.yaw_tol_deg))
             held = np.where(within, held + 1, 0)
             cost = dp + rho * dy
@@ -220,33 +221,33 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
             best = np.where(better, cost, best)
             best_tick = np.where(better, tick, best_tick)
             max_prog = np.maximum(max_prog, np.where(pts.index >= 0, pts.progress, 0.0))
-            for w in np.nonzero(active)[0]:
-                if not stuck[w] and tick - best_tick[w] >= stuck_ticks and cost[w] > cfg.stuck_far:
+            newly = active & ~stuck & (tick - best_tick >= stuck_ticks) & (cost > cfg.stuck_far)
+            if newly.any():
+                exact = st.physics.get_exact()
+                for w in np.nonzero(newly)[0]:
                     stuck[w] = True
-                    failures.append(st.physics.get_exact()[w].copy())
+                    failures.append(exact[w].copy())
                     failure_info.append({"start": batch[w].start, "repeat": batch[w].repeat,
                                          "seed": batch[w].seed, "sim_time": float(obs.time[w]),
-                                         "pose": pose[w].tolist(), "cost": float(cost[w])})
-                done = (held[w] > settle or max_prog[w] > cfg.stop_progress
-                        or tick >= ticks_max)
-                if done:
-                    active[w] = False
-                    ended[w] = Outcome(batch[w].start, batch[w].repeat, batch[w].seed,
-                                       bool(held[w] > settle or within[w]),
-                                       bool(max_prog[w] > cfg.stop_progress),
-                                       float(obs.time[w]), float(dp[w]),
-                                       float(math.degrees(dy[w])), float(max_prog[w]),
-                                       bool(stuck[w]))
-                    sim_s += float(obs.time[w])
-                    bar.update(1)
+                                         "pose": [*obs.body_pos[w, b, :2].tolist(),
+                                                  float(yaw[w])],
+                                         "cost": float(cost[w])})
+            done = active & ((held > settle) | (max_prog > cfg.stop_progress)
+                             | (tick >= ticks_max))
+            for w in np.nonzero(done)[0]:
+                active[w] = False
+                ended[w] = Outcome(batch[w].start, batch[w].repeat, batch[w].seed,
+                                   bool(held[w] > settle or within[w]),
+                                   bool(max_prog[w] > cfg.stop_progress),
+                                   float(obs.time[w]), float(dp[w]), float(math.degrees(dy[w])),
+                                   float(max_prog[w]), bool(stuck[w]))
+                sim_s += float(obs.time[w])
+            if done.any():
+                bar.update(int(done.sum()))
             if not active.any():
                 break
             if tick % max(1, policy.period) == 0:
-                states = [world_state(model, st, obs, pts, w) if active[w] else None
-                          for w in range(n)]
-                for w, c in enumerate(policy.act(states)):
-                    if c is not None and active[w]:
-                        st.start_trajectory(w, c.waypoints, c.horizon, c.ident)
+                _ask(model, policy, st, obs, pts, active)
             pts = step(model, st, Control())
             obs = st.observe()
             world_ticks += n
@@ -255,6 +256,23 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
             on_batch(b0 + n, len(episodes))
     return EvalResult(outcomes, time.perf_counter() - t_wall, sim_s, world_ticks,
                       failures, failure_info)
+
+
+def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray) -> None:
+    """One policy call for every active world; its chunks start now."""
+    batched = getattr(policy, "act_batch", None)
+    if batched is not None:
+        # array policies (e.g. a network over all worlds) skip the per-world messages
+        worlds, waypoints, horizon = batched(obs, pts, active)
+        if len(worlds):
+            st.traj.start_many(np.asarray(worlds), np.asarray(waypoints), float(horizon),
+                               st.times()[np.asarray(worlds)], "policy")
+        return
+    states = [world_state(model, st, obs, pts, w) if active[w] else None
+              for w in range(st.nworld)]
+    for w, c in enumerate(policy.act(states)):
+        if c is not None and active[w]:
+            st.start_trajectory(w, c.waypoints, c.horizon, c.ident)
 
 
 class HoldStill:

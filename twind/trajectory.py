@@ -83,6 +83,26 @@ class TrajectoryBatch:
         self.t0[world] = now
         self.ids[world] = ident
 
+    def start_many(self, worlds: np.ndarray, waypoints: np.ndarray, horizon: float,
+                   now: np.ndarray, ident: str = "") -> None:
+        """Begin trajectories in ``worlds`` at once: ``waypoints`` (k, m, 8), times ``now`` (k,)."""
+        w = np.asarray(waypoints, np.float64)
+        worlds = np.asarray(worlds, np.int64)
+        if w.ndim != 3 or w.shape[0] != len(worlds) or w.shape[2] != DOF + 1 or w.shape[1] < 1:
+            raise ValueError(f"waypoints must be ({len(worlds)}, m, {DOF + 1}), got {w.shape}")
+        m = w.shape[1]
+        if m > self.waypoints.shape[1]:
+            grown = np.zeros((self.nworld, m, DOF + 1))
+            grown[:, : self.waypoints.shape[1]] = self.waypoints
+            self.waypoints = grown
+        self.q_hold[worlds] = self.last_q[worlds]
+        self.waypoints[worlds, :m] = w
+        self.m[worlds] = m
+        self.horizon[worlds] = float(horizon)
+        self.t0[worlds] = np.broadcast_to(np.asarray(now, np.float64), (len(worlds),))
+        for k in worlds:
+            self.ids[int(k)] = ident
+
     def hold(self, world: int, q: np.ndarray) -> None:
         """Cancel ``world``'s trajectory and hold ``q`` (after a reset)."""
         self.q_hold[world] = q
