@@ -455,6 +455,7 @@ class ResetRequest(Message):
     bodies: dict[str, BodyPose] = field(default_factory=dict)
     q: np.ndarray | None = None
     to_initial: bool = False
+    start: int | None = None  # index of a start state the daemon was given (--start-from)
 
     def to_wire(self) -> dict:
         d: dict[str, Any] = {"bodies": {k: {"pos": np.asarray(b.pos, np.float64),
@@ -463,6 +464,8 @@ class ResetRequest(Message):
                              "to_initial": self.to_initial}
         if self.q is not None:
             d["q"] = np.asarray(self.q, np.float64)
+        if self.start is not None:
+            d["start"] = int(self.start)
         return d
 
     @classmethod
@@ -480,7 +483,12 @@ class ResetRequest(Message):
         if d.get("q") is not None:
             q = _arr(d, "q", (DOF,))
             check_joint_limits(q)
-        return cls(bodies, q, bool(d.get("to_initial", False)))
+        start = None
+        if d.get("start") is not None:
+            start = _int(d, "start", lo=0)
+            if d.get("to_initial"):
+                raise ProtocolError("ctl/reset: 'start' and 'to_initial' exclude each other")
+        return cls(bodies, q, bool(d.get("to_initial", False)), start)
 
 
 @dataclass

@@ -135,3 +135,35 @@ def test_shipped_starts_and_cli_report(tmp_path):
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--starts", str(bad)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "starts[0] must be [x, y, yaw_deg]" in r.stderr
+
+
+def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path):
+    from realissim.protocol.messages import ResetRequest, State
+    from realissim.twind.server import request
+
+    from .conftest import Collector, Daemon
+
+    res = evaluate(model, HoldStill(), episodes_for(STARTS, 1), nworld=3,
+                   config=EvalConfig(max_sim_s=1.0, stuck_s=0.3))
+    path = tmp_path / "failures.npz"
+    assert save_failures(model, res, path) == 3
+    saved = load_state(model, path).observe()
+    d = Daemon("--start-from", str(path), "--start-index", "2", "--mode", "offline")
+    s = d.client()
+    try:
+        states = Collector(s, d.keys.state, State.decode)
+        first = min(states.wait_for(lambda m: True, timeout=60) and states.snapshot(),
+                    key=lambda m: m.seq)
+        # offline, nothing acts on the block: it rests where it was saved (settling by µm)
+        assert np.abs(first.bodies.pos - saved.body_pos[2]).max() < 1e-4
+        ans = request(s, d.keys.ctl_reset, ResetRequest(start=1))
+        assert ans["ok"], ans
+        assert ans["seq"] >= first.seq  # seq goes on
+        assert np.array_equal(np.asarray(ans["body_pos"]), saved.body_pos[1])
+        assert np.array_equal(np.asarray(ans["q"]), saved.q[1])
+        bad = request(s, d.keys.ctl_reset, ResetRequest(start=7))
+        assert bad["ok"] is False and "out of range" in bad["reason"]
+        states.close()
+    finally:
+        s.close()
+        assert d.stop() == 0, d.output()[-2000:]

@@ -93,6 +93,7 @@ class Twin:
         self.external = np.zeros((self.model.nbody, 6))  # user wrench, e.g. tests, held
         self.frames: dict[str, CameraFrame] = {}
         self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.starts: TwinState | None = None  # saved states ctl/reset can return to
 
     # ------------------------------------------------------------ read access
     @property
@@ -126,8 +127,13 @@ class Twin:
         if unknown:
             raise CommandError(f"ctl/reset: unknown body {unknown[0]!r} "
                                f"(scene bodies: {self.body_names})")
+        if r.start is not None:
+            self._reset_to_start(r.start)
         cur = self.pose()
         pos, quat, q = cur["body_pos"], cur["body_quat"], cur["q"]
+        if r.start is not None and not r.bodies and r.q is None:
+            self._after_teleport()
+            return  # exactly the saved state, bit for bit
         if r.to_initial:
             pos = np.array([b.init.pos for b in self.scene.bodies]).reshape(pos.shape)
             quat = np.array([b.init.quat for b in self.scene.bodies]).reshape(quat.shape)
@@ -144,11 +150,30 @@ class Twin:
             if np.any(q < Q_MIN - 1e-9) or np.any(q > Q_MAX + 1e-9):
                 raise CommandError("ctl/reset: q outside the Franka joint limits")
         self.state.reset_world(0, q=q, body_pos=pos, body_quat=quat)
+        self._after_teleport()
+
+    def _after_teleport(self) -> None:
         self.external[:] = 0.0
         self._last_good = None
         reset = getattr(self.corrector, "reset", None)
         if reset is not None:
             reset()
+
+    def _reset_to_start(self, k: int) -> None:
+        if self.starts is None:
+            raise CommandError("ctl/reset: 'start' needs start states (twind serve --start-from)")
+        if not 0 <= k < self.starts.nworld:
+            raise CommandError(f"ctl/reset: start {k} out of range: {self.starts.nworld} "
+                               "start states were loaded")
+        # the saved physics state exactly, except that sim time and seq go on (clients and
+        # lockstep worlds rely on both increasing)
+        seq, now = self.state.seq[0], self.sim_time()
+        self.state.copy_world(self.starts, k, [0])
+        row = self.physics.get_exact()[0]
+        row[0] = now
+        self.physics.set_exact([0], row[None])
+        self.state.seq[0] = seq
+        self.state.traj.hold(0, self.physics.state().q[0])
 
     def _check_position(self, name: str, p: np.ndarray) -> np.ndarray:
         g = self.scene.ground
@@ -194,15 +219,15 @@ class Twin:
         return self.state.save(path)
 
     def load(self, path: str | Path, index: int = 0) -> None:
-        """Continue from world ``index`` of a saved state; the correction starts afresh."""
+        """Continue from world ``index`` of a saved state file, which stays loaded as the start
+        states ``ctl/reset {start: k}`` returns to; the correction starts afresh."""
         src = load_state(self.model, path)
         if not 0 <= index < src.nworld:
             raise IndexError(f"{path} holds {src.nworld} states; index {index} is out of range")
+        self.starts = src
         self.state.copy_world(src, index, [0])
-        self._last_good = None
-        reset = getattr(self.corrector, "reset", None)
-        if reset is not None:
-            reset()
+        self.state.seq[0] = 0  # a new run: the first state published is seq 0
+        self._after_teleport()
 
     # ------------------------------------------------------------ the tick
     def tick(self, timing: dict[str, float] | None = None) -> TickOutput:
