@@ -1,0 +1,214 @@
+"""The bridge: the twin's ``state`` (and chosen camera frames) re-published as ROS 2 topics
+in rmw_zenoh's key layout on the same Zenoh session, announced by liveliness tokens."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from realissim.protocol.keys import Keys, check_name
+from realissim.protocol.messages import CameraFrame, ProtocolError, State
+
+from . import cdr
+from .rmw_zenoh import (
+    BEST_EFFORT,
+    DEFAULT_QOS,
+    SENSOR_QOS,
+    TF_QOS,
+    Node,
+    Qos,
+    check_node_name,
+    encode_attachment,
+    gid_of,
+    resolve_topic,
+    topic_key,
+)
+
+log = logging.getLogger("realissim.ros2")
+IMAGE_SOURCES = ("render", "camera")
+LOG_EVERY_S = 5.0  # at most one rejection line per source in this time
+
+
+@dataclass(frozen=True)
+class ImageSource:
+    """A twin image stream: ``render/<cam>`` (virtual render) or ``camera/<name>`` (real frames)."""
+
+    kind: str
+    name: str
+
+    @classmethod
+    def parse(cls, text: str) -> ImageSource:
+        kind, _, name = text.strip().partition("/")
+        if kind not in IMAGE_SOURCES or not name:
+            raise ValueError(f"image source {text!r} must be render/<cam> or camera/<name>")
+        return cls(kind, check_name(name, "camera"))
+
+    def key(self, keys: Keys) -> str:
+        return keys.render(self.name) if self.kind == "render" else keys.camera_rgb(self.name)
+
+    @property
+    def topic(self) -> str:
+        """Topic name relative to the node's namespace."""
+        return f"{self.kind}/{self.name}/image_raw"
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """What the bridge publishes and under which ROS names."""
+
+    domain: int = 0
+    namespace: str = "/"
+    node: str = "realissim"
+    images: tuple[ImageSource, ...] = ()
+    world_frame: str = "world"
+    frame_prefix: str = ""
+    joint_states_topic: str = "joint_states"
+    tf_topic: str = "/tf"
+
+    def __post_init__(self) -> None:
+        if not 0 <= int(self.domain) <= 232:
+            raise ValueError(f"ROS domain id {self.domain} must be in 0..232")
+        check_node_name(self.node)
+        resolve_topic(self.namespace, self.joint_states_topic)
+        if not self.world_frame:
+            raise ValueError("the world frame name must not be empty")
+
+
+class Rejections:
+    """Counts rejected inputs per source and logs them, one line per source per LOG_EVERY_S."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self._last_log: dict[str, tuple[float, int]] = {}
+        self._lock = threading.Lock()
+
+    def add(self, source: str, reason: str) -> None:
+        with self._lock:
+            n = self.counts[source] = self.counts.get(source, 0) + 1
+            last_t, last_n = self._last_log.get(source, (-LOG_EVERY_S, 0))
+            now = time.monotonic()
+            if now - last_t < LOG_EVERY_S:
+                return
+            self._last_log[source] = (now, n)
+        more = f" ({n - last_n - 1} more since the last line)" if n - last_n > 1 else ""
+        log.warning("rejected %s: %s%s", source, reason, more)
+
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
+
+
+@dataclass
+class RosPublisher:
+    """One ROS topic: a Zenoh publisher on its rmw_zenoh key and its liveliness token."""
+
+    topic: str
+    ros_type: str
+    key: str
+    token_key: str
+    publisher: zenoh.Publisher
+    token: zenoh.LivelinessToken
+    gid: bytes
+    seq: int = 0
+    sent: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def put(self, payload: bytes) -> None:
+        """Publish one CDR payload with the attachment rmw_zenoh subscribers require."""
+        with self.lock:
+            self.seq += 1  # rmw_zenoh numbers a publisher's samples from 1
+            att = encode_attachment(self.seq, time.time_ns(), self.gid)
+            self.publisher.put(payload, attachment=att)
+            self.sent += 1
+
+    def undeclare(self) -> None:
+        self.token.undeclare()
+        self.publisher.undeclare()
+
+
+class Bridge:
+    """Declares the ROS node, its publishers and the twin subscriptions; ``close`` undoes it."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, config: BridgeConfig):
+        self.config = config
+        self.keys = keys
+        self.rejections = Rejections()
+        self.states = 0
+        self._session = session
+        self._next_entity = 1
+        self._closed = False
+        self.node = Node(config.domain, str(session.info.zid()), 0, config.namespace, config.node)
+        self.node_token = session.liveliness().declare_token(self.node.token())
+        self.publishers: list[RosPublisher] = []
+        self.subscribers: list[zenoh.Subscriber] = []
+        try:
+            self.joint_states = self._publisher(config.joint_states_topic, cdr.JOINT_STATE,
+                                                DEFAULT_QOS)
+            self.tf = self._publisher(config.tf_topic, cdr.TF_MESSAGE, TF_QOS)
+            self._subscribe(keys.state, self._on_state)
+            for src in config.images:
+                pub = self._publisher(src.topic, cdr.IMAGE, SENSOR_QOS)
+                self._subscribe(src.key(keys), self._on_frame(src, pub))
+        except Exception:
+            self.close()
+            raise
+
+    def _publisher(self, name: str, ros_type: str, qos: Qos) -> RosPublisher:
+        topic = resolve_topic(self.config.namespace, name)
+        thash = cdr.type_hash(ros_type)
+        key = topic_key(self.config.domain, topic, ros_type, thash)
+        token_key = self.node.publisher_token(self._next_entity, topic, ros_type, thash, qos)
+        self._next_entity += 1
+        reliability = (zenoh.Reliability.BEST_EFFORT if qos.reliability == BEST_EFFORT
+                       else zenoh.Reliability.RELIABLE)
+        # rmw_zenoh drops rather than blocks for keep-last history; so does the bridge
+        pub = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                              reliability=reliability)
+        token = self._session.liveliness().declare_token(token_key)
+        rp = RosPublisher(topic, ros_type, key, token_key, pub, token, gid_of(token_key))
+        self.publishers.append(rp)
+        log.info("publishing %s [%s] on %s", topic, ros_type, key)
+        return rp
+
+    def _subscribe(self, key: str, handler: Callable[[bytes], None]) -> None:
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                handler(sample.payload.to_bytes())
+            except ProtocolError as e:
+                self.rejections.add(key, str(e))
+            except Exception as e:  # noqa: BLE001 - a message no check foresaw must not stop the bridge
+                self.rejections.add(key, f"{type(e).__name__}: {e}")
+
+        self.subscribers.append(self._session.declare_subscriber(key, cb))
+
+    def _on_state(self, payload: bytes) -> None:
+        state = State.decode(payload)
+        js = cdr.joint_state(state)
+        tf = cdr.tf_message(state, self.config.world_frame, self.config.frame_prefix)
+        self.joint_states.put(js)
+        self.tf.put(tf)
+        self.states += 1
+
+    def _on_frame(self, src: ImageSource, pub: RosPublisher) -> Callable[[bytes], None]:
+        frame_id = self.config.frame_prefix + src.name
+
+        def handle(payload: bytes) -> None:
+            pub.put(cdr.image(CameraFrame.decode(payload), frame_id))
+
+        return handle
+
+    def close(self) -> None:
+        """Undeclare subscribers, publishers and tokens (the ROS graph sees the node leave)."""
+        if self._closed:
+            return
+        self._closed = True
+        for s in self.subscribers:
+            s.undeclare()
+        for p in self.publishers:
+            p.undeclare()
+        self.node_token.undeclare()
