@@ -15,7 +15,7 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-from realissim.clients.ros2 import cdr  # noqa: E402
+from realissim.clients.ros2 import cdr, xxh3  # noqa: E402
 from realissim.clients.ros2.bridge import ImageSource  # noqa: E402
 from realissim.clients.ros2.main import main as bridge_main  # noqa: E402
 from realissim.clients.ros2.rmw_zenoh import (  # noqa: E402
@@ -139,7 +139,24 @@ def test_attachment_of_a_talker_sample():
             decode_attachment(bad)
     with pytest.raises(RmwZenohError):
         encode_attachment(1, 2, b"short")
-    assert gid_of(TALKER_CHATTER) == gid_of(TALKER_CHATTER) != gid_of(LISTENER_CHATTER)
+    assert gid_of(TALKER_CHATTER) == gid  # rmw_zenoh's GID: XXH3-128 of the publisher's token
+
+
+def test_xxh3_128_matches_the_reference():
+    # rmw_zenoh 0.10.6 (ROS 2 Lyrical) image publisher token and the GID in its samples
+    lyrical = ("@ros2_lv/77/1b98790c445491809533e78cc3304fd5/0/10/MP/%/%/cam2image/%lyrg%image_raw/"
+               "sensor_msgs::msg::dds_::Image_/" + JAZZY_HASHES["sensor_msgs/msg/Image"]
+               + "/::2,10:,:,:,,/backends:cpu:")
+    assert xxh3.gid(lyrical).hex() == "3d71c655915d7801d6885bcb18590281"
+    # every branch (17-128, 129-240, long with a full block) against libxxhash 0.8.2
+    for n, want in ((17, "179272f73d236ec07f057db358c45b68"),
+                    (100, "1ec03ef0a50bb229f36695fd16ef95da"),
+                    (241, "026d1c4295cde802a1a2b8bc61cba11d"),
+                    (1100, "86363ee010fed7fa03e5115df973bfe4")):
+        lo, hi = xxh3.xxh3_128(bytes(i % 256 for i in range(n)))
+        assert (lo.to_bytes(8, "little") + hi.to_bytes(8, "little")).hex() == want, n
+    with pytest.raises(ValueError):
+        xxh3.xxh3_128(b"0123456789abcdef")
 
 
 def test_cdr_payload_of_a_talker_sample():

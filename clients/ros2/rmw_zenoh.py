@@ -13,18 +13,19 @@ samples captured from Jazzy's demo nodes (rmw_zenoh_cpp 0.2.13):
   with every value equal to rmw_zenoh's default left empty (defaults: reliable, volatile
   since 0.2.3, keep-last 42, infinite durations, automatic liveliness)
 * attachment: zenoh-ext serialization of ``(int64 sequence number, int64 source timestamp
-  in ns, 16 bytes of publisher GID)``; 0.2.0-0.2.3 put a string label before each field
-  and are not supported.
+  in ns, 16 bytes of publisher GID)``, the GID being XXH3-128 of the publisher's token;
+  0.2.0-0.2.3 put a string label before each field and are not supported.
 """
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass
 
 import zenoh
 from zenoh.ext import Int64, ZDeserializeError, z_deserialize, z_serialize
+
+from . import xxh3
 
 ADMIN_SPACE = "@ros2_lv"
 NODE, PUBLISHER, SUBSCRIPTION, SERVICE, CLIENT = "NN", "MP", "MS", "SS", "SC"
@@ -169,9 +170,8 @@ class Node:
 
 
 def gid_of(token: str) -> bytes:
-    """A 16-byte publisher GID derived from its token (rmw_zenoh uses XXH3-128 of the token;
-    receivers only carry it in message info, so any stable unique hash serves)."""
-    return hashlib.blake2b(token.encode(), digest_size=GID_SIZE).digest()
+    """The 16-byte GID rmw_zenoh gives the entity of ``token`` (XXH3-128 of the token)."""
+    return xxh3.gid(token)
 
 
 def encode_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
