@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("rosbags")
 
 from realissim.clients.ros2 import cdr, xxh3  # noqa: E402
-from realissim.clients.ros2.bridge import ImageSource  # noqa: E402
+from realissim.clients.ros2.config import ImageSource  # noqa: E402
 from realissim.clients.ros2.main import main as bridge_main  # noqa: E402
 from realissim.clients.ros2.rmw_zenoh import (  # noqa: E402
     BEST_EFFORT,
@@ -189,6 +189,15 @@ def test_bad_options_fail_before_connecting(capsys):
                  ["--namespace", "lab"]):
         assert bridge_main(argv + ["--connect", "tcp/127.0.0.1:1"]) == 2
         assert "realissim-ros2:" in capsys.readouterr().err
+
+
+def test_missing_rosbags_is_reported_before_connecting():
+    code = ("import sys; sys.modules['rosbags'] = None\n"
+            "from realissim.clients.ros2.main import main\n"
+            "sys.exit(main(['--connect', 'tcp/127.0.0.1:1']))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "pip install 'realissim[ros2]'" in p.stderr
 
 
 # ---------------------------------------------------------------- a real twind and bridge

@@ -11,10 +11,11 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from realissim.protocol.keys import Keys, check_name
+from realissim.protocol.keys import Keys
 from realissim.protocol.messages import CameraFrame, ProtocolError, State
 
 from . import cdr
+from .config import BridgeConfig, ImageSource
 from .rmw_zenoh import (
     BEST_EFFORT,
     DEFAULT_QOS,
@@ -22,7 +23,6 @@ from .rmw_zenoh import (
     TF_QOS,
     Node,
     Qos,
-    check_node_name,
     encode_attachment,
     gid_of,
     resolve_topic,
@@ -30,53 +30,7 @@ from .rmw_zenoh import (
 )
 
 log = logging.getLogger("realissim.ros2")
-IMAGE_SOURCES = ("render", "camera")
 LOG_EVERY_S = 5.0  # at most one rejection line per source in this time
-
-
-@dataclass(frozen=True)
-class ImageSource:
-    """A twin image stream: ``render/<cam>`` (virtual render) or ``camera/<name>`` (real frames)."""
-
-    kind: str
-    name: str
-
-    @classmethod
-    def parse(cls, text: str) -> ImageSource:
-        kind, _, name = text.strip().partition("/")
-        if kind not in IMAGE_SOURCES or not name:
-            raise ValueError(f"image source {text!r} must be render/<cam> or camera/<name>")
-        return cls(kind, check_name(name, "camera"))
-
-    def key(self, keys: Keys) -> str:
-        return keys.render(self.name) if self.kind == "render" else keys.camera_rgb(self.name)
-
-    @property
-    def topic(self) -> str:
-        """Topic name relative to the node's namespace."""
-        return f"{self.kind}/{self.name}/image_raw"
-
-
-@dataclass(frozen=True)
-class BridgeConfig:
-    """What the bridge publishes and under which ROS names."""
-
-    domain: int = 0
-    namespace: str = "/"
-    node: str = "realissim"
-    images: tuple[ImageSource, ...] = ()
-    world_frame: str = "world"
-    frame_prefix: str = ""
-    joint_states_topic: str = "joint_states"
-    tf_topic: str = "/tf"
-
-    def __post_init__(self) -> None:
-        if not 0 <= int(self.domain) <= 232:
-            raise ValueError(f"ROS domain id {self.domain} must be in 0..232")
-        check_node_name(self.node)
-        resolve_topic(self.namespace, self.joint_states_topic)
-        if not self.world_frame:
-            raise ValueError("the world frame name must not be empty")
 
 
 class Rejections:

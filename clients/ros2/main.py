@@ -23,7 +23,7 @@ import threading
 from realissim.protocol.keys import Keys
 from realissim.protocol.session import add_session_args, session_from_args
 
-from .bridge import Bridge, BridgeConfig, ImageSource
+from .config import BridgeConfig, ImageSource
 from .rmw_zenoh import RmwZenohError
 
 log = logging.getLogger("realissim.ros2")
@@ -85,6 +85,12 @@ def main(argv: list[str] | None = None) -> int:
         keys = Keys(args.twin)
     except (ValueError, RmwZenohError) as e:
         print(f"realissim-ros2: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        from .bridge import Bridge
+    except ImportError as e:  # rosbags is the optional extra [ros2]
+        print(f"realissim-ros2: {e}; install it with pip install 'realissim[ros2]'",
+              file=sys.stderr)
         return EXIT_USAGE
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
