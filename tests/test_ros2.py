@@ -299,33 +299,24 @@ def test_joint_states_and_tf_are_the_twins_state(twin_and_bridge):
         with lock:
             states[(t.sec, t.nanosec)] = st
 
-    sub = s.declare_subscriber(d.keys.state, on_state)
-    js = Raw(s, _key("/joint_states", cdr.JOINT_STATE))
-    tf = Raw(s, _key("/tf", cdr.TF_MESSAGE))
-    try:
-        js_items = js.wait(20)
-        tf_items = tf.wait(20)
-        time.sleep(0.2)
-    finally:
-        for x in (sub, js.sub, tf.sub):
-            x.undeclare()
-    matched = 0
-    for _, payload, _ in js_items:
+    def joint_state_matches(payload: bytes) -> bool:
         m = cdr.deserialize(payload, cdr.JOINT_STATE)
         assert m.name == [f"panda_joint{i}" for i in range(1, 8)]
-        st = states.get((m.header.stamp.sec, m.header.stamp.nanosec))
+        with lock:
+            st = states.get((m.header.stamp.sec, m.header.stamp.nanosec))
         if st is None:
-            continue  # published before this test subscribed to state
+            return False  # a state this test missed (state is sent with congestion DROP)
         np.testing.assert_array_equal(m.position, st.q)
         np.testing.assert_array_equal(m.velocity, st.qd)
-        matched += 1
-    assert matched >= 10
-    matched = 0
-    for _, payload, _ in tf_items:
+        return True
+
+    def tf_matches(payload: bytes) -> bool:
         m = cdr.deserialize(payload, cdr.TF_MESSAGE)
-        st = states.get((m.transforms[0].header.stamp.sec, m.transforms[0].header.stamp.nanosec))
+        with lock:
+            st = states.get((m.transforms[0].header.stamp.sec,
+                             m.transforms[0].header.stamp.nanosec))
         if st is None:
-            continue
+            return False
         frames = {t.child_frame_id: t for t in m.transforms}
         assert set(frames) == set(st.bodies.names) | {"ee"}
         assert all(t.header.frame_id == "world" for t in m.transforms)
@@ -335,8 +326,24 @@ def test_joint_states_and_tf_are_the_twins_state(twin_and_bridge):
             np.testing.assert_array_equal([rot.w, rot.x, rot.y, rot.z], st.bodies.quat[i])
         ee = frames["ee"].transform.translation
         np.testing.assert_array_equal([ee.x, ee.y, ee.z], st.ee_pos)
-        matched += 1
-    assert matched >= 10
+        return True
+
+    sub = s.declare_subscriber(d.keys.state, on_state)
+    js = Raw(s, _key("/joint_states", cdr.JOINT_STATE))
+    tf = Raw(s, _key("/tf", cdr.TF_MESSAGE))
+    try:
+        end = time.monotonic() + 60
+        while True:
+            js_items, tf_items = js.wait(1), tf.wait(1)
+            js_ok = sum(joint_state_matches(p) for _, p, _ in js_items)
+            tf_ok = sum(tf_matches(p) for _, p, _ in tf_items)
+            if (js_ok >= 10 and tf_ok >= 10) or time.monotonic() > end:
+                break
+            time.sleep(0.2)
+    finally:
+        for x in (sub, js.sub, tf.sub):
+            x.undeclare()
+    assert js_ok >= 10 and tf_ok >= 10, (js_ok, tf_ok, len(js_items), len(states))
     # the attachment rmw_zenoh subscribers require: numbered samples of one publisher gid
     by_topic = {parse_token(t).topic: t for t in tokens if "/MP/" in t}
     for items, topic in ((js_items, "/joint_states"), (tf_items, "/tf")):
