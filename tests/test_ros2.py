@@ -369,7 +369,23 @@ def test_camera_frames_become_images(twin_and_bridge):
     assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1_765_000_000, 500_000_000)
     assert m.header.frame_id == "rostest"
     np.testing.assert_array_equal(np.asarray(m.data).reshape(4, 6, 3), rgb)
-    assert decode_attachment(att)[0] == 1
+    first_seq = decode_attachment(att)[0]
+    # a JPEG frame (real cameras may send them) arrives decoded, as rgb8
+    import cv2
+
+    ok, jpg = cv2.imencode(".jpg", np.ascontiguousarray(np.tile(rgb, (4, 4, 1))[:, :, ::-1]))
+    assert ok
+    jframe = CameraFrame(8, 1_765_000_001.0, 24, 16, jpg.tobytes(), "jpeg")
+    img = Raw(s, _key("/camera/rostest/image_raw", cdr.IMAGE))
+    try:
+        s.put(d.keys.camera_rgb("rostest"), jframe.encode())
+        (_, payload, att), = img.wait(1)
+    finally:
+        img.sub.undeclare()
+    m = cdr.deserialize(payload, cdr.IMAGE)
+    assert (m.height, m.width, m.encoding, m.step) == (16, 24, "rgb8", 72)
+    np.testing.assert_array_equal(np.asarray(m.data).reshape(16, 24, 3), jframe.image())
+    assert decode_attachment(att)[0] == first_seq + 1
 
 
 def test_bridge_survives_malformed_input(twin_and_bridge):
