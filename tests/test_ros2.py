@@ -200,6 +200,15 @@ def test_missing_rosbags_is_reported_before_connecting():
     assert "pip install 'realissim[ros2]'" in p.stderr
 
 
+def test_bridge_imports_the_protocol_not_the_daemon():
+    code = ("import sys, realissim.clients.ros2.main, realissim.clients.ros2.bridge\n"
+            "print([m for m in sys.modules if m.startswith('realissim.twind')\n"
+            "       or m in ('mujoco', 'warp', 'torch')])")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]"
+
+
 # ---------------------------------------------------------------- a real twind and bridge
 class Raw:
     """Every sample on a key: (key, payload, attachment)."""
