@@ -186,7 +186,7 @@ def test_stamps_and_names():
 
 def test_bad_options_fail_before_connecting(capsys):
     for argv in (["--images", "nope"], ["--node-name", "3d"], ["--domain", "500"],
-                 ["--namespace", "lab"]):
+                 ["--namespace", "lab"], ["--tf-topic", "/t f"]):
         assert bridge_main(argv + ["--connect", "tcp/127.0.0.1:1"]) == 2
         assert "realissim-ros2:" in capsys.readouterr().err
 

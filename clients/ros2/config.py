@@ -51,6 +51,7 @@ class BridgeConfig:
         if not 0 <= int(self.domain) <= 232:
             raise ValueError(f"ROS domain id {self.domain} must be in 0..232")
         check_node_name(self.node)
-        resolve_topic(self.namespace, self.joint_states_topic)
+        for name in (self.joint_states_topic, self.tf_topic, *(i.topic for i in self.images)):
+            resolve_topic(self.namespace, name)
         if not self.world_frame:
             raise ValueError("the world frame name must not be empty")

@@ -68,7 +68,8 @@ def domain_from(value: int | None) -> int:
 
 def config_from_args(args: argparse.Namespace) -> BridgeConfig:
     """BridgeConfig from the command line (ValueError names the bad option)."""
-    images = tuple(ImageSource.parse(s) for arg in args.images for s in arg.split(",") if s)
+    images = tuple(dict.fromkeys(ImageSource.parse(s) for arg in args.images
+                                 for s in arg.split(",") if s))
     return BridgeConfig(domain=domain_from(args.domain), namespace=args.namespace,
                         node=args.node_name, images=images, world_frame=args.world_frame,
                         frame_prefix=args.frame_prefix,
