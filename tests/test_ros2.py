@@ -34,7 +34,8 @@ from realissim.clients.ros2.rmw_zenoh import (  # noqa: E402
     resolve_topic,
     topic_key,
 )
-from realissim.protocol.messages import CameraFrame, State  # noqa: E402
+from realissim.protocol.messages import CameraFrame, CameraInfo, State  # noqa: E402
+from realissim.protocol.poses import quat_to_matrix  # noqa: E402
 
 from .conftest import Daemon  # noqa: E402
 
@@ -62,6 +63,8 @@ JAZZY_HASHES = {
     "sensor_msgs/msg/Image":
         "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47",
     "tf2_msgs/msg/TFMessage": TF_HASH,
+    "sensor_msgs/msg/CameraInfo":
+        "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275",
     "std_msgs/msg/String": STRING_HASH,
 }
 
@@ -263,7 +266,7 @@ def twin_and_bridge(tmp_path_factory):
             [sys.executable, "-m", "realissim.clients.ros2.main", "--connect", d.endpoint,
              "--twin", d.twin, "--images", "camera/rostest", "--images", "render/top", "-v"],
             stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        tokens = _wait_tokens(s, 4, proc, log_path)
+        tokens = _wait_tokens(s, 6, proc, log_path)  # the node and 5 publishers
         yield d, s, proc, tokens, log_path
     finally:
         if proc is not None and proc.poll() is None:
@@ -287,6 +290,7 @@ def test_bridge_announces_a_node_and_its_publishers(twin_and_bridge):
     pubs = {t.topic: t for t in parsed if t.kind == "MP"}
     want = {"/joint_states": "sensor_msgs/msg/JointState", "/tf": "tf2_msgs/msg/TFMessage",
             "/camera/rostest/image_raw": "sensor_msgs/msg/Image",
+            "/camera/rostest/camera_info": "sensor_msgs/msg/CameraInfo",
             "/render/top/image_raw": "sensor_msgs/msg/Image"}
     assert set(pubs) == set(want)
     for topic, ros_type in want.items():
@@ -327,7 +331,7 @@ def test_joint_states_and_tf_are_the_twins_state(twin_and_bridge):
         if st is None:
             return False
         frames = {t.child_frame_id: t for t in m.transforms}
-        assert set(frames) == set(st.bodies.names) | {"ee"}
+        assert set(frames) - {"rostest"} == set(st.bodies.names) | {"ee"}
         assert all(t.header.frame_id == "world" for t in m.transforms)
         for i, name in enumerate(st.bodies.names):
             tr, rot = frames[name].transform.translation, frames[name].transform.rotation
@@ -395,6 +399,50 @@ def test_camera_frames_become_images(twin_and_bridge):
     assert (m.height, m.width, m.encoding, m.step) == (16, 24, "rgb8", 72)
     np.testing.assert_array_equal(np.asarray(m.data).reshape(16, 24, 3), jframe.image())
     assert decode_attachment(att)[0] == first_seq + 1
+
+
+def test_camera_info_goes_with_images_and_places_the_camera_in_tf(twin_and_bridge):
+    d, s, _, _, _ = twin_and_bridge
+    K = np.array([[60.0, 0, 3.5], [0, 61.0, 2.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(np.array([0.2, -0.9, 0.3, 0.1]))
+    T[:3, 3] = [1.2, -0.3, 0.7]
+    s.put(d.keys.camera_info("rostest"), CameraInfo(8, 6, K, T).encode())
+    info = Raw(s, _key("/camera/rostest/camera_info", cdr.CAMERA_INFO))
+    tf = Raw(s, _key("/tf", cdr.TF_MESSAGE))
+    frame = CameraFrame.from_image(np.full((6, 8, 3), 9, np.uint8), 9, 1_765_000_002.25)
+    try:
+        end = time.monotonic() + 30
+        while not info.items and time.monotonic() < end:  # until the info has arrived
+            s.put(d.keys.camera_rgb("rostest"), frame.encode())
+            time.sleep(0.2)
+        (_, payload, _), *_ = info.wait(1)
+
+        def placed(items) -> bool:
+            return any("rostest" in {t.child_frame_id for t in
+                                     cdr.deserialize(p, cdr.TF_MESSAGE).transforms}
+                       for _, p, _ in items)
+
+        while not placed(tf.items) and time.monotonic() < end:
+            time.sleep(0.1)
+        tf_items = tf.wait(1)
+    finally:
+        info.sub.undeclare()
+        tf.sub.undeclare()
+    m = cdr.deserialize(payload, cdr.CAMERA_INFO)
+    assert (m.width, m.height, m.header.frame_id, m.distortion_model) == (8, 6, "rostest",
+                                                                         "plumb_bob")
+    assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1_765_000_002, 250_000_000)
+    np.testing.assert_array_equal(np.asarray(m.k).reshape(3, 3), K)
+    np.testing.assert_array_equal(np.asarray(m.p).reshape(3, 4)[:, :3], K)
+    assert placed(tf_items)
+    cam = next(t for _, p, _ in tf_items for t in cdr.deserialize(p, cdr.TF_MESSAGE).transforms
+               if t.child_frame_id == "rostest")
+    tr, q = cam.transform.translation, cam.transform.rotation
+    np.testing.assert_allclose([tr.x, tr.y, tr.z], T[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix(np.array([q.w, q.x, q.y, q.z])), T[:3, :3],
+                               atol=1e-9)
+    assert cam.header.frame_id == "world"
 
 
 def test_bridge_survives_malformed_input(twin_and_bridge):

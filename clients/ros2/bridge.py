@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import CameraFrame, ProtocolError, State
+from realissim.protocol.messages import CameraFrame, CameraInfo, ProtocolError, State
 
 from . import cdr
 from .config import BridgeConfig, ImageSource
@@ -100,6 +100,8 @@ class Bridge:
         self.node_token = session.liveliness().declare_token(self.node.token())
         self.publishers: list[RosPublisher] = []
         self.subscribers: list[zenoh.Subscriber] = []
+        self._infos: dict[str, CameraInfo] = {}  # newest camera/<name>/info per camera
+        self._infos_lock = threading.Lock()
         try:
             self.joint_states = self._publisher(config.joint_states_topic, cdr.JOINT_STATE,
                                                 DEFAULT_QOS)
@@ -107,7 +109,11 @@ class Bridge:
             self._subscribe(keys.state, self._on_state)
             for src in config.images:
                 pub = self._publisher(src.topic, cdr.IMAGE, SENSOR_QOS)
-                self._subscribe(src.key(keys), self._on_frame(src, pub))
+                info_pub = None
+                if src.has_info:
+                    info_pub = self._publisher(src.info_topic, cdr.CAMERA_INFO, SENSOR_QOS)
+                    self._subscribe(src.info_key(keys), self._on_info(src.name))
+                self._subscribe(src.key(keys), self._on_frame(src, pub, info_pub))
         except Exception:
             self.close()
             raise
@@ -142,17 +148,37 @@ class Bridge:
 
     def _on_state(self, payload: bytes) -> None:
         state = State.decode(payload)
+        with self._infos_lock:
+            cameras = {name: info.T_world_cam for name, info in self._infos.items()}
         js = cdr.joint_state(state)
-        tf = cdr.tf_message(state, self.config.world_frame, self.config.frame_prefix)
+        tf = cdr.tf_message(state, self.config.world_frame, self.config.frame_prefix, cameras)
         self.joint_states.put(js)
         self.tf.put(tf)
         self.states += 1
 
-    def _on_frame(self, src: ImageSource, pub: RosPublisher) -> Callable[[bytes], None]:
+    def _on_info(self, name: str) -> Callable[[bytes], None]:
+        def handle(payload: bytes) -> None:
+            info = CameraInfo.decode(payload)
+            with self._infos_lock:
+                self._infos[name] = info
+
+        return handle
+
+    def _on_frame(self, src: ImageSource, pub: RosPublisher,
+                  info_pub: RosPublisher | None) -> Callable[[bytes], None]:
         frame_id = self.config.frame_prefix + src.name
 
         def handle(payload: bytes) -> None:
-            pub.put(cdr.image(CameraFrame.decode(payload), frame_id))
+            frame = CameraFrame.decode(payload)
+            pub.put(cdr.image(frame, frame_id))
+            with self._infos_lock:
+                info = self._infos.get(src.name)
+            # camera_info goes with each image, same stamp, as ROS image pipelines pair them
+            if info_pub is not None and info is not None:
+                if (info.width, info.height) != (frame.width, frame.height):
+                    raise ValueError(f"frame is {frame.width}x{frame.height} but camera info "
+                                     f"says {info.width}x{info.height}")
+                info_pub.put(cdr.camera_info(info, frame.stamp, frame_id))
 
         return handle
 

@@ -8,11 +8,13 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from realissim.protocol.limits import DOF
-from realissim.protocol.messages import CameraFrame, State
+from realissim.protocol.messages import CameraFrame, CameraInfo, State
+from realissim.protocol.poses import matrix_to_quat
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 IMAGE = "sensor_msgs/msg/Image"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 JOINT_NAMES = [f"panda_joint{i}" for i in range(1, DOF + 1)]
 EE_FRAME = "ee"
 
@@ -27,6 +29,8 @@ Transform = _T["geometry_msgs/msg/Transform"]
 Vector3 = _T["geometry_msgs/msg/Vector3"]
 Quaternion = _T["geometry_msgs/msg/Quaternion"]
 Image = _T[IMAGE]
+RosCameraInfo = _T[CAMERA_INFO]
+RegionOfInterest = _T["sensor_msgs/msg/RegionOfInterest"]
 _EMPTY = np.zeros(0, np.float64)
 
 
@@ -72,13 +76,17 @@ def _transform(t: Time, parent: str, child: str, pos: np.ndarray, quat_wxyz: np.
                             rotation=Quaternion(x=x, y=y, z=z, w=w)))
 
 
-def tf_message(state: State, world: str = "world", prefix: str = "") -> bytes:
-    """tf2_msgs/TFMessage: world -> each body's origin frame and world -> the pusher tip."""
+def tf_message(state: State, world: str = "world", prefix: str = "",
+               cameras: dict[str, np.ndarray] | None = None) -> bytes:
+    """tf2_msgs/TFMessage: world -> each body's origin frame, world -> the pusher tip and
+    world -> each camera of ``cameras`` (name -> camera-to-world 4x4, OpenCV axes)."""
     t = stamp(state.wall_time)
     b = state.bodies
     tfs = [_transform(t, world, prefix + name, b.pos[i], b.quat[i])
            for i, name in enumerate(b.names)]
     tfs.append(_transform(t, world, prefix + EE_FRAME, state.ee_pos, np.array([1.0, 0, 0, 0])))
+    for name, T in (cameras or {}).items():
+        tfs.append(_transform(t, world, prefix + name, T[:3, 3], matrix_to_quat(T[:3, :3])))
     return serialize(TFMessage(transforms=tfs), TF_MESSAGE)
 
 
@@ -89,3 +97,16 @@ def image(frame: CameraFrame, frame_id: str) -> bytes:
     msg = Image(header=Header(stamp=stamp(frame.stamp), frame_id=frame_id), height=frame.height,
                 width=frame.width, encoding="rgb8", is_bigendian=0, step=frame.width * 3, data=data)
     return serialize(msg, IMAGE)
+
+
+def camera_info(info: CameraInfo, t: float, frame_id: str) -> bytes:
+    """sensor_msgs/CameraInfo of a pinhole camera (no distortion: the protocol carries none),
+    stamped ``t`` so image pipelines pair it with the image of the same stamp."""
+    K = np.asarray(info.K, np.float64)
+    P = np.hstack([K, np.zeros((3, 1))])
+    msg = RosCameraInfo(
+        header=Header(stamp=stamp(t), frame_id=frame_id), height=info.height, width=info.width,
+        distortion_model="plumb_bob", d=np.zeros(5), k=K.ravel(), r=np.eye(3).ravel(),
+        p=P.ravel(), binning_x=0, binning_y=0,
+        roi=RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    return serialize(msg, CAMERA_INFO)

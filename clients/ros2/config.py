@@ -33,6 +33,18 @@ class ImageSource:
         """Topic name relative to the node's namespace."""
         return f"{self.kind}/{self.name}/image_raw"
 
+    @property
+    def has_info(self) -> bool:
+        """Real cameras publish ``camera/<name>/info``; twind's renders have none."""
+        return self.kind == "camera"
+
+    def info_key(self, keys: Keys) -> str:
+        return keys.camera_info(self.name)
+
+    @property
+    def info_topic(self) -> str:
+        return f"{self.kind}/{self.name}/camera_info"
+
 
 @dataclass(frozen=True)
 class BridgeConfig:
@@ -51,7 +63,9 @@ class BridgeConfig:
         if not 0 <= int(self.domain) <= 232:
             raise ValueError(f"ROS domain id {self.domain} must be in 0..232")
         check_node_name(self.node)
-        for name in (self.joint_states_topic, self.tf_topic, *(i.topic for i in self.images)):
+        names = [self.joint_states_topic, self.tf_topic]
+        names += [t for i in self.images for t in (i.topic, i.info_topic)]
+        for name in names:
             resolve_topic(self.namespace, name)
         if not self.world_frame:
             raise ValueError("the world frame name must not be empty")
