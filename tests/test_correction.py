@@ -18,7 +18,8 @@ from realissim.protocol.messages import (
     State,
     Sync,
 )
-from realissim.twind.correction import VisualCorrector, quat_to_rotvec, rotvec_to_quat
+from realissim.protocol.poses import quat_to_rotvec, rotvec_to_quat
+from realissim.twind.correction import VisualCorrector
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.scene import (
     load_scene,

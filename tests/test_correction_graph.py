@@ -11,13 +11,10 @@ import pytest
 import warp as wp
 
 from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
-from realissim.twind import correction_kernels as ck
-from realissim.twind.correction import (
-    VisualCorrector,
-    quat_conj,
-    quat_to_rotvec,
-    rotvec_to_quat,
-)
+from realissim.protocol.poses import quat_conj, quat_to_rotvec, rotvec_to_quat
+from realissim.twind.correction import VisualCorrector
+from realissim.twind.correction import kernels as ck
+from realissim.twind.correction.estimator import PoseEstimator
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.render.gaussians import quat_mul
 from realissim.twind.render.rasterizer import Rasterizer
@@ -28,7 +25,7 @@ from realissim.twind.views import SceneRenderer
 W, H = 96, 54
 # the corrector on every warp device here: CPU always, CUDA too when the machine has one
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
-TRUST_M, TRUST_RAD = VisualCorrector.TRUST_M, VisualCorrector.TRUST_RAD
+TRUST_M, TRUST_RAD = PoseEstimator.TRUST_M, PoseEstimator.TRUST_RAD
 
 
 @pytest.fixture(scope="module")
@@ -140,8 +137,7 @@ def test_frames_convert_like_numpy():
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("kind", ["l1", "l2", "huber"])
 def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
-    from realissim.twind.correction import REDUCE_THREADS, _gain_sums, _photometric
-
+    REDUCE_THREADS, _gain_sums, _photometric = ck.REDUCE_THREADS, ck.gain_sums, ck.photometric
     rng = np.random.default_rng(7)
     C, npix, huber = 2, 3001, 0.05  # npix not a multiple of the reduction width
     render, obs = rng.uniform(0, 1, (C, npix, 3)), rng.uniform(0, 1, (C, npix, 3))
@@ -166,7 +162,7 @@ def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
               inputs=[r_w, o_w, npix, m_w, wp.array(gain.astype(np.float32), dtype=float,
                                                     device=device),
                       wp.array(weight.astype(np.float32), dtype=float, device=device),
-                      VisualCorrector.LOSSES[kind], huber], outputs=[grad, loss])
+                      PoseEstimator.LOSSES[kind], huber], outputs=[grad, loss])
     e = gain[:, None] * render - obs
     if kind == "l1":
         val, g = np.abs(e), gain[:, None] * np.sign(e)
@@ -193,30 +189,34 @@ def displaced() -> ResetRequest:
                                             quat_from_yaw(np.deg2rad(8)))})
 
 
-def make_twin(scene, graphs: bool, device: str = "cpu") -> tuple[Twin, VisualCorrector]:
+def make_twin(scene, graphs: bool, device: str = "cpu") -> tuple[Twin, PoseEstimator]:
     """A twin whose corrector uses the capturable rasterizer; ``graphs`` replays the
-    per-tick work as captured graphs (warp captures on its CPU device too)."""
+    per-tick work as captured graphs (warp captures on its CPU device too). Returns the
+    twin and its corrector's device estimator."""
     twin = Twin(scene, mode="online")
     # fixed-capacity rasterizers (no read-back of the overlap counts) either way
     c = VisualCorrector(scene, twin.physics.model, twin.physics.idx, device=device,
                         graphs=True)
-    c._use_graphs = graphs
+    c.estimator._use_graphs = graphs
     twin.corrector = c
     twin.apply_reset(displaced())
-    return twin, c
+    return twin, c.estimator
 
 
-def run(twin, scene, images, ticks) -> np.ndarray:
-    """Ticks with new frames on two of every three (the others only hold the estimate)."""
+def run(twin, scene, images, ticks, ticks_out: list | None = None) -> np.ndarray:
+    """Ticks with new frames on two of every three (the others only hold the estimate);
+    the tick outputs are appended to ``ticks_out``."""
     real = [c for c in scene.cameras if c.real]
     out = []
     for i in range(ticks):
         if i % 3 != 2:
             for k, c in enumerate(real):
                 twin.apply_frame(c.name, CameraFrame.from_image(images[k], i, time.time()))
-        twin.tick({})
-        e = twin.corrector.est[0]
-        out.append(np.r_[e.com, e.quat, twin.wrench.ravel()])
+        t = twin.tick({})
+        if ticks_out is not None:
+            ticks_out.append(t)
+        e = twin.corrector.estimate
+        out.append(np.r_[e.com[0], e.quat[0], twin.wrench.ravel()])
     return np.array(out)
 
 
@@ -310,7 +310,7 @@ def test_overflow_grows_either_capacity(scene, images, caplog, which):
 def test_camera_mask_rectangles_and_image(tmp_path):
     import cv2
 
-    from realissim.twind.correction import camera_mask
+    from realissim.twind.correction.masks import camera_mask
     from realissim.twind.scene import CameraMask
 
     m = camera_mask(CameraMask(ignore=[(0.0, 0.0, 0.5, 0.25)]), 8, 4)
@@ -338,8 +338,9 @@ def test_masked_pixels_do_not_count(scene, images, device):
     for name, sc, imgs in (("clean", masked, images), ("spoiled", masked, spoiled),
                            ("unmasked", scene, spoiled)):
         twin, c = make_twin(sc, graphs=True, device=device)
-        run(twin, sc, imgs, 3)
-        out[name] = (c.last_info["front"]["error"], twin.corrector.est[0].com.copy())
+        ticks: list = []
+        run(twin, sc, imgs, 3, ticks)
+        out[name] = (ticks[-1].cameras["front"]["error"], twin.corrector.estimate.com[0].copy())
     assert out["spoiled"][0] == pytest.approx(out["clean"][0], rel=1e-4, abs=1e-7)
     assert np.allclose(out["spoiled"][1], out["clean"][1], atol=1e-6)
     assert out["unmasked"][0] > 1.5 * out["clean"][0]  # the same frames count when unmasked

@@ -55,10 +55,12 @@ def cmd_serve(args) -> int:
     backend = args.backend or "mujoco"
     twin = Twin(scene, backend=backend, device=args.device, mode=args.mode)
     if not args.no_correction and any(c.real for c in scene.cameras):
-        from .correction import VisualCorrector
+        from .correction import SimClock, VisualCorrector, WallClock
 
+        # in lockstep the world runs on sim time: a frame is as old as the sim time behind it
         twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx,
-                                         device=args.device)
+                                         device=args.device, clock=SimClock()
+                                         if args.lockstep is not None else WallClock())
     session, listen = _open_router(args)
     renders = None
     if args.renders == "on" or (args.renders == "auto" and args.device == "cuda"):

@@ -88,8 +88,6 @@ class TwinServer:
         self.lockstep = lockstep
         self.renders = renders  # VirtualCameras or None
         self._render_pubs: dict[str, Any] = {}
-        if lockstep is not None and twin.corrector is not None:
-            twin.corrector.sim_clock = True
         self._record_frames = False
         self._declare()
 
@@ -159,30 +157,19 @@ class TwinServer:
         f = self._parse(CameraFrame, sample)
         if f is None or cam is None:
             return
-        try:
-            c = self.twin.scene.camera(cam)
-        except KeyError:
-            self._reject(str(sample.key_expr), ProtocolError(
-                f"camera/rgb: unknown camera {cam!r} (scene cameras: "
-                f"{[c.name for c in self.twin.scene.cameras if c.real]})"))
-            return
-        if not c.real:
-            self._reject(str(sample.key_expr),
-                         ProtocolError(f"camera/rgb: camera {cam!r} is virtual in this scene"))
-            return
-        if (f.width, f.height) != (c.width, c.height):
-            self._reject(str(sample.key_expr), ProtocolError(
-                f"camera/rgb: frame is {f.width}x{f.height}, camera {cam!r} is "
-                f"{c.width}x{c.height}"))
+        try:  # decoded and validated here, off the tick: a bad frame never reaches it
+            self.twin.frames.accept(cam, f, time.time())
+        except ProtocolError as e:
+            self._reject(str(sample.key_expr), e)
             return
         raw = sample.payload.to_bytes() if self._record_frames else None
+        if raw is not None:
 
-        def job() -> None:
-            self.twin.apply_frame(cam, f)
-            if raw is not None and self.recorder is not None:
-                self.recorder.write_frame(cam, raw)
+            def job() -> None:
+                if self.recorder is not None:
+                    self.recorder.write_frame(cam, raw)
 
-        self.inbox.put(job)
+            self.inbox.put(job)
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
@@ -191,8 +178,8 @@ class TwinServer:
             return
 
         def job() -> None:
-            calibrate = getattr(self.twin.corrector, "set_calibration", None)
-            reason = calibrate(cam, info) if calibrate is not None else None
+            corrector = self.twin.corrector
+            reason = corrector.set_calibration(cam, info) if corrector is not None else None
             if reason:
                 self._reject(str(sample.key_expr), ProtocolError(reason))
 
@@ -364,7 +351,7 @@ class TwinServer:
     def _frames_ready(self) -> bool:
         assert self.lockstep is not None
         need = self.twin.sim_time() - self.lockstep - 1e-9
-        frames = self.twin.frames
+        frames = self.twin.frames.latest()
         return all(c.name in frames and frames[c.name].sim_time >= need
                    for c in self.twin.scene.cameras if c.real)
 
@@ -391,6 +378,8 @@ class TwinServer:
         self._drain()
         t1 = time.perf_counter()
         out = self.twin.tick(timing)
+        if out.warning:
+            self.event("warning", f"correction: {out.warning}", "twind", "warning")
         t2 = time.perf_counter()
         state = out.state.encode()
         self.pub_q.put(out.robot_q.encode())

@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -23,17 +22,11 @@ from realissim.protocol.messages import (
     Trajectory,
 )
 
+from .correction import Corrector, FrameStore, WorldView
 from .physics import make_physics
 from .physics.mujoco_backend import quat_rotate
 from .scene import Scene
 from .trajectory import TrajectoryFollower
-
-
-class Corrector(Protocol):
-    """Visual-force correction C(s_t, o_rgb): frames in, one wrench per body out."""
-
-    def correct(self, twin: Twin, frames: dict[str, CameraFrame]) -> tuple[np.ndarray, dict]:
-        """Return (wrench (B, 6) world frame at each COM, per-camera info for ``sync``)."""
 
 
 class CommandError(ValueError):
@@ -47,6 +40,7 @@ class TickOutput:
     state: State
     robot_q: RobotQ
     cameras: dict[str, dict] = field(default_factory=dict)  # correction info per camera
+    warning: str | None = None  # the correction failed this tick and recovered
 
 
 class Twin:
@@ -65,7 +59,7 @@ class Twin:
         self.body_names = [b.name for b in scene.bodies]
         self.wrench = np.zeros((1, len(scene.bodies), 6))
         self.external = np.zeros((len(scene.bodies), 6))  # user wrench, e.g. tests, held
-        self.frames: dict[str, CameraFrame] = {}
+        self.frames = FrameStore.from_scene(scene)  # fed from the server's callbacks
         self._tip = np.array([0.0, 0.0, scene.robot.tool.tip_offset])
         self._sim_time = 0.0
 
@@ -95,9 +89,8 @@ class Twin:
         self.physics.set_state(0, q=q, body_pos=pos, body_quat=quat)
         self.traj.hold(q)
         self.external[:] = 0.0
-        reset = getattr(self.corrector, "reset", None)
-        if reset is not None:
-            reset()
+        if self.corrector is not None:
+            self.corrector.reset()
 
     def apply_mode(self, m: ModeRequest) -> bool:
         """Switch online/offline; returns True if the mode changed."""
@@ -109,10 +102,8 @@ class Twin:
         return changed
 
     def apply_frame(self, cam: str, frame: CameraFrame) -> None:
-        """Keep only the newest frame of each camera (older ones are dropped)."""
-        old = self.frames.get(cam)
-        if old is None or frame.stamp >= old.stamp:
-            self.frames[cam] = frame
+        """Validate and keep ``frame`` if it is its camera's newest (ProtocolError if bad)."""
+        self.frames.accept(cam, frame, self.clock())
 
     def set_external_wrench(self, body: str, wrench: np.ndarray) -> None:
         """Hold an external wrench (world frame, at the COM) on ``body`` until reset."""
@@ -123,9 +114,15 @@ class Twin:
         """Advance the twin by one period and return the messages to publish."""
         t0 = time.perf_counter()
         cams: dict = {}
+        warning = None
         if self.mode == "online" and self.corrector is not None:
-            w, cams = self.corrector.correct(self, self.frames)
-            self.wrench[0] = w
+            st = self.physics.state()
+            lpos, lquat = self.physics.link_poses()
+            c = self.corrector.correct(self.frames.latest(), WorldView(
+                self._sim_time, st.q[0], st.body_pos[0], st.body_quat[0], st.body_linvel[0],
+                st.body_angvel[0], lpos[0], lquat[0]), self.clock())
+            self.wrench[0] = c.wrench
+            cams, warning = c.cameras, c.warning
         else:
             self.wrench[0] = 0.0
         t1 = time.perf_counter()
@@ -149,7 +146,7 @@ class Twin:
         rq = RobotQ(self.seq, now, self._sim_time, st.q[0], self.mode)
         t3 = time.perf_counter()
         timing.update(correct=(t1 - t0) * 1e3, physics=(t2 - t1) * 1e3, state=(t3 - t2) * 1e3)
-        return TickOutput(state, rq, cams)
+        return TickOutput(state, rq, cams, warning)
 
     def sim_time(self) -> float:
         """Sim time of the last completed tick."""

@@ -1,7 +1,8 @@
 """Device kernels of the visual correction's estimate: frames, posing, Adam, trust region.
 
-They keep the whole per-iteration path of :class:`~realissim.twind.correction.VisualCorrector`
-on the device (no host reads), so one tick's refinement can be captured in a CUDA graph.
+They keep the whole per-iteration path of the correction's estimator
+(:class:`~realissim.twind.correction.estimator.PoseEstimator`) on the device (no host
+reads), so one tick's refinement can be captured in a CUDA graph.
 Quaternions are ``wp.vec4`` in (w, x, y, z) order, as everywhere else in the twin (not
 warp's (x, y, z, w) ``wp.quat``).
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .render.gaussians import _qmul_wxyz as qmul  # the one quaternion product kernel
+from ..render.gaussians import _qmul_wxyz as qmul  # the one quaternion product kernel
 
 
 # ---------------------------------------------------------------- rotations
@@ -68,6 +69,107 @@ def trust_clip(b: int, est_com: wp.array(dtype=wp.vec3), est_quat: wp.array(dtyp
 
 # ---------------------------------------------------------------- kernels
 @wp.kernel(enable_backward=False)
+def static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
+                  depth: wp.array(dtype=float), user_mask: wp.array(dtype=float),
+                  bg: wp.array(dtype=wp.vec3), bg_depth: wp.array(dtype=float),
+                  mask: wp.array(dtype=float)):
+    i = wp.tid()
+    bg[i] = rgb[i]
+    # pixels the scene's Gaussians do not cover (beyond the table) are not compared:
+    # the twin has no model of what is there; nor are those the scene's masks leave out
+    if alpha[i] > 0.5:
+        bg_depth[i] = depth[i]
+        mask[i] = user_mask[i]
+    else:
+        bg_depth[i] = wp.inf
+        mask[i] = 0.0
+
+
+# Per-camera sums (exposure fit, loss) are reduced by REDUCE_THREADS threads per camera,
+# each looping over its share of the pixels: one atomic per thread instead of one per
+# pixel, which serialized on a handful of addresses (2.8 ms per tick on an H100).
+REDUCE_THREADS = 1024
+
+
+@wp.kernel(enable_backward=False)
+def gain_sums(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), npix: int,
+               mask: wp.array(dtype=float), ro: wp.array2d(dtype=float),
+               rr: wp.array2d(dtype=float)):
+    c, t = wp.tid()
+    s_ro = wp.vec3(0.0)
+    s_rr = wp.vec3(0.0)
+    i = t
+    while i < npix:
+        k = c * npix + i
+        r = render[k] * mask[k]
+        s_ro += wp.cw_mul(r, obs[k])
+        s_rr += wp.cw_mul(r, r)
+        i += REDUCE_THREADS
+    for j in range(3):
+        wp.atomic_add(ro, c, j, s_ro[j])
+        wp.atomic_add(rr, c, j, s_rr[j])
+
+
+@wp.kernel(enable_backward=False)
+def photometric(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), npix: int,
+                 mask: wp.array(dtype=float), gain: wp.array2d(dtype=float),
+                 weight: wp.array(dtype=float), loss_kind: int, huber: float,
+                 grad: wp.array(dtype=wp.vec3), loss: wp.array(dtype=float)):
+    c, t = wp.tid()
+    total = float(0.0)  # noqa: UP018 - warp needs a typed mutable local
+    i = t
+    while i < npix:
+        k = c * npix + i
+        m = mask[k]
+        w = weight[c] * m / float(npix)
+        r = render[k]
+        o = obs[k]
+        g = wp.vec3(0.0)
+        for j in range(3):
+            a = gain[c, j]
+            e = a * r[j] - o[j]
+            if loss_kind == 0:  # L1
+                total += m * wp.abs(e)
+                g[j] = a * wp.sign(e)
+            elif loss_kind == 1:  # L2
+                total += m * e * e
+                g[j] = 2.0 * a * e
+            else:  # Huber
+                if wp.abs(e) < huber:
+                    total += m * 0.5 * e * e / huber
+                    g[j] = a * e / huber
+                else:
+                    total += m * (wp.abs(e) - 0.5 * huber)
+                    g[j] = a * wp.sign(e)
+        grad[k] = g * w
+        i += REDUCE_THREADS
+    wp.atomic_add(loss, c, total / float(npix))
+
+
+@wp.kernel(enable_backward=False)
+def pose_grad(gid_body: wp.array(dtype=int), means: wp.array(dtype=wp.vec3),
+               quats: wp.array(dtype=wp.vec4), g_means: wp.array(dtype=wp.vec3),
+               g_quats: wp.array(dtype=wp.vec4), com: wp.array(dtype=wp.vec3),
+               out: wp.array2d(dtype=float)):
+    """d loss / d (translation, rotation vector) of each corrected body about its COM."""
+    i = wp.tid()
+    b = gid_body[i]
+    gm = g_means[i]
+    r = means[i] - com[b]
+    gt = wp.cross(r, gm)
+    q = quats[i]
+    gq = g_quats[i]
+    # d q / d theta_k = 0.5 * (0, e_k) (x) q, for a left perturbation exp(theta) (x) q
+    gt += 0.5 * wp.vec3(
+        gq[0] * (-q[1]) + gq[1] * q[0] + gq[2] * q[3] + gq[3] * (-q[2]),
+        gq[0] * (-q[2]) + gq[1] * (-q[3]) + gq[2] * q[0] + gq[3] * q[1],
+        gq[0] * (-q[3]) + gq[1] * q[2] + gq[2] * (-q[1]) + gq[3] * q[0])
+    for k in range(3):
+        wp.atomic_add(out, b, k, gm[k])
+        wp.atomic_add(out, b, 3 + k, gt[k])
+
+
+@wp.kernel(enable_backward=False)
 def frames_to_float(raw: wp.array(dtype=wp.uint8), scale: float, obs: wp.array(dtype=wp.vec3)):
     """uint8 RGB bytes (3 per pixel) to float colours in [0, 1]."""
     i = wp.tid()
@@ -76,22 +178,24 @@ def frames_to_float(raw: wp.array(dtype=wp.uint8), scale: float, obs: wp.array(d
 
 
 @wp.kernel(enable_backward=False)
-def begin_tick(tick_in: wp.array(dtype=float), C: int, nb: int, weight: wp.array(dtype=float),
+def begin_tick(tick_in: wp.array(dtype=float), C: int, nb: int, o_com: int, o_quat: int,
+               o_init: int, weight: wp.array(dtype=float),
                twin_com: wp.array(dtype=wp.vec3), twin_quat: wp.array(dtype=wp.vec4),
                est_com: wp.array(dtype=wp.vec3), est_quat: wp.array(dtype=wp.vec4),
                adam_m: wp.array2d(dtype=float), adam_v: wp.array2d(dtype=float),
                mask: wp.array2d(dtype=float), trust_m: float, trust_rad: float,
                flags: wp.array(dtype=int)):
-    """Unpack the tick's host input [weights C | twin COM 3nb | twin quat 4nb | init],
-    (re)start the estimate from the twin when asked, and clip it to the trust region."""
+    """Unpack the tick's host input (weights at 0, twin COM at ``o_com``, twin quat at
+    ``o_quat``, init flag at ``o_init``: ``estimator.InputLayout``), (re)start the estimate
+    from the twin when asked, and clip it to the trust region."""
     for c in range(C):
         weight[c] = tick_in[c]
-    init = tick_in[C + 7 * nb] > 0.5
+    init = tick_in[o_init] > 0.5
     flags[0] = 0
     for b in range(nb):
-        o = C + 3 * b
+        o = o_com + 3 * b
         twin_com[b] = wp.vec3(tick_in[o], tick_in[o + 1], tick_in[o + 2])
-        o = C + 3 * nb + 4 * b
+        o = o_quat + 4 * b
         twin_quat[b] = wp.vec4(tick_in[o], tick_in[o + 1], tick_in[o + 2], tick_in[o + 3])
         if init:
             est_com[b] = twin_com[b]
@@ -165,20 +269,20 @@ def adam_step(grad: wp.array2d(dtype=float), mask: wp.array2d(dtype=float),
 def pack_tick(est_com: wp.array(dtype=wp.vec3), est_quat: wp.array(dtype=wp.vec4),
               loss: wp.array(dtype=float), gain: wp.array2d(dtype=float),
               flags: wp.array(dtype=int), overflow: wp.array(dtype=int),
-              overflow_static: wp.array(dtype=int), nb: int, C: int,
-              out: wp.array(dtype=float)):
-    """Everything the host reads per tick in one array: [est COM 3nb | est quat 4nb |
-    loss C | gain 3C | non-finite flag | dynamic raster overflow | static overflow]."""
+              overflow_static: wp.array(dtype=int), nb: int, C: int, o_com: int, o_quat: int,
+              o_loss: int, o_gain: int, o_flags: int, out: wp.array(dtype=float)):
+    """Everything the host reads per tick in one array, at the offsets of
+    ``estimator.OutputLayout``: estimate COM and quat, loss and gain per camera, then the
+    non-finite flag and the dynamic and static raster overflows."""
     for b in range(nb):
         for k in range(3):
-            out[3 * b + k] = est_com[b][k]
+            out[o_com + 3 * b + k] = est_com[b][k]
         for k in range(4):
-            out[3 * nb + 4 * b + k] = est_quat[b][k]
-    o = 7 * nb
+            out[o_quat + 4 * b + k] = est_quat[b][k]
     for c in range(C):
-        out[o + c] = loss[c]
+        out[o_loss + c] = loss[c]
         for k in range(3):
-            out[o + C + 3 * c + k] = gain[c, k]
-    out[o + 4 * C] = float(flags[0])
-    out[o + 4 * C + 1] = float(overflow[0])
-    out[o + 4 * C + 2] = float(overflow_static[0])
+            out[o_gain + 3 * c + k] = gain[c, k]
+    out[o_flags] = float(flags[0])
+    out[o_flags + 1] = float(overflow[0])
+    out[o_flags + 2] = float(overflow_static[0])
