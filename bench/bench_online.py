@@ -80,15 +80,15 @@ def run(backend: str, device: str, args) -> dict:
             twin.apply_frame(c.name, CameraFrame.from_image(imgs[k], i, now))
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
-        q_drawn = twin.corrector._static_q
+        q_drawn = twin.corrector.estimator._static_q
         twin.tick(tm)
         dt = (time.perf_counter() - t0) * 1e3
-        redraws += i >= args.warmup and twin.corrector._static_q is not q_drawn
+        redraws += i >= args.warmup and twin.corrector.estimator._static_q is not q_drawn
         if i >= args.warmup:
             total.append(dt)
             for k, v in tm.items():
                 phases.setdefault(k, []).append(v)
-    corr = twin.corrector
+    corr = twin.corrector.estimator
     parts = breakdown(twin, real, imgs, args.ticks + args.warmup)
     fl = floor_model(len(corr.dyn_idx), len(corr.static_idx), corr.C, corr.npix,
                      args.iterations, args.bw, corr.r_dyn.tile_pairs(),
@@ -112,9 +112,10 @@ def breakdown(twin, real, imgs, seq0: int, n: int = 100) -> dict[str, float]:
 
     from realissim.protocol.messages import CameraFrame
 
-    corr = twin.corrector
+    corrector = twin.corrector
+    corr = corrector.estimator
     st = twin.physics.state()
-    com, quat = corr._twin_pose(st)
+    com, quat = corr.twin_pose(st.body_pos[0], st.body_quat[0])
     lp, lq = twin.physics.link_poses()
     out: dict[str, list[float]] = {"ingest": [], "refine_device": [], "hold_device": [],
                                    "state_read": [], "refine_static_device": []}
@@ -123,7 +124,7 @@ def breakdown(twin, real, imgs, seq0: int, n: int = 100) -> dict[str, float]:
                   for k, c in enumerate(real)}
         wp.synchronize_device(corr.device)
         t0 = time.perf_counter()
-        w = corr._ingest(frames, time.time())
+        w, _, _ = corrector._ingest(frames, float(st.time[0]), time.time())
         wp.synchronize_device(corr.device)
         t1 = time.perf_counter()
         corr._run_tick(w, com, quat, False, True)

@@ -30,15 +30,14 @@ def main() -> None:
 
     scene = scene_for(a.width, a.height, a.iterations)
     phys = MujocoPhysics(scene)
-    corr = VisualCorrector(scene, phys.model, phys.idx, device=a.device)
+    corr = VisualCorrector(scene, phys.model, phys.idx, device=a.device).estimator
     st = phys.state()
     lp, lq = phys.link_poses()
     corr._stage_links(lp[0], lq[0])
-    com, quat = corr._twin_pose(st)
+    com, quat = corr.twin_pose(st.body_pos[0], st.body_quat[0])
     w = np.ones(corr.C, np.float32)
     corr._run_tick(w, com, quat, True, True, static=True)  # compile, warm
-    x = np.concatenate([w, com.ravel(), quat.ravel(), [0.0]]).astype(np.float32)
-    corr.tick_in.assign(x)
+    corr.tick_in.assign(corr.inputs.pack(w, com, quat, False))
     totals: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
     for _ in range(a.reps):
