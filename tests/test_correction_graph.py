@@ -14,7 +14,7 @@ from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
 from realissim.protocol.poses import quat_conj, quat_to_rotvec, rotvec_to_quat
 from realissim.twind.correction import VisualCorrector
 from realissim.twind.correction import kernels as ck
-from realissim.twind.correction.estimator import PoseEstimator
+from realissim.twind.correction.estimator import InputLayout, OutputLayout, PoseEstimator
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.render.gaussians import quat_mul
 from realissim.twind.render.rasterizer import Rasterizer
@@ -180,6 +180,43 @@ def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
     sure = np.abs(np.abs(e) - huber) > 1e-5 if kind == "huber" else np.ones(e.shape, bool)
     assert np.allclose(grad.numpy().reshape(C, npix, 3)[sure], ref_grad[sure], rtol=1e-4,
                        atol=1e-8)  # float32 cancellation where the error is ~0
+
+
+def test_tick_layouts_name_what_the_kernels_read_and_write():
+    rng = np.random.default_rng(5)
+    nb, C = 2, 3
+    li, lo = InputLayout(nb, C), OutputLayout(nb, C)
+    weights = np.array([1.0, 0.0, 1.0])
+    tcom = rng.normal(size=(nb, 3))
+    tquat = np.array([random_quat(rng) for _ in range(nb)])
+    weight = wp.zeros(C, dtype=float, device="cpu")
+    twin_com, est_com = (wp.zeros(nb, dtype=wp.vec3, device="cpu") for _ in "ab")
+    twin_quat, est_quat = (wp.zeros(nb, dtype=wp.vec4, device="cpu") for _ in "ab")
+    adam_m, adam_v = (f32(np.ones((nb, 6)), float) for _ in "ab")
+    flags = wp.zeros(1, dtype=int, device="cpu")
+    wp.launch(ck.begin_tick, dim=1, device="cpu",
+              inputs=[f32(li.pack(weights, tcom, tquat, True), float), C, nb, li.com, li.quat,
+                      li.init, weight, twin_com, twin_quat, est_com, est_quat, adam_m, adam_v,
+                      f32(np.ones((nb, 6)), float), TRUST_M, TRUST_RAD, flags])
+    assert np.array_equal(weight.numpy(), weights)
+    assert np.allclose(twin_com.numpy(), tcom, atol=1e-6)
+    assert np.allclose(twin_quat.numpy(), tquat, atol=1e-6)
+    # init: the estimate restarts from the twin with fresh Adam moments
+    assert np.allclose(est_com.numpy(), tcom, atol=1e-6) and not adam_m.numpy().any()
+
+    loss, gain = rng.uniform(size=C), rng.uniform(0.5, 2.0, size=(C, 3))
+    out = wp.zeros(lo.size, dtype=float, device="cpu")
+    wp.launch(ck.pack_tick, dim=1, device="cpu",
+              inputs=[f32(tcom * 2, wp.vec3), f32(tquat[::-1], wp.vec4), f32(loss, float),
+                      f32(gain, float), wp.array([1], dtype=int, device="cpu"),
+                      wp.array([0], dtype=int, device="cpu"),
+                      wp.array([3], dtype=int, device="cpu"), nb, C, lo.com, lo.quat, lo.loss,
+                      lo.gain, lo.flags], outputs=[out])
+    r = lo.read(out.numpy().astype(np.float64))
+    assert np.allclose(r.est_com, tcom * 2, atol=1e-6)
+    assert np.allclose(r.est_quat, tquat[::-1], atol=1e-6)
+    assert np.allclose(r.losses, loss, atol=1e-6) and np.allclose(r.gains, gain, atol=1e-6)
+    assert (r.nonfinite, r.overflow_dyn, r.overflow_static) == (True, False, True)
 
 
 # ---------------------------------------------------------------- the corrector
