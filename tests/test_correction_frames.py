@@ -200,6 +200,24 @@ def test_correct_never_raises_on_frame_content(scene):
             out.cameras[name]["reason"]
 
 
+def test_non_finite_estimate_is_a_warning_and_recovers(scene):
+    twin = Twin(scene, mode="online")
+    c = VisualCorrector(scene, twin.physics.model, twin.physics.idx)
+    now = time.time()
+    frames = {cam.name: CameraFrame.from_image(picture(), 1, now)
+              for cam in scene.cameras if cam.real}
+    bad = world(twin)
+    bad.body_pos = bad.body_pos.copy()
+    bad.body_pos[0] = np.nan
+    out = c.correct(frames, bad, now)
+    assert out.warning is not None and "non-finite" in out.warning
+    assert np.all(out.wrench == 0) and c.estimate is None
+    frames = {n: CameraFrame.from_image(picture(), 2, now) for n in frames}
+    out = c.correct(frames, world(twin), now)
+    assert out.warning is None and np.isfinite(out.wrench).all()
+    assert c.estimate is not None and np.isfinite(c.estimate.com).all()
+
+
 def test_lockstep_ages_frames_by_sim_time(scene):
     twin = Twin(scene, mode="online")
     c = VisualCorrector(scene, twin.physics.model, twin.physics.idx, clock=SimClock())
