@@ -11,13 +11,10 @@ import pytest
 import warp as wp
 
 from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
-from realissim.twind import correction_kernels as ck
-from realissim.twind.correction import (
-    VisualCorrector,
-    quat_conj,
-    quat_to_rotvec,
-    rotvec_to_quat,
-)
+from realissim.protocol.poses import quat_conj, quat_to_rotvec, rotvec_to_quat
+from realissim.twind.correction import VisualCorrector
+from realissim.twind.correction import kernels as ck
+from realissim.twind.correction.estimator import InputLayout, OutputLayout, PoseEstimator
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.render.gaussians import quat_mul
 from realissim.twind.render.rasterizer import Rasterizer
@@ -28,7 +25,7 @@ from realissim.twind.views import SceneRenderer
 W, H = 96, 54
 # the corrector on every warp device here: CPU always, CUDA too when the machine has one
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
-TRUST_M, TRUST_RAD = VisualCorrector.TRUST_M, VisualCorrector.TRUST_RAD
+TRUST_M, TRUST_RAD = PoseEstimator.TRUST_M, PoseEstimator.TRUST_RAD
 
 
 @pytest.fixture(scope="module")
@@ -140,8 +137,7 @@ def test_frames_convert_like_numpy():
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("kind", ["l1", "l2", "huber"])
 def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
-    from realissim.twind.correction import REDUCE_THREADS, _gain_sums, _photometric
-
+    REDUCE_THREADS, _gain_sums, _photometric = ck.REDUCE_THREADS, ck.gain_sums, ck.photometric
     rng = np.random.default_rng(7)
     C, npix, huber = 2, 3001, 0.05  # npix not a multiple of the reduction width
     render, obs = rng.uniform(0, 1, (C, npix, 3)), rng.uniform(0, 1, (C, npix, 3))
@@ -166,7 +162,7 @@ def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
               inputs=[r_w, o_w, npix, m_w, wp.array(gain.astype(np.float32), dtype=float,
                                                     device=device),
                       wp.array(weight.astype(np.float32), dtype=float, device=device),
-                      VisualCorrector.LOSSES[kind], huber], outputs=[grad, loss])
+                      PoseEstimator.LOSSES[kind], huber], outputs=[grad, loss])
     e = gain[:, None] * render - obs
     if kind == "l1":
         val, g = np.abs(e), gain[:, None] * np.sign(e)
@@ -186,6 +182,43 @@ def test_photometric_loss_and_exposure_sums_match_numpy(kind, device):
                        atol=1e-8)  # float32 cancellation where the error is ~0
 
 
+def test_tick_layouts_name_what_the_kernels_read_and_write():
+    rng = np.random.default_rng(5)
+    nb, C = 2, 3
+    li, lo = InputLayout(nb, C), OutputLayout(nb, C)
+    weights = np.array([1.0, 0.0, 1.0])
+    tcom = rng.normal(size=(nb, 3))
+    tquat = np.array([random_quat(rng) for _ in range(nb)])
+    weight = wp.zeros(C, dtype=float, device="cpu")
+    twin_com, est_com = (wp.zeros(nb, dtype=wp.vec3, device="cpu") for _ in "ab")
+    twin_quat, est_quat = (wp.zeros(nb, dtype=wp.vec4, device="cpu") for _ in "ab")
+    adam_m, adam_v = (f32(np.ones((nb, 6)), float) for _ in "ab")
+    flags = wp.zeros(1, dtype=int, device="cpu")
+    wp.launch(ck.begin_tick, dim=1, device="cpu",
+              inputs=[f32(li.pack(weights, tcom, tquat, True), float), C, nb, li.com, li.quat,
+                      li.init, weight, twin_com, twin_quat, est_com, est_quat, adam_m, adam_v,
+                      f32(np.ones((nb, 6)), float), TRUST_M, TRUST_RAD, flags])
+    assert np.array_equal(weight.numpy(), weights)
+    assert np.allclose(twin_com.numpy(), tcom, atol=1e-6)
+    assert np.allclose(twin_quat.numpy(), tquat, atol=1e-6)
+    # init: the estimate restarts from the twin with fresh Adam moments
+    assert np.allclose(est_com.numpy(), tcom, atol=1e-6) and not adam_m.numpy().any()
+
+    loss, gain = rng.uniform(size=C), rng.uniform(0.5, 2.0, size=(C, 3))
+    out = wp.zeros(lo.size, dtype=float, device="cpu")
+    wp.launch(ck.pack_tick, dim=1, device="cpu",
+              inputs=[f32(tcom * 2, wp.vec3), f32(tquat[::-1], wp.vec4), f32(loss, float),
+                      f32(gain, float), wp.array([1], dtype=int, device="cpu"),
+                      wp.array([0], dtype=int, device="cpu"),
+                      wp.array([3], dtype=int, device="cpu"), nb, C, lo.com, lo.quat, lo.loss,
+                      lo.gain, lo.flags], outputs=[out])
+    r = lo.read(out.numpy().astype(np.float64))
+    assert np.allclose(r.est_com, tcom * 2, atol=1e-6)
+    assert np.allclose(r.est_quat, tquat[::-1], atol=1e-6)
+    assert np.allclose(r.losses, loss, atol=1e-6) and np.allclose(r.gains, gain, atol=1e-6)
+    assert (r.nonfinite, r.overflow_dyn, r.overflow_static) == (True, False, True)
+
+
 # ---------------------------------------------------------------- the corrector
 def displaced() -> ResetRequest:
     off = 0.015 * np.array([math.cos(0.7), math.sin(0.7), 0.0])
@@ -193,30 +226,34 @@ def displaced() -> ResetRequest:
                                             quat_from_yaw(np.deg2rad(8)))})
 
 
-def make_twin(scene, graphs: bool, device: str = "cpu") -> tuple[Twin, VisualCorrector]:
+def make_twin(scene, graphs: bool, device: str = "cpu") -> tuple[Twin, PoseEstimator]:
     """A twin whose corrector uses the capturable rasterizer; ``graphs`` replays the
-    per-tick work as captured graphs (warp captures on its CPU device too)."""
+    per-tick work as captured graphs (warp captures on its CPU device too). Returns the
+    twin and its corrector's device estimator."""
     twin = Twin(scene, mode="online")
     # fixed-capacity rasterizers (no read-back of the overlap counts) either way
     c = VisualCorrector(scene, twin.physics.model, twin.physics.idx, device=device,
                         graphs=True)
-    c._use_graphs = graphs
+    c.estimator._use_graphs = graphs
     twin.corrector = c
     twin.apply_reset(displaced())
-    return twin, c
+    return twin, c.estimator
 
 
-def run(twin, scene, images, ticks) -> np.ndarray:
-    """Ticks with new frames on two of every three (the others only hold the estimate)."""
+def run(twin, scene, images, ticks, ticks_out: list | None = None) -> np.ndarray:
+    """Ticks with new frames on two of every three (the others only hold the estimate);
+    the tick outputs are appended to ``ticks_out``."""
     real = [c for c in scene.cameras if c.real]
     out = []
     for i in range(ticks):
         if i % 3 != 2:
             for k, c in enumerate(real):
                 twin.apply_frame(c.name, CameraFrame.from_image(images[k], i, time.time()))
-        twin.tick({})
-        e = twin.corrector.est[0]
-        out.append(np.r_[e.com, e.quat, twin.wrench.ravel()])
+        t = twin.tick({})
+        if ticks_out is not None:
+            ticks_out.append(t)
+        e = twin.corrector.estimate
+        out.append(np.r_[e.com[0], e.quat[0], twin.wrench.ravel()])
     return np.array(out)
 
 
@@ -310,7 +347,7 @@ def test_overflow_grows_either_capacity(scene, images, caplog, which):
 def test_camera_mask_rectangles_and_image(tmp_path):
     import cv2
 
-    from realissim.twind.correction import camera_mask
+    from realissim.twind.correction.masks import camera_mask
     from realissim.twind.scene import CameraMask
 
     m = camera_mask(CameraMask(ignore=[(0.0, 0.0, 0.5, 0.25)]), 8, 4)
@@ -338,8 +375,9 @@ def test_masked_pixels_do_not_count(scene, images, device):
     for name, sc, imgs in (("clean", masked, images), ("spoiled", masked, spoiled),
                            ("unmasked", scene, spoiled)):
         twin, c = make_twin(sc, graphs=True, device=device)
-        run(twin, sc, imgs, 3)
-        out[name] = (c.last_info["front"]["error"], twin.corrector.est[0].com.copy())
+        ticks: list = []
+        run(twin, sc, imgs, 3, ticks)
+        out[name] = (ticks[-1].cameras["front"]["error"], twin.corrector.estimate.com[0].copy())
     assert out["spoiled"][0] == pytest.approx(out["clean"][0], rel=1e-4, abs=1e-7)
     assert np.allclose(out["spoiled"][1], out["clean"][1], atol=1e-6)
     assert out["unmasked"][0] > 1.5 * out["clean"][0]  # the same frames count when unmasked

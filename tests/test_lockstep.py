@@ -38,7 +38,11 @@ class World:
         self.n = 0
         self.command_at = 10  # after this state, before its frames: a trajectory
 
+    closing = False
+
     def _on_state(self, sample) -> None:
+        if self.closing:
+            return
         st = State.decode(sample.payload.to_bytes())
         if self.seen and st.seq <= self.seen[-1][0]:
             return  # a republished state while the twin waits: answered already
@@ -54,6 +58,8 @@ class World:
                                                     sim_time=st.sim_time).encode())
 
     def close(self) -> None:
+        self.closing = True
+        time.sleep(0.05)  # a callback in flight finishes before its publishers go
         self.sub.undeclare()
         self.traj_pub.undeclare()
         for p in self.pubs.values():
@@ -68,7 +74,8 @@ def test_lockstep_world_drives_the_twin_repeatably(tmp_path, mode):
     scene = _scene_file(tmp_path)
     runs = []
     for _ in range(2):
-        d = Daemon("--scene", scene, "--lockstep", "--mode", mode, "--rate", "240",
+        # a lag under one period (1/240 s): every tick waits for the frames of the one before
+        d = Daemon("--scene", scene, "--lockstep", "0.001", "--mode", mode, "--rate", "240",
                    "--no-correction")
         s = d.client()
         try:
@@ -80,18 +87,19 @@ def test_lockstep_world_drives_the_twin_repeatably(tmp_path, mode):
             first_tick_s = time.monotonic() - t0
             world.close()
             assert first_tick_s < 30, "lockstep handshake stalled"
-            # without the world's frames the twin runs at most `lag` (0.05 s = 12 ticks) ahead
-            # of the newest frame, then holds (free running it would tick 240 times a second)
+            # without the world's frames the twin holds (free running: 240 ticks a second)
+            time.sleep(0.3)  # frames already in flight are used
             held = max(m.seq for m in states.snapshot())
             time.sleep(1.0)
-            assert max(m.seq for m in states.snapshot()) <= held + 13
+            assert max(m.seq for m in states.snapshot()) <= held + 1
             seqs = sorted({m.seq: m for m in states.snapshot()}.items())
             times = np.array([m.sim_time for _, m in seqs if m.seq <= 60])
             assert np.allclose(np.diff(times), 1 / 240, atol=1e-9), "a tick ran without frames"
             assert st.mode == mode
-            runs.append({k: (m.sim_time, m.q.copy()) for k, m in seqs if k <= 60})
+            runs.append({k: (m.sim_time, m.q.copy(), m.traj_id, m.traj_index)
+                         for k, m in seqs if k <= 60})
             ans = request(s, d.keys.info)
-            assert ans["lockstep"] == pytest.approx(0.05)
+            assert ans["lockstep"] == pytest.approx(0.001)
             states.close()
         finally:
             s.close()
@@ -101,7 +109,8 @@ def test_lockstep_world_drives_the_twin_repeatably(tmp_path, mode):
     # the world's trajectory moved the arm, at the same tick in both runs
     assert np.ptp([runs[0][k][1][0] for k in common]) > 0.01
     for k in common:
-        assert runs[0][k][0] == runs[1][k][0] and np.array_equal(runs[0][k][1], runs[1][k][1])
+        a, b = runs[0][k], runs[1][k]
+        assert a[0] == b[0] and np.array_equal(a[1], b[1]), (k, a, b)
 
 
 def test_lockstep_twin_holds_without_frames_and_reset_answers(tmp_path):

@@ -55,10 +55,12 @@ def cmd_serve(args) -> int:
     backend = args.backend or "mujoco"
     twin = Twin(scene, backend=backend, device=args.device, mode=args.mode)
     if not args.no_correction and any(c.real for c in scene.cameras):
-        from .correction import VisualCorrector
+        from .correction import SimClock, VisualCorrector, WallClock
 
+        # in lockstep the world runs on sim time: a frame is as old as the sim time behind it
         twin.corrector = VisualCorrector(scene, twin.model.mjm, twin.model.idx,
-                                         device=args.device)
+                                         device=args.device, clock=SimClock()
+                                         if args.lockstep is not None else WallClock())
     if args.start_from:
         from .core import StateFileError
 

@@ -40,6 +40,7 @@ from realissim.protocol.messages import (
     reply,
 )
 
+from .correction import SimClock
 from .lockstep import FreeRun, Lockstep
 from .loop import RateLoop
 from .record_paths import RecordPathError, resolve_record_path
@@ -108,11 +109,8 @@ class TwinServer:
         if renders is not None and twin.renders is None:
             twin.renders = renders
         if isinstance(self.pacing, Lockstep) and twin.corrector is not None:
-            use_sim_clock = getattr(twin.corrector, "use_sim_clock", None)
-            if use_sim_clock is not None:
-                use_sim_clock()
-            else:
-                twin.corrector.sim_clock = True
+            # the world runs on sim time: a frame is as old as the sim time behind it
+            twin.corrector.set_clock(SimClock())
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
         self._last_state: bytes | None = None
@@ -147,9 +145,11 @@ class TwinServer:
                                                  priority=zenoh.Priority.REAL_TIME))
         self.pub_sync = declare(s.declare_publisher(k.sync, congestion_control=cc.DROP))
         self.pub_events = declare(s.declare_publisher(k.events, congestion_control=cc.BLOCK))
-        declare(s.declare_subscriber(k.cmd_trajectory, self._on_trajectory))
-        declare(s.declare_subscriber(k.camera_rgb_all, self._on_frame))
-        declare(s.declare_subscriber(k.camera_info_all, self._on_camera_info))
+        # commands and frames through ONE subscriber: Zenoh runs the callbacks of different
+        # subscribers on different threads, so a trajectory sent before a frame could be
+        # seen after it, and a lockstep tick would take it a tick late (not repeatable)
+        declare(s.declare_subscriber(f"{k.root}/c$*/**", self._on_input,
+                                     allowed_origin=zenoh.Locality.REMOTE))
         declare(s.declare_queryable(k.scene, self._on_scene))
         declare(s.declare_queryable(k.info, self._on_info))
         declare(s.declare_queryable(k.ctl_reset, self._on_reset))
@@ -197,6 +197,15 @@ class TwinServer:
             return None
 
     # ------------------------------------------------------------ subscribers
+    def _on_input(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key == self.keys.cmd_trajectory:
+            self._on_trajectory(sample)
+        elif key.endswith("/rgb"):
+            self._on_frame(sample)
+        elif key.endswith("/info"):
+            self._on_camera_info(sample)
+
     def _on_trajectory(self, sample: zenoh.Sample) -> None:
         t = self._parse(Trajectory, sample)
         if t is not None:
@@ -214,30 +223,19 @@ class TwinServer:
         f = self._parse(CameraFrame, sample)
         if f is None or cam is None:
             return
-        try:
-            c = self.twin.scene.camera(cam)
-        except KeyError:
-            self._reject(str(sample.key_expr), ProtocolError(
-                f"camera/rgb: unknown camera {cam!r} (scene cameras: "
-                f"{[c.name for c in self.twin.scene.cameras if c.real]})"))
+        try:  # decoded and validated here, off the tick: a bad frame never reaches it
+            self.twin.frames.accept(cam, f, time.time())
+        except ProtocolError as e:
+            self._reject(str(sample.key_expr), e)
             return
-        if not c.real:
-            self._reject(str(sample.key_expr),
-                         ProtocolError(f"camera/rgb: camera {cam!r} is virtual in this scene"))
-            return
-        if (f.width, f.height) != (c.width, c.height):
-            self._reject(str(sample.key_expr), ProtocolError(
-                f"camera/rgb: frame is {f.width}x{f.height}, camera {cam!r} is "
-                f"{c.width}x{c.height}"))
-            return
-        raw = sample.payload.to_bytes() if self._record_frames else None
+        if self._record_frames:
+            raw = sample.payload.to_bytes()
 
-        def job() -> None:
-            self.twin.apply_frame(cam, f)
-            if raw is not None and self.recorder is not None:
-                self.recorder.write_frame(cam, raw)
+            def job() -> None:
+                if self.recorder is not None:
+                    self.recorder.write_frame(cam, raw)
 
-        self.inbox.put(job)
+            self.inbox.put(job)
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
@@ -246,8 +244,8 @@ class TwinServer:
             return
 
         def job() -> None:
-            calibrate = getattr(self.twin.corrector, "set_calibration", None)
-            reason = calibrate(cam, info) if calibrate is not None else None
+            corrector = self.twin.corrector
+            reason = corrector.set_calibration(cam, info) if corrector is not None else None
             if reason:
                 self._reject(str(sample.key_expr), ProtocolError(reason))
 

@@ -29,17 +29,11 @@ from realissim.protocol.messages import (
 from realissim.protocol.poses import quat_normalize
 
 from .core import Control, TwinModel, TwinState, build, load_state, make_state, step
+from .correction import Corrector, FrameStore, WorldView
 from .scene import Scene
 from .trajectory import TrajectoryPoint
 
 log = logging.getLogger(__name__)
-
-
-class Corrector(Protocol):
-    """Visual-force correction C(s_t, o_rgb): frames in, one wrench per body out."""
-
-    def correct(self, twin: Twin, frames: dict[str, CameraFrame]) -> tuple[np.ndarray, dict]:
-        """Return (wrench (B, 6) world frame at each COM, per-camera info for ``sync``)."""
 
 
 class Renders(Protocol):
@@ -91,7 +85,7 @@ class Twin:
         self.body_names = list(self.model.body_names)
         self.wrench = np.zeros((1, self.model.nbody, 6))  # last correction
         self.external = np.zeros((self.model.nbody, 6))  # user wrench, e.g. tests, held
-        self.frames: dict[str, CameraFrame] = {}
+        self.frames = FrameStore.from_scene(scene)  # fed from the server's callbacks
         self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.starts: TwinState | None = None  # saved states ctl/reset can return to
 
@@ -155,9 +149,8 @@ class Twin:
     def _after_teleport(self) -> None:
         self.external[:] = 0.0
         self._last_good = None
-        reset = getattr(self.corrector, "reset", None)
-        if reset is not None:
-            reset()
+        if self.corrector is not None:
+            self.corrector.reset()
 
     def _reset_to_start(self, k: int) -> None:
         if self.starts is None:
@@ -192,22 +185,23 @@ class Twin:
         changed = m.mode != self.mode
         self.mode = m.mode
         if m.mode == "offline":
+            # frames from before are forgotten; new ones are still taken (they pace a
+            # lockstep twin in either mode)
+            self.frames.clear()
             self.wrench[:] = 0.0
-            reset = getattr(self.corrector, "reset", None)
-            if reset is not None:
-                reset()
+            if self.corrector is not None:
+                self.corrector.reset()
         return changed
 
     def apply_frame(self, cam: str, frame: CameraFrame) -> None:
-        """Keep only the newest frame of each camera (older ones are dropped)."""
-        old = self.frames.get(cam)
-        if old is None or frame.stamp >= old.stamp:
-            self.frames[cam] = frame
+        """Validate and keep ``frame`` if it is its camera's newest (ProtocolError if bad)."""
+        self.frames.accept(cam, frame, self.clock())
 
     def frames_ready(self, lag: float) -> bool:
         """Lockstep: every real camera has a frame at most ``lag`` s of sim time behind."""
         need = self.sim_time() - lag - 1e-9
-        return all(c.name in self.frames and self.frames[c.name].sim_time >= need
+        frames = self.frames.latest()
+        return all(c.name in frames and frames[c.name].sim_time >= need
                    for c in self.scene.cameras if c.real)
 
     def set_external_wrench(self, body: str, wrench: np.ndarray) -> None:
@@ -237,8 +231,15 @@ class Twin:
         t0 = time.perf_counter()
         cams: dict = {}
         if self.mode == "online" and self.corrector is not None:
-            w, cams = self.corrector.correct(self, self.frames)
-            self.wrench[0] = w
+            obs = self.state.observe()
+            c = self.corrector.correct(self.frames.latest(), WorldView(
+                self.sim_time(), obs.q[0], obs.body_pos[0], obs.body_quat[0],
+                obs.body_linvel[0], obs.body_angvel[0], obs.link_pos[0], obs.link_quat[0]),
+                self.clock())
+            self.wrench[0] = c.wrench
+            cams = c.cameras
+            if c.warning:
+                warnings.append(f"correction: {c.warning}")
         else:
             self.wrench[0] = 0.0
         t1 = time.perf_counter()
@@ -309,8 +310,7 @@ class Twin:
             where = "its last good pose, at rest"
         self.state.reset_world(0, q=q, body_pos=pos, body_quat=quat)
         self.physics.unstable()  # the recovery itself is not a new instability
-        reset = getattr(self.corrector, "reset", None)
-        if reset is not None:
-            reset()
+        if self.corrector is not None:
+            self.corrector.reset()
         log.warning("physics diverged at tick %d; world restored to %s", self.seq, where)
         return f"physics diverged at tick {self.seq}; the world was restored to {where}"
