@@ -4,8 +4,11 @@
     realissim-viz --from demo.mcap --save demo.rrd                # recording -> .rrd file
 
 Without ``--save`` the data is served over gRPC on 127.0.0.1 (``--bind`` to change)
-and the URL to open with ``rerun`` is printed. Robot link poses come from q through
-Pinocchio on example-robot-data's Panda; the twin's physics is never imported.
+and the URL to open with ``rerun`` is printed. The scene comes as the protocol's
+``SceneDescription`` (the twin's ``scene`` queryable, or a recording's
+``scene/description``); robot link poses come from q through
+:mod:`realissim.policy.kinematics`; the twin's package is never imported. Every
+input is guarded: a malformed or hostile message is noted in ``events`` and dropped.
 Time: ``sim_time`` (the twin's clock, as a duration) on every entity.
 """
 
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import queue
 import signal
 import sys
@@ -25,25 +29,39 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from realissim.protocol.codec import DecodeError, decode
-from realissim.protocol.keys import Keys
-from realissim.protocol.messages import (
+from realissim.policy.kinematics import LINKS, PandaKinematics, link_meshes
+from realissim.protocol import (
     CameraFrame,
     CameraInfo,
     Event,
+    Keys,
     ProtocolError,
     RobotMeasured,
+    SceneDescription,
     State,
     Sync,
     Trajectory,
+    request,
 )
+from realissim.protocol.codec import decode
+from realissim.protocol.poses import matrix_to_quat, quat_to_matrix
+from realissim.protocol.recording import (
+    LEGACY_TOPIC_SCENE_SOURCE,
+    LEGACY_TOPIC_SCENE_STATIC,
+    TOPIC_SCENE,
+    RecordingError,
+    ScanInfo,
+    iter_messages,
+)
+from realissim.protocol.scene import CameraDescription
 from realissim.protocol.session import add_session_args, session_from_args
 
 log = logging.getLogger("realissim.viz")
 APP_ID = "realissim"
 TIMELINE = "sim_time"
 DEFAULT_PORT = 9876
-LINKS = [f"panda_link{i}" for i in range(8)] + ["panda_hand"]
+# sim times beyond this (about 30 years) are hostile or broken stamps, not a clock
+MAX_SIM_TIME_S = 1e9
 # Keys of a sync.cameras[<cam>] map that hold the photometric error, first match wins.
 PHOTOMETRIC_KEYS = ("photometric_error", "loss", "error")
 FORCE_ARROW_M_PER_N = 0.02  # 3-D wrench arrows: metres per newton
@@ -97,63 +115,24 @@ def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
 
 
 def _quat_to_R(q_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(q_wxyz, np.float64) / np.linalg.norm(q_wxyz)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return quat_to_matrix(q_wxyz)
 
 
 def _R_to_xyzw(R: np.ndarray) -> np.ndarray:
-    # Shepperd's method: numerically safe for every rotation
-    m = R
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
-    return np.array(q)
+    q = matrix_to_quat(R)
+    return np.array([q[1], q[2], q[3], q[0]])
 
 
 class PandaModel:
-    """Link poses of the Franka from q, with Pinocchio on example-robot-data's Panda."""
+    """Link poses of the Franka from q in its base frame, and its collision meshes."""
 
     def __init__(self) -> None:
-        import example_robot_data
-        import pinocchio as pin
-
-        self._pin = pin
-        robot = example_robot_data.load("panda")
-        self.model = robot.model
-        self.data = self.model.createData()
-        self._q = np.zeros(self.model.nq)  # fingers (the last two) stay closed: the twin has none
-        self.frame_ids = {name: self.model.getFrameId(name) for name in LINKS}
-        missing = [n for n, i in self.frame_ids.items() if i >= self.model.nframes]
-        if missing:
-            raise RuntimeError(f"Panda model lacks frames {missing}")
-        # collision meshes (small STL files) placed in their link's frame
-        self.meshes: list[tuple[str, str, np.ndarray, np.ndarray]] = []
-        for g in robot.collision_model.geometryObjects:
-            link = self.model.frames[g.parentFrame].name
-            path = str(g.meshPath)
-            if link not in self.frame_ids or not path.lower().endswith(".stl"):
-                continue
-            M = self.model.frames[g.parentFrame].placement.inverse() * g.placement
-            self.meshes.append((link, path, np.array(M.translation), _R_to_xyzw(M.rotation)))
+        self.kin = PandaKinematics()  # base frame: the dashboard places the base itself
+        self.meshes = link_meshes()
 
     def poses(self, q: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Pose (position, rotation matrix) of every link in the robot base frame."""
-        self._q[:7] = q
-        self._pin.framesForwardKinematics(self.model, self.data, self._q)
-        return {n: (np.array(self.data.oMf[i].translation), np.array(self.data.oMf[i].rotation))
-                for n, i in self.frame_ids.items()}
+        return self.kin.link_poses(q)
 
 
 class Dashboard:
@@ -170,14 +149,14 @@ class Dashboard:
         self.state_period = 1.0 / state_hz if state_hz > 0 else 0.0
         self._last_state_t = -np.inf
         self.meshes = meshes
-        self.static: dict | None = None
+        self.scene: SceneDescription | None = None
         self.scene_yaml = ""
         self.sim_time = 0.0
         self.wall_minus_sim: float | None = None
         self.base_pos, self.base_R = np.zeros(3), np.eye(3)
         self.tool_tip = 0.10
         self.tool_link = "panda_hand"
-        self.cam_cfg: dict[str, dict] = {}
+        self.cam_cfg: dict[str, CameraDescription] = {}
         self._last_image: dict[str, float] = {}
         self._real: dict[str, np.ndarray] = {}
         self._twin: dict[str, np.ndarray] = {}
@@ -193,6 +172,9 @@ class Dashboard:
                 t = max(0.0, stamp - self.wall_minus_sim)
             else:
                 t = self.sim_time
+        if not _sane_time(t):
+            # a hostile stamp (1e300 overflows rerun's int64 ns) lands at the current time
+            t = self.sim_time if _sane_time(self.sim_time) else 0.0
         self.rec.set_time(TIMELINE, duration=float(t))
         return float(t)
 
@@ -203,100 +185,86 @@ class Dashboard:
         self.counts[kind] = self.counts.get(kind, 0) + 1
 
     # ------------------------------------------------------------ static scene
-    def on_scene(self, static: dict, scene_yaml: str = "") -> None:
+    def on_scene(self, scene: SceneDescription) -> None:
         """Log the static scene: table, robot meshes and pusher, bodies, goals, cameras."""
-        if not isinstance(static, dict):
-            raise ProtocolError("scene: 'static' must be a map")
-        missing = [k for k in ("ground", "robot", "bodies", "cameras") if k not in static]
-        if missing:
-            raise ProtocolError(f"scene: 'static' lacks {missing}")
-        self.static, self.scene_yaml = static, scene_yaml or self.scene_yaml
+        if not isinstance(scene, SceneDescription):
+            raise ProtocolError(f"scene: expected a SceneDescription, got {type(scene).__name__}")
+        self.scene, self.scene_yaml = scene, scene.scene_yaml or self.scene_yaml
         self._count("scene")
         if self.scene_yaml:
             self._log(entity("scene_yaml"),
                       rr.TextDocument(self.scene_yaml, media_type="text/yaml"), static=True)
-        g = static.get("ground", {})
-        size = np.asarray(g.get("size", [1.0, 1.0]), np.float64)
-        z = float(g.get("z", 0.0))
-        self._log(entity("table"), rr.Boxes3D(centers=[[0, 0, z - 0.005]],
-                                              half_sizes=[[size[0], size[1], 0.005]],
-                                              colors=[_rgb(g.get("color", [0.6, 0.6, 0.6]))],
-                                              fill_mode="solid"), static=True)
-        rb = static.get("robot", {})
-        base = rb.get("base", {})
-        self.base_pos = np.asarray(base.get("pos", np.zeros(3)), np.float64)
-        self.base_R = _quat_to_R(np.asarray(base.get("quat", [1.0, 0, 0, 0]), np.float64))
+        g = scene.ground
+        self._log(entity("table"), rr.Boxes3D(centers=[[0, 0, g.z - 0.005]],
+                                              half_sizes=[[g.size[0], g.size[1], 0.005]],
+                                              colors=[_rgb(g.color)], fill_mode="solid"),
+                  static=True)
+        rb = scene.robot
+        self.base_pos = np.asarray(rb.base.pos, np.float64)
+        self.base_R = _quat_to_R(rb.base.quat)
         self._log(entity("robot"), rr.Transform3D(translation=self.base_pos,
                                                   quaternion=_R_to_xyzw(self.base_R)), static=True)
-        tool = rb.get("tool", {})
-        self.tool_link = str(tool.get("link", "panda_hand"))
-        offset, length = float(tool.get("offset", 0.0)), float(tool.get("length", 0.10))
-        self.tool_tip = offset + length
-        color = _rgb(rb.get("color", [0.9, 0.9, 0.9]))
+        tool = rb.tool
+        self.tool_link = tool.link
+        self.tool_tip = tool.tip_offset
         if self.tool_link in LINKS:
             self._log(entity("pusher", link=self.tool_link),
-                      rr.Cylinders3D(lengths=[length], radii=[float(tool.get("radius", 0.012))],
-                                     centers=[[0, 0, offset + length / 2]],
+                      rr.Cylinders3D(lengths=[tool.length], radii=[tool.radius],
+                                     centers=[[0, 0, tool.offset + tool.length / 2]],
                                      colors=[[60, 60, 60, 255]], fill_mode="solid"), static=True)
         if self.robot is not None and self.meshes:
+            color = _rgb(rb.color)
             seen: dict[str, int] = {}
             for link, path, pos, quat in self.robot.meshes:
                 k = seen[link] = seen.get(link, -1) + 1
                 p = entity("link_mesh", link=link) + ("" if k == 0 else f"_{k}")
                 self._log(p, rr.Transform3D(translation=pos, quaternion=quat), static=True)
                 self._log(p, rr.Asset3D(path=path, albedo_factor=color), static=True)
-        for b in static.get("bodies", []):
-            name = str(b["name"])
-            spheres = np.asarray(b["spheres"], np.float64)
-            radii = np.asarray(b.get("radii", np.full(len(spheres), b.get("radius", 0.01))))
-            self._body_com[name] = np.asarray(b.get("com", spheres.mean(axis=0)), np.float64)
-            color = _rgb(b.get("color", [0.8, 0.2, 0.2]))
+        for b in scene.bodies:
+            name = _chunk(b.name)
+            radii = np.full(len(b.spheres), b.radius)
+            self._body_com[b.name] = np.asarray(b.com, np.float64)
             self._log(entity("body_spheres", body=name),
-                      rr.Points3D(spheres, radii=radii, colors=[color]), static=True)
-            init = b.get("init")
-            if init is not None:
-                self._log(entity("body", body=name), rr.Transform3D(
-                    translation=np.asarray(init["pos"]), quaternion=_xyzw(init["quat"])))
-            goal = b.get("goal")
-            if goal is not None:
+                      rr.Points3D(b.spheres, radii=radii, colors=[_rgb(b.color)]), static=True)
+            self._log(entity("body", body=name), rr.Transform3D(
+                translation=b.init.pos, quaternion=_xyzw(b.init.quat)))
+            if b.goal is not None:
                 self._log(entity("goal", body=name), rr.Transform3D(
-                    translation=np.asarray(goal["pos"]), quaternion=_xyzw(goal["quat"])),
-                          static=True)
+                    translation=b.goal.pos, quaternion=_xyzw(b.goal.quat)), static=True)
                 self._log(entity("goal_spheres", body=name),
-                          rr.Points3D(spheres, radii=radii, colors=[[40, 200, 60, 90]]),
+                          rr.Points3D(b.spheres, radii=radii, colors=[[40, 200, 60, 90]]),
                           static=True)
-        for c in static.get("cameras", []):
-            self.on_camera(str(c["name"]), c)
+        for c in scene.cameras:
+            self.on_camera(c)
 
-    def on_camera(self, name: str, cfg: dict) -> None:
+    def on_camera(self, cam: CameraDescription) -> None:
         """A camera's frustum: pinhole K and size; its pose (static, or per state if attached)."""
-        K, T = np.asarray(cfg["K"], np.float64), np.asarray(cfg["T"], np.float64)
-        if K.shape != (3, 3) or T.shape != (4, 4):
-            raise ProtocolError(f"camera {name}: K must be 3x3 and T 4x4, got "
-                                f"{K.shape} and {T.shape}")
-        self.cam_cfg[name] = cfg
-        path = entity("camera_3d", cam=name)
-        self._log(path, rr.Pinhole(image_from_camera=K,
-                                   resolution=[int(cfg["width"]), int(cfg["height"])],
+        self.cam_cfg[cam.name] = cam
+        path = entity("camera_3d", cam=_chunk(cam.name))
+        self._log(path, rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width, cam.height],
                                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1),
                   static=True)
-        if not cfg.get("attach"):
+        if not cam.attach:
+            T = cam.T
             self._log(path, rr.Transform3D(translation=T[:3, 3], quaternion=_R_to_xyzw(T[:3, :3])),
                       static=True)
 
     def on_camera_info(self, name: str, info: CameraInfo) -> None:
         """A grabber's intrinsics and pose replace the scene's for that camera."""
-        cfg = dict(self.cam_cfg.get(name, {}))
-        cfg.update({"K": info.K, "T": info.T_world_cam, "width": info.width,
-                    "height": info.height, "attach": ""})
-        self.on_camera(name, cfg)
+        old = self.cam_cfg.get(name)
+        self.on_camera(CameraDescription(name, True if old is None else old.real, info.width,
+                                         info.height, info.K, info.T_world_cam, "",
+                                         10.0 if old is None else old.rate))
 
     # ------------------------------------------------------------ per tick
     def on_state(self, s: State, t: float | None = None) -> None:
         """Robot links from q (Pinocchio), bodies, tool tip, progress, joint series."""
+        t = s.sim_time if t is None else float(t)
+        if not _sane_time(t):
+            raise ProtocolError(f"state: sim_time {t!r} is not a usable time")
         self._count("state")
-        self.sim_time = s.sim_time if t is None else float(t)
-        if s.wall_time > 0:
+        self.sim_time = t
+        if s.wall_time > 0 and _sane_time(s.wall_time - s.sim_time):
             self.wall_minus_sim = s.wall_time - s.sim_time
         if self.state_period and self.sim_time - self._last_state_t < self.state_period - 1e-6:
             return  # decimated: a 60 Hz robot costs ~2 ms of logging per state
@@ -318,15 +286,15 @@ class Dashboard:
         self._log(entity("joint_q"), rr.Scalars(np.asarray(s.q, np.float64)))
 
     def _attached_cameras(self, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-        for name, cfg in self.cam_cfg.items():
-            link = cfg.get("attach")
+        for name, cam in self.cam_cfg.items():
+            link = cam.attach
             if not link or link not in poses:
                 continue
             p, R = poses[link]
-            T = np.asarray(cfg["T"], np.float64)
+            T = cam.T
             Rw = self.base_R @ R @ T[:3, :3]
             pw = self.base_pos + self.base_R @ (p + R @ T[:3, 3])
-            self._log(entity("camera_3d", cam=name), rr.Transform3D(translation=pw,
+            self._log(entity("camera_3d", cam=_chunk(name)), rr.Transform3D(translation=pw,
                                                                     quaternion=_R_to_xyzw(Rw)))
 
     def on_sync(self, s: Sync, t: float | None = None) -> None:
@@ -419,10 +387,14 @@ class Dashboard:
         """
         try:
             self._dispatch(topic, payload, t)
-        except (ProtocolError, DecodeError, KeyError, TypeError, ValueError) as e:
+        except Exception as e:  # any input, however hostile, costs one message, not the viz
             self.rejected += 1
             if self.rejected <= 20 or self.rejected % 100 == 0:
-                self.note(f"viz: rejected {topic} ({self.rejected} so far): {e}", "WARN", t)
+                try:
+                    self.note(f"viz: rejected {topic} ({self.rejected} so far): "
+                              f"{type(e).__name__}: {e}", "WARN", t)
+                except Exception:
+                    log.warning("rejected %s: %s", topic, e)
 
     def _dispatch(self, topic: str, payload: bytes, t: float | None) -> None:
         parts = topic.split("/")
@@ -442,10 +414,15 @@ class Dashboard:
             self.on_frame(parts[1], CameraFrame.decode(payload), False, t)
         elif parts[0] == "camera" and len(parts) == 3 and parts[2] == "info":
             self.on_camera_info(parts[1], CameraInfo.decode(payload))
-        elif topic == "scene/source":
-            self.scene_yaml = str(_map(payload).get("yaml", ""))
-        elif topic == "scene/static":
-            self.on_scene(_map(payload), self.scene_yaml)
+        elif topic == TOPIC_SCENE:
+            self.on_scene(SceneDescription.decode(payload))
+        elif topic == LEGACY_TOPIC_SCENE_SOURCE:
+            yaml_text = _map(payload).get("yaml", "")
+            if not isinstance(yaml_text, str):
+                raise ProtocolError("scene/source: field 'yaml' must be a string")
+            self.scene_yaml = yaml_text
+        elif topic == LEGACY_TOPIC_SCENE_STATIC:
+            self.on_scene(SceneDescription.from_legacy_static(_map(payload), self.scene_yaml))
         elif topic in ("meta/start", "meta/end"):
             d = _map(payload)
             d.pop("v", None)
@@ -455,7 +432,7 @@ class Dashboard:
     def blueprint(self) -> rrb.Blueprint:
         """3-D scene, camera views (real | twin | overlay per camera), time series."""
         cams = list(self.cam_cfg) or ["front"]
-        real = [c for c in cams if self.cam_cfg.get(c, {}).get("real", True)]
+        real = [c for c in cams if c not in self.cam_cfg or self.cam_cfg[c].real]
         virtual = [c for c in cams if c not in real]
         rows = [rrb.Horizontal(*[rrb.Spatial2DView(origin=entity(k, cam=c), name=f"{c} {k[7:]}")
                                  for k in ("camera_real", "camera_twin", "camera_overlay")])
@@ -469,6 +446,10 @@ class Dashboard:
             rrb.Vertical(rrb.TimeSeriesView(origin="metrics/photometric_error", name="photometric"),
                          rrb.TimeSeriesView(origin="metrics/wrench", name="wrench"),
                          rrb.TimeSeriesView(origin="metrics", name="all metrics"))))
+
+
+def _sane_time(t: Any) -> bool:
+    return isinstance(t, int | float) and math.isfinite(t) and 0.0 <= t <= MAX_SIM_TIME_S
 
 
 def _is_num(v: Any) -> bool:
@@ -489,14 +470,12 @@ def _map(payload: bytes) -> dict:
 # ---------------------------------------------------------------- front ends
 def replay(path: str | Path, dash: Dashboard) -> int:
     """Log a recording in file order at its recorded sim times; returns the message count."""
-    from realissim.twind.dataset import ScanInfo, iter_messages
-
     info = ScanInfo()
     n = 0
     for m in iter_messages(path, info=info):
         dash.on_message(m.topic, m.data, m.t)
         n += 1
-        if m.topic == "scene/static":
+        if m.topic in (TOPIC_SCENE, LEGACY_TOPIC_SCENE_STATIC):
             dash.rec.send_blueprint(dash.blueprint())
     if not info.complete:
         dash.note(f"recording is truncated ({info.error or 'no footer'}); showed what was intact",
@@ -504,21 +483,18 @@ def replay(path: str | Path, dash: Dashboard) -> int:
     return n
 
 
-def query_scene(session: Any, keys: Keys, timeout: float = 2.0) -> dict | None:
-    """Ask the twin's ``scene`` queryable once; the decoded answer or None."""
-    for reply in session.get(keys.scene, timeout=timeout):
-        ok = reply.ok
-        if ok is None:
-            continue
-        try:
-            d = decode(ok.payload.to_bytes())
-        except DecodeError as e:
-            log.warning("scene reply is not msgpack: %s", e)
-            continue
-        if isinstance(d, dict) and isinstance(d.get("static"), dict):
-            return d
-        log.warning("scene reply lacks a 'static' map")
-    return None
+def query_scene(session: Any, keys: Keys, timeout: float = 2.0) -> SceneDescription | None:
+    """Ask the twin's ``scene`` queryable once: its description, or None (logged why)."""
+    try:
+        ans = request(session, keys.scene, None, timeout)
+        if not ans.get("ok", False):
+            raise ProtocolError(f"the twin refused: {ans.get('reason', '?')}")
+        return SceneDescription.from_wire(ans)
+    except TimeoutError:
+        return None
+    except ProtocolError as e:
+        log.warning("the twin's scene is unusable: %s", e)
+        return None
 
 
 def live(args: argparse.Namespace, dash: Dashboard, stop: threading.Event) -> int:
@@ -544,17 +520,13 @@ def live(args: argparse.Namespace, dash: Dashboard, stop: threading.Event) -> in
     try:
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             if not have_scene and time.monotonic() >= next_query:
-                d = query_scene(session, keys, timeout=1.0)
+                desc = query_scene(session, keys, timeout=1.0)
                 next_query = time.monotonic() + 2.0
-                if d is not None:
-                    try:
-                        dash.on_scene(d["static"], str(d.get("scene_yaml", "")))
-                    except (ProtocolError, KeyError, TypeError, ValueError) as e:
-                        dash.note(f"viz: the twin's scene is malformed: {e}", "ERROR")
-                    else:
-                        dash.rec.send_blueprint(dash.blueprint())
-                        print("realissim-viz: got the scene", flush=True)
-                    have_scene = True  # asking again would get the same answer
+                if desc is not None:
+                    dash.on_scene(desc)
+                    dash.rec.send_blueprint(dash.blueprint())
+                    print("realissim-viz: got the scene", flush=True)
+                    have_scene = True
             try:
                 key, payload = inbox.get(timeout=0.1)
             except queue.Empty:
@@ -604,8 +576,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    from realissim.twind.recording import RecordingError
-
     rec = rr.RecordingStream(APP_ID)
     if args.save:
         rec.set_sinks(rr.FileSink(args.save))

@@ -171,6 +171,17 @@ def build_parser() -> argparse.ArgumentParser:
     ch = sub.add_parser("check-scene", help="validate a scene file")
     ch.add_argument("scene")
     ch.set_defaults(fn=cmd_check)
+
+    ev = sub.add_parser("eval-expert", help="the scripted PushT expert offline, in-process, "
+                        "from random starts: its success rate")
+    ev.add_argument("--episodes", type=int, default=20, help="number of random starts")
+    ev.add_argument("--scene", default="pusht", help="scene file or shipped scene name")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    ev.add_argument("--timeout", type=float, default=60.0,
+                    help="give up an episode after this many seconds of sim time")
+    ev.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
+    ev.set_defaults(fn=lambda a: __import__("realissim.twind.expert_eval",
+                                            fromlist=["cmd_eval_expert"]).cmd_eval_expert(a))
     return p
 
 

@@ -1,15 +1,8 @@
 """MCAP recording of the twin: one file per demonstration, written off the tick thread.
 
-File layout (every message is a msgpack map with ``v``; ``message_encoding="msgpack"``):
-
-* at the start, flushed at once: ``meta/start`` (scene hash, twind version, the
-  caller's metadata), ``scene/source`` (the scene YAML text and hash),
-  ``scene/static`` (:func:`scene_static`) and ``scene/gaussians`` when given;
-* ``state`` every tick (the ``State`` wire payload), ``sync``, ``cmd/trajectory``,
-  optionally ``camera/<name>/rgb`` and ``render/<name>``, and any other protocol
-  topic through :meth:`Recorder.write`;
-* at the end: ``meta/end`` (success, note, counts) and an MCAP metadata record
-  ``realissim`` holding the start and end fields as strings.
+The file layout, topic names and the reader are the protocol's
+(:mod:`realissim.protocol.recording`); this is the writer. The scene is stored as
+its ``SceneDescription`` (``scene/description``), flushed at once.
 
 Times: ``log_time`` is the twin's **sim time** in ns (``sim_time * 1e9``);
 ``publish_time`` is the wall clock (``time.time_ns()``) when the message was handed
@@ -42,69 +35,34 @@ from mcap.writer import CompressionType, Writer
 
 from realissim.protocol.codec import DecodeError, decode, encode
 from realissim.protocol.keys import SCHEMA_VERSION, check_name
-from realissim.protocol.limits import DOF
 from realissim.protocol.messages import CameraFrame, Message, State, Sync, Trajectory
+from realissim.protocol.recording import (
+    MESSAGE_ENCODING,
+    METADATA_NAME,
+    PROFILE,
+    TOPIC_COMMAND,
+    TOPIC_META_END,
+    TOPIC_META_START,
+    TOPIC_SCENE,
+    TOPIC_SCENE_GAUSSIANS,
+    TOPIC_STATE,
+    TOPIC_SYNC,
+    RecordingError,
+    camera_topic,
+    render_topic,
+    schema_name,
+)
 
+from .describe import describe_scene
 from .scene import Scene
 
 log = logging.getLogger("realissim.recording")
 
-# MCAP topics (they mirror the Zenoh key suffixes under rs/<twin>/)
-TOPIC_META_START = "meta/start"
-TOPIC_META_END = "meta/end"
-TOPIC_SCENE_SOURCE = "scene/source"
-TOPIC_SCENE_STATIC = "scene/static"
-TOPIC_SCENE_GAUSSIANS = "scene/gaussians"
-TOPIC_STATE = "state"
-TOPIC_SYNC = "sync"
-TOPIC_COMMAND = "cmd/trajectory"
-METADATA_NAME = "realissim"
-MESSAGE_ENCODING = "msgpack"
-PROFILE = "realissim"
-ARM_JOINTS = [f"panda_joint{i}" for i in range(1, DOF + 1)]
-
-# Named schemas (encoding "" = no machine-readable schema; the fields are in
-# protocol/README.md) so a reader can tell what a channel carries.
-_SCHEMA_OF = {
-    TOPIC_META_START: "realissim.MetaStart",
-    TOPIC_META_END: "realissim.MetaEnd",
-    TOPIC_SCENE_SOURCE: "realissim.SceneSource",
-    TOPIC_SCENE_STATIC: "realissim.SceneStatic",
-    TOPIC_SCENE_GAUSSIANS: "realissim.Gaussians",
-    TOPIC_STATE: "realissim.State",
-    TOPIC_SYNC: "realissim.Sync",
-    TOPIC_COMMAND: "realissim.Trajectory",
-    "robot/measured": "realissim.RobotMeasured",
-    "events": "realissim.Event",
-}
 _POLL_S = 0.05  # writer thread wake-up period
 _WAKE_ITEMS = 256
 _WAKE_BYTES = 8 << 20
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
-
-
-class RecordingError(ValueError):
-    """A recording that cannot be written or read; the message names the problem."""
-
-
-def camera_topic(cam: str) -> str:
-    """MCAP topic of a real camera's frames."""
-    return f"camera/{check_name(cam, 'camera')}/rgb"
-
-
-def render_topic(cam: str) -> str:
-    """MCAP topic of the twin's render of a camera."""
-    return f"render/{check_name(cam, 'camera')}"
-
-
-def schema_name(topic: str) -> str:
-    """Schema name recorded for ``topic``."""
-    if topic in _SCHEMA_OF:
-        return _SCHEMA_OF[topic]
-    if topic.startswith("camera/") or topic.startswith("render/"):
-        return "realissim.CameraFrame"
-    return "realissim.Message"
 
 
 def twind_version() -> str:
@@ -113,66 +71,6 @@ def twind_version() -> str:
         return importlib_metadata.version("realissim")
     except importlib_metadata.PackageNotFoundError:
         return "unknown"
-
-
-def _pose(p: Any) -> dict:
-    return {"pos": np.asarray(p.pos, np.float64), "quat": np.asarray(p.quat, np.float64)}
-
-
-def scene_static(scene: Scene) -> dict:
-    """The static scene as plain data: spheres per body, goals, table, cameras, robot.
-
-    Shared by recordings (``scene/static``) and the daemon's ``scene`` queryable, so
-    a dashboard needs no scene parser and no physics.
-    """
-    rb = scene.robot
-    return {
-        "name": scene.name,
-        "hash": scene.hash,
-        "rate": float(scene.physics.rate),
-        "substeps": int(scene.physics.substeps),
-        "ground": {"z": float(scene.ground.z), "size": np.asarray(scene.ground.size, np.float64),
-                   "color": np.asarray(scene.ground.color, np.float64),
-                   "friction": float(scene.ground.friction)},
-        "bodies": [{
-            "name": b.name,
-            "spheres": np.asarray(b.spheres, np.float64),
-            "radii": np.full(len(b.spheres), float(b.radius)),
-            "radius": float(b.radius),
-            "mass": float(b.mass),
-            "com": np.asarray(b.com, np.float64),
-            "color": np.asarray(b.color, np.float64),
-            "visual_forces": bool(b.visual_forces),
-            "shape": dict(b.shape),
-            "init": _pose(b.init),
-            "goal": _pose(b.goal) if b.goal is not None else None,
-        } for b in scene.bodies],
-        "robot": {
-            "model": rb.model,
-            "joints": list(ARM_JOINTS),
-            "base": _pose(rb.base),
-            "q_init": np.asarray(rb.q_init, np.float64),
-            "kp": np.asarray(rb.kp, np.float64),
-            "kv": np.asarray(rb.kv, np.float64),
-            "color": np.asarray(rb.color, np.float64),
-            "tool": {"link": rb.tool.link, "radius": float(rb.tool.radius),
-                     "length": float(rb.tool.length), "offset": float(rb.tool.offset)},
-        },
-        "cameras": [{
-            "name": c.name, "real": bool(c.real), "width": int(c.width), "height": int(c.height),
-            "K": np.asarray(c.K, np.float64), "T": np.asarray(c.T, np.float64),
-            "attach": c.attach, "rate": float(c.rate),
-        } for c in scene.cameras],
-    }
-
-
-def scene_payload(scene: Scene, gaussians: Mapping[str, np.ndarray] | None = None) -> dict:
-    """The ``scene`` queryable's answer: ``{v, scene_yaml, scene_hash, static, gaussians?}``."""
-    d: dict[str, Any] = {"v": SCHEMA_VERSION, "scene_yaml": scene.source,
-                         "scene_hash": scene.hash, "static": scene_static(scene)}
-    if gaussians is not None:
-        d["gaussians"] = {str(k): np.asarray(v) for k, v in gaussians.items()}
-    return d
 
 
 def new_recording_path(folder: str | Path, prefix: str = "demo") -> Path:
@@ -272,17 +170,15 @@ class Recorder:
         self._start_wall = time.time()
         self._start_time = float(start_time)
         self._start: dict[str, Any] = {
-            "scene_name": scene.name, "scene_hash": scene.hash, "twind_version": twind_version(),
+            "scene_name": scene.name, "scene_hash": scene.hash, "scene_path": scene.path,
+            "twind_version": twind_version(),
             "schema_version": SCHEMA_VERSION, "started_wall": self._start_wall,
             "start_time": self._start_time, "rate": float(scene.physics.rate), **meta,
         }
         start_payload = _payload(self._start, TOPIC_META_START)  # fails early on bad metadata
         static = [
             (TOPIC_META_START, start_payload),
-            (TOPIC_SCENE_SOURCE, _payload({"yaml": scene.source, "hash": scene.hash,
-                                           "name": scene.name, "path": scene.path},
-                                          TOPIC_SCENE_SOURCE)),
-            (TOPIC_SCENE_STATIC, _payload(scene_static(scene), TOPIC_SCENE_STATIC)),
+            (TOPIC_SCENE, describe_scene(scene).encode()),
         ]
         if gaussians is not None:
             if not isinstance(gaussians, Mapping):

@@ -17,7 +17,6 @@ from typing import Any
 
 import zenoh
 
-from realissim.protocol.codec import DecodeError, decode, encode
 from realissim.protocol.keys import SCHEMA_VERSION, Keys
 from realissim.protocol.messages import (
     CameraFrame,
@@ -33,6 +32,7 @@ from realissim.protocol.messages import (
     reply,
 )
 
+from .describe import describe_scene
 from .loop import RateLoop
 from .recording import Recorder, RecordingError, new_recording_path
 from .twin import CommandError, Twin
@@ -218,7 +218,7 @@ class TwinServer:
         return query.payload.to_bytes() if query.payload is not None else None
 
     def _on_scene(self, query: zenoh.Query) -> None:
-        self._answer(query, reply(True, **self.static_scene()))
+        self._answer(query, reply(True, **describe_scene(self.twin.scene).to_fields()))
 
     def _on_info(self, query: zenoh.Query) -> None:
         self._answer(query, reply(True, **self.info()))
@@ -314,28 +314,6 @@ class TwinServer:
         return summary
 
     # ------------------------------------------------------------ static data
-    def static_scene(self) -> dict:
-        """The scene as sent once: YAML, spheres, cameras, robot."""
-        sc = self.twin.scene
-        return {
-            "name": sc.name, "hash": sc.hash, "scene_yaml": sc.source,
-            "static": {
-                "bodies": [{"name": b.name, "spheres": b.spheres, "radius": b.radius,
-                            "mass": b.mass, "color": b.color,
-                            "goal_pos": b.goal.pos if b.goal else None,
-                            "goal_quat": b.goal.quat if b.goal else None} for b in sc.bodies],
-                "cameras": [{"name": c.name, "real": c.real, "width": c.width,
-                             "height": c.height, "K": c.K, "T": c.T, "attach": c.attach}
-                            for c in sc.cameras],
-                "robot": {"model": sc.robot.model, "q_init": sc.robot.q_init,
-                          "base_pos": sc.robot.base.pos, "base_quat": sc.robot.base.quat,
-                          "tool": {"link": sc.robot.tool.link, "radius": sc.robot.tool.radius,
-                                   "length": sc.robot.tool.length,
-                                   "offset": sc.robot.tool.offset}},
-                "ground": {"z": sc.ground.z, "size": sc.ground.size, "color": sc.ground.color},
-            },
-        }
-
     def info(self) -> dict:
         """Versions and configuration of this daemon."""
         return {"schema": SCHEMA_VERSION, "twin": self.keys.twin, "scene": self.twin.scene.name,
@@ -456,27 +434,4 @@ class TwinServer:
         self._declared.clear()
 
 
-def parse_payload(payload: bytes) -> Any:
-    """Decode an arbitrary reply payload (for clients and tests)."""
-    try:
-        return decode(payload)
-    except DecodeError as e:
-        raise ProtocolError(str(e)) from None
-
-
-def request(session: zenoh.Session, key: str, msg: Message | dict | None = None,
-            timeout: float = 5.0) -> dict:
-    """Query a twin queryable and return its decoded answer map."""
-    payload = None
-    if isinstance(msg, Message):
-        payload = msg.encode()
-    elif isinstance(msg, dict):
-        payload = encode({"v": SCHEMA_VERSION, **msg})
-    for r in session.get(key, payload=payload, timeout=timeout):
-        if r.ok is not None:
-            return parse_payload(r.ok.payload.to_bytes())
-        raise ProtocolError(f"query {key} failed: {r.err.payload.to_bytes()!r}")
-    raise TimeoutError(f"no answer from {key} within {timeout} s (is twind running?)")
-
-
-__all__ = ["TwinServer", "request"]
+__all__ = ["TwinServer"]

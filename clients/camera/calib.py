@@ -2,8 +2,10 @@
 
 A calibration file is YAML with ``K`` (3x3, or ``[fx, fy, cx, cy]``), ``T_world_cam``
 (4x4 camera-to-world, OpenCV axes) and optionally the ``width``/``height`` that K
-belongs to. A twin scene file (one with a ``cameras:`` list) works too: the camera
-named like the grabber is taken from it.
+belongs to. ``--calib twin``, a shipped scene's name or a twin scene file (one with
+a ``cameras:`` list) mean "the scene the twin runs": the camera named like the
+grabber is taken from the twin's ``scene`` queryable when the grabber starts (the
+grabber parses no scene itself).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from realissim.protocol.messages import CameraInfo, ProtocolError
+from realissim.protocol import Keys, ProtocolError, SceneDescription, request
+from realissim.protocol.messages import CameraInfo
 
 from .base import CameraConfigError
 
@@ -32,6 +35,7 @@ class Calibration:
     width: int | None = None
     height: int | None = None
     source: str = ""  # where it came from, for log lines
+    from_twin: bool = False  # K and T come from the twin's scene (see calibration_from_twin)
 
 
 def k_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -84,7 +88,8 @@ def load_calibration(path: str | Path, camera: str) -> Calibration:
     """Read a calibration YAML, a scene file or a shipped scene's name for ``camera``."""
     path = Path(path)
     if not path.is_file() and path.suffix == "" and path.parent == Path("."):
-        return _from_scene(path, camera)  # the name of a shipped scene, e.g. "pusht"
+        # "twin" or the name of a shipped scene, e.g. "pusht": the twin's own scene
+        return Calibration(source=f"the twin's scene (--calib {path})", from_twin=True)
     try:
         d = yaml.safe_load(path.read_text())
     except OSError as e:
@@ -94,7 +99,7 @@ def load_calibration(path: str | Path, camera: str) -> Calibration:
     if not isinstance(d, dict):
         raise CameraConfigError(f"--calib {path}: expected a YAML map with K and T_world_cam")
     if "cameras" in d:
-        return _from_scene(path, camera)
+        return Calibration(source=f"the twin's scene (--calib {path})", from_twin=True)
     unknown = set(d) - {"K", "T_world_cam", "width", "height", "name"}
     if unknown:
         raise CameraConfigError(f"--calib {path}: unknown keys {sorted(unknown)} (expected K, "
@@ -108,23 +113,39 @@ def load_calibration(path: str | Path, camera: str) -> Calibration:
     return Calibration(K, T, width, height, str(path))
 
 
-def _from_scene(path: Path, camera: str) -> Calibration:
-    from realissim.twind.scene import SceneError, load_scene
-
-    try:
-        scene = load_scene(path)
-    except (SceneError, OSError) as e:
-        raise CameraConfigError(f"--calib {path}: {e}") from None
+def calibration_from_scene(scene: SceneDescription, camera: str) -> Calibration:
+    """The scene's K, T and size of ``camera`` (CameraConfigError if it has none to give)."""
     try:
         c = scene.camera(camera)
     except KeyError:
-        raise CameraConfigError(f"--calib {path}: the scene has no camera {camera!r} (it has "
-                                f"{[c.name for c in scene.cameras if c.real]})") from None
+        raise CameraConfigError(f"the twin's scene {scene.name!r} has no camera {camera!r} (it "
+                                f"has {[c.name for c in scene.cameras if c.real]})") from None
     if c.attach:
-        raise CameraConfigError(f"--calib {path}: camera {camera!r} is attached to "
-                                f"{c.attach!r}; its world pose is not fixed")
+        raise CameraConfigError(f"the twin's camera {camera!r} is attached to {c.attach!r}; "
+                                "its world pose is not fixed")
     return Calibration(np.asarray(c.K, np.float64), np.asarray(c.T, np.float64), c.width,
-                       c.height, f"{path} camera {camera!r}")
+                       c.height, f"the twin's scene {scene.name!r} camera {camera!r}")
+
+
+def calibration_from_twin(session: Any, keys: Keys, camera: str, cal: Calibration,
+                          timeout: float = 5.0) -> Calibration:
+    """Fill a ``from_twin`` calibration from the twin's ``scene`` queryable; others pass through.
+
+    Explicit ``--intrinsics`` (a K without a size) win over the scene's K.
+    """
+    if not cal.from_twin:
+        return cal
+    try:
+        ans = request(session, keys.scene, None, timeout)
+        if not ans.get("ok", False):
+            raise ProtocolError(f"refused: {ans.get('reason', '?')}")
+        scene = SceneDescription.from_wire(ans)
+    except (TimeoutError, ProtocolError) as e:
+        raise CameraConfigError(f"{cal.source}: cannot get the twin's scene ({e})") from None
+    got = calibration_from_scene(scene, camera)
+    if cal.K is not None:
+        return Calibration(cal.K, got.T_world_cam, cal.width, cal.height, cal.source)
+    return got
 
 
 def scale_K(K: np.ndarray, src: tuple[int, int], dst: tuple[int, int]) -> np.ndarray:

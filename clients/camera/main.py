@@ -31,7 +31,7 @@ from realissim.protocol.messages import ENCODINGS
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .base import CameraConfigError
-from .calib import Calibration, k_matrix, load_calibration
+from .calib import Calibration, calibration_from_twin, k_matrix, load_calibration
 
 log = logging.getLogger("realissim.camera")
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
                       help="pinhole intrinsics in pixels (override the backend's and --calib's)")
     live.add_argument("--calib", metavar="FILE.yaml",
-                      help="calibration YAML with K and T_world_cam (or a twin scene file)")
+                      help="calibration YAML with K and T_world_cam, or 'twin' (also a scene "
+                      "name or file): the camera of the scene the twin runs")
     live.add_argument("--log-period", type=float, default=5.0, metavar="S",
                       help="seconds between statistics log lines (default 5)")
 
@@ -101,7 +102,7 @@ def calibration_from_args(args: argparse.Namespace) -> Calibration:
     if args.intrinsics:
         # explicit intrinsics are for the frames as delivered: no size, so never rescaled
         cal = Calibration(k_matrix(*args.intrinsics), cal.T_world_cam, None, None,
-                          cal.source or "--intrinsics")
+                          cal.source or "--intrinsics", cal.from_twin)
     return cal
 
 
@@ -186,14 +187,20 @@ def run_live(args: argparse.Namespace, stop: threading.Event) -> int:
     """Grab and publish one live camera until stopped."""
     from .publisher import CameraWire, Grabber, GrabberConfig
 
-    cfg = GrabberConfig(args.name, args.encoding, args.jpeg_quality, args.info_period,
-                        args.log_period, calibration=args.calibration)
     try:
         source = make_source(args)
     except CameraConfigError as e:  # e.g. pyrealsense2 missing
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     session = session_from_args(args)
+    try:
+        cal = calibration_from_twin(session, Keys(args.twin), args.name, args.calibration)
+    except CameraConfigError as e:  # --calib twin and no twin answers
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        session.close()
+        return EXIT_ERROR
+    cfg = GrabberConfig(args.name, args.encoding, args.jpeg_quality, args.info_period,
+                        args.log_period, calibration=cal)
     wire = CameraWire(session, Keys(args.twin), [args.name], "drop", f"camera/{args.name}")
     grabber = Grabber(source, wire, cfg)
     try:

@@ -20,8 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from realissim.protocol.messages import CameraFrame, CameraInfo, ProtocolError
-from realissim.twind.dataset import iter_messages, load_recording
-from realissim.twind.recording import RecordingError, camera_topic
+from realissim.protocol.recording import (
+    RecordingError,
+    camera_topic,
+    iter_messages,
+    load_recording,
+)
 
 from .base import CameraConfigError
 from .publisher import CameraWire
@@ -60,8 +64,7 @@ class ReplaySource:
         self.cameras = chosen
         self.counts = {c: len(rec.frames[c]) for c in chosen}
         self.complete = rec.complete
-        self._static_cams = {c.get("name"): c for c in rec.static.get("cameras", [])
-                             if isinstance(c, dict)}
+        self._scene_cams = {c.name: c for c in rec.scene.cameras}
         self.invalid = 0  # recorded frames that failed validation and were skipped
 
     def __len__(self) -> int:
@@ -81,14 +84,14 @@ class ReplaySource:
 
     def info(self, cam: str) -> CameraInfo | None:
         """The recorded scene's calibration of ``cam`` (None if unknown or robot-mounted)."""
-        c = self._static_cams.get(cam)
-        if c is None or c.get("attach"):
+        c = self._scene_cams.get(cam)
+        if c is None or c.attach:
             return None
         try:
-            info = CameraInfo(int(c["width"]), int(c["height"]), np.asarray(c["K"], np.float64),
-                              np.asarray(c["T"], np.float64))
+            info = CameraInfo(c.width, c.height, np.asarray(c.K, np.float64),
+                              np.asarray(c.T, np.float64))
             return CameraInfo.decode(info.encode())
-        except (KeyError, TypeError, ValueError, ProtocolError) as e:
+        except ProtocolError as e:
             log.warning("%s: no usable calibration of %s in the scene (%s)", self.path, cam, e)
             return None
 

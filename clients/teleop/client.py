@@ -19,21 +19,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from realissim.protocol.keys import Keys
-from realissim.protocol.limits import Q_MAX, Q_MIN
-from realissim.protocol.messages import (
+from realissim.policy.driver import TipDriver
+from realissim.policy.expert import TICK_DT, PushTExpert, body_pose
+from realissim.policy.pushing import pose_cost
+from realissim.protocol import (
     BodyPose,
+    Keys,
     ProtocolError,
     RecordRequest,
     ResetRequest,
+    SceneDescription,
     State,
     Trajectory,
+    request,
 )
-from realissim.twind.scene import quat_from_yaw
-from realissim.twind.server import request
+from realissim.protocol.limits import Q_MAX, Q_MIN
+from realissim.protocol.poses import quat_from_yaw
 
-from .driver import TipDriver
-from .expert import TICK_DT, PushTExpert, body_pose
 from .inputs import Command
 from .teleop import TeleopController
 
@@ -82,6 +84,14 @@ class TwinLink:
                                        "(is twind running and reachable?)")
                 self._new.wait(left)
             return self._state
+
+    def scene(self, timeout: float | None = None) -> SceneDescription:
+        """The scene the twin runs, from its ``scene`` queryable (TimeoutError if none answers)."""
+        ans = request(self.session, self.keys.scene, None,
+                      self.query_timeout if timeout is None else timeout)
+        if not ans.get("ok", False):
+            raise ProtocolError(f"scene: the twin refused: {ans.get('reason', '?')}")
+        return SceneDescription.from_wire(ans)
 
     def send(self, traj: Trajectory) -> None:
         """Publish a trajectory command."""
@@ -213,8 +223,6 @@ def run_expert(link: TwinLink, expert: PushTExpert, driver: TipDriver, rate: flo
 
     ``after_seq``: ignore states up to this seq (e.g. those before a reset).
     """
-    from .pushing import pose_cost
-
     period = 1.0 / rate
     stats = LoopStats()
     st = link.wait_state(after_seq=after_seq)

@@ -2,7 +2,10 @@
 
     realissim-teleop --connect tcp/127.0.0.1:7447 --twin twin [--device keyboard]
     realissim-teleop --expert [--start 0.6,-0.1,30]      # scripted PushT expert over Zenoh
-    realissim-teleop --evaluate 20 [--seed 0]            # expert offline, in-process, no Zenoh
+
+The scene (robot, tool, bodies, goal) comes from the twin's ``scene`` queryable, so
+teleop always agrees with the daemon; ``--scene demo.mcap`` takes it from a
+recording instead. The expert's offline evaluation is ``twind eval-expert``.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import sys
 
 import numpy as np
 
-from realissim.protocol.keys import Keys
+from realissim.protocol import Keys, ProtocolError, SceneDescription
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .inputs import DEVICES, KEYMAPS, InputError
@@ -36,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=DEVICES, default="keyboard", help="input device")
     p.add_argument("--keymap", choices=tuple(KEYMAPS), default="arrows",
                    help="keyboard layout: " + "; ".join(f"{k}: {v}" for k, v in HELP_KEYS.items()))
-    p.add_argument("--scene", default="pusht.yaml", help="scene the twin runs (for the robot)")
+    p.add_argument("--scene", default=None, metavar="REC.mcap",
+                   help="take the scene from a recording instead of the twin's scene queryable")
     p.add_argument("--height", type=float, default=None,
                    help="tip height above the table in m (default 0.0125 teleop, 0.01 expert)")
     p.add_argument("--speed", type=float, default=0.05, help="tip speed in m/s")
@@ -54,8 +58,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --expert: first reset the block to this pose")
     g.add_argument("--timeout", type=float, default=60.0, help="expert: give up after this "
                    "many seconds of twin time")
-    g.add_argument("--evaluate", type=int, default=0, metavar="N",
-                   help="run the expert offline from N random starts (no Zenoh) and report")
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     g.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -78,25 +80,12 @@ def _write_json(path: str | None, obj: dict) -> None:
             json.dump(obj, f, indent=2, default=float)
 
 
-def cmd_evaluate(args, scene) -> int:
-    """Offline evaluation of the expert: success rate over random starts."""
-    from dataclasses import asdict
-
-    from .expert import evaluate
-
-    rep = evaluate(args.evaluate, seed=args.seed, scene=scene, max_sim_s=args.timeout,
-                   verbose=True)
-    print(rep.summary())
-    _write_json(args.json, {**{k: v for k, v in asdict(rep).items() if k != "episodes"},
-                            "episodes": [asdict(e) for e in rep.episodes]})
-    return 0
-
-
 def cmd_expert(args, scene, link) -> int:
     """The scripted expert against a running twin."""
+    from realissim.policy.driver import TipDriver
+    from realissim.policy.expert import ExpertConfig, PushTExpert
+
     from .client import run_expert
-    from .driver import TipDriver
-    from .expert import ExpertConfig, PushTExpert
 
     cfg = ExpertConfig() if args.height is None else ExpertConfig(push_height=args.height)
     expert = PushTExpert(scene, config=cfg, seed=args.seed)
@@ -110,7 +99,7 @@ def cmd_expert(args, scene, link) -> int:
     try:
         r = run_expert(link, expert, TipDriver(expert.ik), args.rate, args.waypoints,
                        args.timeout, after_seq=after)
-    except KeyError as e:  # the twin runs another scene than --scene
+    except KeyError as e:  # the twin runs another scene than the --scene recording
         print(f"realissim-teleop: {e.args[0]}", file=sys.stderr)
         return 2
     print(f"expert: {'success' if r.success else 'no success'} after {r.seconds:.1f} s, "
@@ -122,9 +111,10 @@ def cmd_expert(args, scene, link) -> int:
 
 def cmd_teleop(args, scene, link) -> int:
     """Operator teleop with an input device."""
+    from realissim.policy.driver import TipDriver
+    from realissim.policy.ik import DEFAULT_HEIGHT, PlanarIK
+
     from .client import run_teleop
-    from .driver import TipDriver
-    from .ik import DEFAULT_HEIGHT, PlanarIK
     from .inputs import open_device
     from .teleop import TeleopController
 
@@ -151,23 +141,31 @@ def cmd_teleop(args, scene, link) -> int:
     return 0
 
 
+def scene_from_recording(path: str) -> SceneDescription:
+    """The scene description stored in a recording (ValueError naming the problem)."""
+    from realissim.protocol.recording import load_recording
+
+    if not path.endswith(".mcap"):
+        raise ValueError(f"--scene {path}: give a recording (.mcap); without --scene the scene "
+                         "comes from the twin")
+    return load_recording(path).scene
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``realissim-teleop`` console script."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from realissim.twind.scene import SceneError, load_scene
-
-    try:
-        scene = load_scene(args.scene)
-    except SceneError as e:
-        print(f"realissim-teleop: {e}", file=sys.stderr)
-        return 2
     if args.waypoints < 1 or args.rate <= 0:
         print("realissim-teleop: --waypoints must be >= 1 and --rate > 0", file=sys.stderr)
         return 2
-    if args.evaluate:
-        return cmd_evaluate(args, scene)
+    scene = None
+    if args.scene:
+        try:
+            scene = scene_from_recording(args.scene)
+        except ValueError as e:
+            print(f"realissim-teleop: {e}", file=sys.stderr)
+            return 2
     from .client import TwinLink
 
     try:
@@ -178,6 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     session = session_from_args(args)
     link = TwinLink(session, keys)
     try:
+        if scene is None:
+            try:
+                scene = link.scene()
+            except ProtocolError as e:
+                print(f"realissim-teleop: the twin's scene is unusable: {e}", file=sys.stderr)
+                return 2
         if args.expert:
             return cmd_expert(args, scene, link)
         return cmd_teleop(args, scene, link)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .driver import Workspace
-from .ik import DEFAULT_HEIGHT
+from realissim.policy.driver import Workspace
+from realissim.policy.ik import DEFAULT_HEIGHT
+
 from .inputs import Command
 
 

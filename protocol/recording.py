@@ -1,4 +1,21 @@
-"""Reading recordings for training and replay: one :class:`Recording` of numpy arrays per file.
+"""The recording format (MCAP topics, schema names) and the reader of recordings.
+
+A recording is part of the contract: ``twind``'s recorder writes it, training code,
+the dashboard and the replay grabber read it, none of them needs the daemon.
+
+File layout (every message is a msgpack map with ``v``; ``message_encoding="msgpack"``):
+
+* at the start: ``meta/start`` (scene hash, twind version, the caller's metadata),
+  ``scene/description`` (a :class:`~realissim.protocol.scene.SceneDescription`) and
+  ``scene/gaussians`` when given; recordings made before the description existed hold
+  ``scene/source`` (the YAML) and ``scene/static`` instead, and still load;
+* ``state`` every tick (the ``State`` wire payload), ``sync``, ``cmd/trajectory``,
+  optionally ``camera/<name>/rgb`` and ``render/<name>``, and other protocol topics;
+* at the end: ``meta/end`` (success, note, counts) and an MCAP metadata record
+  ``realissim`` holding the start and end fields as strings.
+
+``log_time`` is the twin's sim time in ns; ``publish_time`` the wall clock when the
+message was handed to the recorder.
 
 Files are read linearly with mcap's ``StreamReader`` (``emit_chunks=True`` so each
 chunk is checked on its own, ``record_size_limit`` so a garbled length cannot ask
@@ -22,24 +39,68 @@ from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Chunk, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from realissim.protocol.codec import DecodeError, decode
-from realissim.protocol.limits import DOF
-from realissim.protocol.messages import CameraFrame, ProtocolError, State, Sync, Trajectory
+from .codec import DecodeError, decode
+from .keys import check_name
+from .limits import DOF
+from .messages import CameraFrame, ProtocolError, State, Sync, Trajectory
+from .scene import SceneDescription
 
-from .recording import (
-    METADATA_NAME,
-    TOPIC_COMMAND,
-    TOPIC_META_END,
-    TOPIC_META_START,
-    TOPIC_SCENE_GAUSSIANS,
-    TOPIC_SCENE_SOURCE,
-    TOPIC_SCENE_STATIC,
-    TOPIC_STATE,
-    TOPIC_SYNC,
-    RecordingError,
-)
+# MCAP topics (they mirror the Zenoh key suffixes under rs/<twin>/)
+TOPIC_META_START = "meta/start"
+TOPIC_META_END = "meta/end"
+TOPIC_SCENE = "scene/description"
+TOPIC_SCENE_GAUSSIANS = "scene/gaussians"
+TOPIC_STATE = "state"
+TOPIC_SYNC = "sync"
+TOPIC_COMMAND = "cmd/trajectory"
+TOPIC_MEASURED = "robot/measured"
+TOPIC_EVENTS = "events"
+# written by recorders before SceneDescription; read, never written
+LEGACY_TOPIC_SCENE_SOURCE = "scene/source"
+LEGACY_TOPIC_SCENE_STATIC = "scene/static"
+METADATA_NAME = "realissim"
+MESSAGE_ENCODING = "msgpack"
+PROFILE = "realissim"
 
-log = logging.getLogger("realissim.dataset")
+# Named schemas (encoding "" = no machine-readable schema; the fields are in
+# protocol/README.md) so a reader can tell what a channel carries.
+_SCHEMA_OF = {
+    TOPIC_META_START: "realissim.MetaStart",
+    TOPIC_META_END: "realissim.MetaEnd",
+    TOPIC_SCENE: "realissim.SceneDescription",
+    TOPIC_SCENE_GAUSSIANS: "realissim.Gaussians",
+    TOPIC_STATE: "realissim.State",
+    TOPIC_SYNC: "realissim.Sync",
+    TOPIC_COMMAND: "realissim.Trajectory",
+    TOPIC_MEASURED: "realissim.RobotMeasured",
+    TOPIC_EVENTS: "realissim.Event",
+}
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be written or read; the message names the problem."""
+
+
+def camera_topic(cam: str) -> str:
+    """MCAP topic of a real camera's frames."""
+    return f"camera/{check_name(cam, 'camera')}/rgb"
+
+
+def render_topic(cam: str) -> str:
+    """MCAP topic of the twin's render of a camera."""
+    return f"render/{check_name(cam, 'camera')}"
+
+
+def schema_name(topic: str) -> str:
+    """Schema name recorded for ``topic``."""
+    if topic in _SCHEMA_OF:
+        return _SCHEMA_OF[topic]
+    if topic.startswith("camera/") or topic.startswith("render/"):
+        return "realissim.CameraFrame"
+    return "realissim.Message"
+
+
+log = logging.getLogger("realissim.recording")
 RECORD_SIZE_LIMIT = 1 << 30  # no record we write comes near this; bigger means garbage
 _MAGIC_SIZE = 8
 _RECORD_HEADER = 9  # opcode (1) + length (8)
@@ -244,7 +305,7 @@ class Recording:
     path: Path
     scene_yaml: str
     scene_hash: str
-    static: dict
+    scene: SceneDescription  # the recorded scene
     metadata: dict  # meta/start fields, then meta/end's (success, note, counts) if present
     complete: bool  # the writer closed the file
     error: str  # why the read stopped early ('' if it did not)
@@ -279,7 +340,7 @@ class Recording:
     @property
     def rate(self) -> float:
         """Tick rate of the scene (Hz)."""
-        return float(self.static.get("rate", self.metadata.get("rate", 60.0)))
+        return float(self.scene.rate)
 
     @property
     def success(self) -> bool | None:
@@ -294,12 +355,6 @@ class Recording:
     def longest_run(self) -> Run | None:
         """The longest contiguous run of ticks, or None without states."""
         return max(self.runs, key=lambda r: r.ticks, default=None)
-
-    def scene(self) -> Any:
-        """The recorded scene parsed into a ``Scene`` (imports the scene parser)."""
-        from .scene import parse_scene
-
-        return parse_scene(self.scene_yaml, str(self.path))
 
 
 def find_runs(seq: np.ndarray, t: np.ndarray, rate: float, tol: float = 0.25) -> list[Run]:
@@ -363,6 +418,13 @@ def _decode_map(m: RawMessage, path: Path) -> dict:
     return d
 
 
+def _scene(m: RawMessage, path: Path) -> SceneDescription:
+    try:
+        return SceneDescription.decode(m.data)
+    except ProtocolError as e:
+        raise RecordingError(f"{path}: {m.topic}: {e}") from None
+
+
 def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
     """Read one recording into arrays; a truncated file yields every complete chunk.
 
@@ -374,7 +436,8 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
     commands: list[Command] = []
     syncs: list[tuple[float, Sync]] = []
     frame_locs: dict[str, tuple[list[float], list[tuple[int, int]]]] = {}
-    static: dict | None = None
+    description: SceneDescription | None = None
+    legacy_static: dict | None = None
     source: dict = {}
     meta: dict = {}
     gaussians = None
@@ -396,9 +459,11 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
                 ts, locs = frame_locs.setdefault(topic, ([], []))
                 ts.append(m.t)
                 locs.append((m.chunk_offset, m.index))
-            elif topic == TOPIC_SCENE_STATIC:
-                static = _decode_map(m, path)
-            elif topic == TOPIC_SCENE_SOURCE:
+            elif topic == TOPIC_SCENE:
+                description = _scene(m, path)
+            elif topic == LEGACY_TOPIC_SCENE_STATIC:
+                legacy_static = _decode_map(m, path)
+            elif topic == LEGACY_TOPIC_SCENE_SOURCE:
                 source = _decode_map(m, path)
             elif topic == TOPIC_META_START:
                 meta.update(_decode_map(m, path))
@@ -410,8 +475,15 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
             invalid += 1
             if invalid <= 3:
                 log.warning("%s: skipping a bad %s message: %s", path, topic, e)
-    if static is None:
-        raise RecordingError(f"{path}: no '{TOPIC_SCENE_STATIC}' message: not a realissim "
+    if description is None and legacy_static is not None:
+        try:
+            description = SceneDescription.from_legacy_static(
+                legacy_static, str(source.get("yaml", "")))
+        except ProtocolError as e:
+            raise RecordingError(f"{path}: its '{LEGACY_TOPIC_SCENE_STATIC}' (a recording "
+                                 f"from before '{TOPIC_SCENE}') is unreadable: {e}") from None
+    if description is None:
+        raise RecordingError(f"{path}: no '{TOPIC_SCENE}' message: not a realissim "
                              f"recording, or cut before its first chunk ({info.error or 'ok'})")
     if info.error:
         log.info("%s: truncated after %d of %d bytes (%s); read %d states", path,
@@ -419,8 +491,8 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
     for k, v in info.metadata.get(METADATA_NAME, {}).items():
         meta.setdefault(k, v)  # the end record only fills gaps: messages keep their types
     meta.pop("v", None)
-    b = len(states[0].bodies.names) if states else len(static.get("bodies", []))
-    rate = float(static.get("rate", meta.get("rate", 60.0)))
+    b = len(states[0].bodies.names) if states else len(description.bodies)
+    rate = description.rate
     t = _stack([s.sim_time for s in states], ())
     seq = _stack([s.seq for s in states], (), np.int64)
     frames, renders = {}, {}
@@ -429,15 +501,15 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
         parts = topic.split("/")
         (frames if parts[0] == "camera" else renders)[parts[1]] = fs
     return Recording(
-        path=path, scene_yaml=str(source.get("yaml", "")),
-        scene_hash=str(source.get("hash", meta.get("scene_hash", ""))), static=static,
+        path=path, scene_yaml=description.scene_yaml, scene_hash=description.hash,
+        scene=description,
         metadata=meta, complete=info.complete, error=info.error, t=t,
         wall_time=_stack([s.wall_time for s in states], ()), seq=seq,
         mode=np.array([s.mode for s in states], dtype=str),
         q=_stack([s.q for s in states], (DOF,)), qd=_stack([s.qd for s in states], (DOF,)),
         q_des=_stack([s.q_des for s in states], (DOF,)),
         body_names=list(states[0].bodies.names) if states else
-        [bd["name"] for bd in static.get("bodies", [])],
+        [bd.name for bd in description.bodies],
         body_pos=_stack([s.bodies.pos for s in states], (b, 3)),
         body_quat=_stack([s.bodies.quat for s in states], (b, 4)),
         body_linvel=_stack([s.bodies.linvel for s in states], (b, 3)),

@@ -1,9 +1,9 @@
 """Planar inverse kinematics with Pink: the pusher tip moves in a plane above the table.
 
 The paper constrains the simulated robot "to act within a 2D plane using Pink".
-The Franka comes from example-robot-data (the same URDF the twin's MuJoCo model
-is built from), with the fingers locked and a ``pusher_tip`` frame added on the
-tool link at ``scene.robot.tool.tip_offset`` along its z axis. One call of
+The Franka is :mod:`.kinematics`' Pinocchio model (example-robot-data's URDF, the
+one the twin's MuJoCo model is built from) with a ``pusher_tip`` frame on the tool
+link at ``scene.robot.tool.tip_offset`` along its z axis. One call of
 :meth:`PlanarIK.step` is one differential-IK step (one QP) from ``q`` toward the
 target; called once per 1/60 s waypoint it tracks a moving target.
 """
@@ -11,61 +11,20 @@ target; called once per 1/60 s waypoint it tracks a moving target.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import numpy as np
 import pinocchio as pin
 
-from realissim.protocol.limits import DOF, DQ_MAX, Q_MAX, Q_MIN
+from realissim.protocol.limits import DQ_MAX, Q_MAX, Q_MIN
 
-TIP_FRAME = "pusher_tip"
-FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, DOF + 1))
+from .kinematics import TIP_FRAME, base_se3, panda_model
+from .kinematics import KinematicsError as IKError
+from .kinematics import check_q as _check_q
+
 # Targets keep this far inside the datasheet limits so that drive overshoot and
 # the protocol's 1e-3 rad tolerance never bring a commanded q' near a hard stop.
 DEFAULT_LIMIT_MARGIN = 0.05
 DEFAULT_HEIGHT = 0.0125  # tip height above the table: the T's spheres have radius 12.5 mm
-
-
-class IKError(ValueError):
-    """A target or joint vector the IK cannot work with; the message names the problem."""
-
-
-def _check_q(q: np.ndarray, name: str = "q") -> np.ndarray:
-    a = np.asarray(q, np.float64)
-    if a.shape != (DOF,):
-        raise IKError(f"{name} must have shape (7,), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise IKError(f"{name} contains NaN or Inf")
-    return a
-
-
-@lru_cache(maxsize=1)
-def _arm_model() -> pin.Model:
-    import example_robot_data
-
-    full = example_robot_data.load("panda").model
-    lock = [full.getJointId(n) for n in FINGER_JOINTS if full.existJointName(n)]
-    return pin.buildReducedModel(full, lock, pin.neutral(full))
-
-
-def panda_model(tool_link: str = "panda_hand", tip_offset: float = 0.10,
-                base: pin.SE3 | None = None) -> pin.Model:
-    """Pinocchio model of the 7-joint arm with a ``pusher_tip`` frame on ``tool_link``."""
-    model = pin.Model(_arm_model())  # a copy: frames and limits are changed below
-    names = tuple(model.names[i] for i in range(1, model.njoints))
-    if names != ARM_JOINTS:
-        raise IKError(f"unexpected Panda joints {names}; expected {ARM_JOINTS}")
-    if not model.existFrame(tool_link):
-        raise IKError(f"robot.tool.link {tool_link!r} is not a frame of the Panda model")
-    link = model.getFrameId(tool_link)
-    f = model.frames[link]
-    placement = f.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, tip_offset]))
-    model.addFrame(pin.Frame(TIP_FRAME, f.parentJoint, link, placement, pin.FrameType.OP_FRAME))
-    if base is not None:
-        # the robot base of the scene: move the first joint's placement with it
-        model.jointPlacements[1] = base * model.jointPlacements[1]
-    return model
 
 
 def down_rotation(yaw: float) -> np.ndarray:
@@ -98,9 +57,7 @@ class PlanarIK:
             raise IKError(f"speed_scale must lie in (0, 1], got {speed_scale}")
         base = None
         if base_pos is not None or base_quat is not None:
-            p = np.zeros(3) if base_pos is None else np.asarray(base_pos, np.float64)
-            qw = np.array([1.0, 0, 0, 0]) if base_quat is None else np.asarray(base_quat, float)
-            base = pin.SE3(pin.Quaternion(qw[0], qw[1], qw[2], qw[3]).toRotationMatrix(), p)
+            base = base_se3(base_pos, base_quat)
         self.model = panda_model(tool_link, tip_offset, base)
         self.model.lowerPositionLimit = Q_MIN + margin
         self.model.upperPositionLimit = Q_MAX - margin
@@ -127,7 +84,7 @@ class PlanarIK:
 
     @classmethod
     def from_scene(cls, scene, height: float = DEFAULT_HEIGHT, **kw) -> PlanarIK:
-        """IK for a scene's robot: its tool link, tip offset, base pose and q_init as rest."""
+        """IK for a scene's robot (``SceneDescription``): tool, tip offset, base, q_init rest."""
         rb = scene.robot
         return cls(tool_link=rb.tool.link, tip_offset=rb.tool.tip_offset,
                    height=scene.ground.z + height, q_rest=rb.q_init, base_pos=rb.base.pos,
