@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))  # the synthetic messages of the tests
 
 def run(form: str, ticks: int, frames: bool, rate: float, folder: Path) -> dict:
     """Record ``ticks`` ticks paced at ``rate`` (0: back to back); write_state µs, file stats."""
-    from realissim.twind.dataset import load_recording
+    from realissim.protocol.recording import load_recording
     from realissim.twind.recording import Recorder
     from realissim.twind.scene import load_scene
     from tests.recording_helpers import synth_frame, synth_state, synth_sync

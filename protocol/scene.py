@@ -59,7 +59,7 @@ def _pose_wire(p: BodyPose) -> dict:
 def _pose(d: Any, name: str, where: str) -> BodyPose:
     if not isinstance(d, dict):
         raise ProtocolError(f"{where}field '{name}' must be a map with 'pos' and 'quat'")
-    w = f"{where}{name}."
+    w = f"{where[:-2]}.{name}: " if where else f"{name}: "
     return BodyPose(_arr(d, "pos", (3,), where=w), _quat(d, "quat", where=w))
 
 
@@ -104,8 +104,8 @@ class BodyDescription:
     def parse(cls, d: Any, i: int) -> BodyDescription:
         if not isinstance(d, dict):
             raise ProtocolError(f"bodies[{i}] must be a map")
-        name = _str(d, "name", where=f"bodies[{i}].")
-        w = f"bodies.{name}."
+        name = _str(d, "name", where=f"bodies[{i}]: ")
+        w = f"bodies.{name}: "
         spheres = _arr(d, "spheres", (-1, 3), where=w)
         if not 1 <= len(spheres) <= MAX_SPHERES:
             raise ProtocolError(f"{w}field 'spheres' must have 1..{MAX_SPHERES} rows")
@@ -144,8 +144,8 @@ class CameraDescription:
     def parse(cls, d: Any, i: int) -> CameraDescription:
         if not isinstance(d, dict):
             raise ProtocolError(f"cameras[{i}] must be a map")
-        name = _str(d, "name", where=f"cameras[{i}].")
-        w = f"cameras.{name}."
+        name = _str(d, "name", where=f"cameras[{i}]: ")
+        w = f"cameras.{name}: "
         K = _arr(d, "K", (3, 3), where=w)
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ProtocolError(f"{w}field 'K' needs positive focal lengths")
@@ -174,7 +174,7 @@ class ToolDescription:
 
     @classmethod
     def parse(cls, d: dict) -> ToolDescription:
-        w = "robot.tool."
+        w = "robot.tool: "
         t = cls(_str(d, "link", where=w), _num(d, "radius", lo=0.0, where=w),
                 _num(d, "length", lo=0.0, where=w), _num(d, "offset", 0.0, where=w))
         if "tip_offset" in d and abs(_num(d, "tip_offset", where=w) - t.tip_offset) > 1e-9:
@@ -204,7 +204,7 @@ class RobotDescription:
 
     @classmethod
     def parse(cls, d: dict) -> RobotDescription:
-        w = "robot."
+        w = "robot: "
         joints = d.get("joints", list(ARM_JOINTS))
         if (not isinstance(joints, list) or len(joints) != DOF
                 or not all(isinstance(j, str) for j in joints)):
@@ -213,7 +213,7 @@ class RobotDescription:
         q_min = _arr(d, "q_min", (DOF,), Q_MIN, where=w)
         q_max = _arr(d, "q_max", (DOF,), Q_MAX, where=w)
         if np.any(q_min >= q_max):
-            raise ProtocolError(f"{w}fields 'q_min' must lie below 'q_max'")
+            raise ProtocolError(f"{w}field 'q_min' must lie below 'q_max'")
         q_init = _arr(d, "q_init", (DOF,), where=w)
         if np.any(q_init < q_min - 1e-3) or np.any(q_init > q_max + 1e-3):
             raise ProtocolError(f"{w}field 'q_init' lies outside the joint limits")
@@ -236,7 +236,7 @@ class GroundDescription:
 
     @classmethod
     def parse(cls, d: dict) -> GroundDescription:
-        w = "ground."
+        w = "ground: "
         size = _arr(d, "size", (2,), where=w)
         if size.min() <= 0:
             raise ProtocolError(f"{w}field 'size' must be positive")
@@ -287,7 +287,7 @@ class SceneDescription(Message):
     @classmethod
     def parse(cls, d: dict) -> SceneDescription:
         st = _map(d, "static")
-        w = "static."
+        w = "static: "
         bodies = [BodyDescription.parse(b, i)
                   for i, b in enumerate(_list(st, "bodies", MAX_BODIES, where=w))]
         cameras = [CameraDescription.parse(c, i)
@@ -295,7 +295,7 @@ class SceneDescription(Message):
         for what, names in (("bodies", [b.name for b in bodies]),
                             ("cameras", [c.name for c in cameras])):
             if len(set(names)) != len(names):
-                raise ProtocolError(f"{w}{what}: names repeat ({names})")
+                raise ProtocolError(f"static.{what}: names repeat ({names})")
         return cls(_str(d, "name"), _str(d, "hash"), _str(d, "scene_yaml", ""),
                    _num(st, "rate", lo=1e-3, where=w), _int(st, "substeps", lo=1, where=w),
                    bodies, cameras, RobotDescription.parse(_map(st, "robot", where=w)),

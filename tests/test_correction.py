@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
+from realissim.protocol import request
 from realissim.protocol.messages import (
     BodyPose,
     CameraFrame,
@@ -27,7 +28,6 @@ from realissim.twind.scene import (
     with_real_cameras,
     yaw_from_quat,
 )
-from realissim.twind.server import request
 from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
 

@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from realissim.protocol import request
 from realissim.protocol.codec import encode
 from realissim.protocol.keys import SCHEMA_VERSION
 from realissim.protocol.limits import Q_MAX
@@ -22,7 +23,6 @@ from realissim.protocol.messages import (
 from realissim.twind.kinematics import ToolKinematics, polyline
 from realissim.twind.physics.model import build_model
 from realissim.twind.scene import load_scene, quat_from_yaw, yaw_from_quat
-from realissim.twind.server import request
 
 from .conftest import Collector
 

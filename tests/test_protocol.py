@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -96,3 +98,71 @@ def test_keys():
     assert k.camera_from_key("rs/lab1/camera/front/rgb") == "front"
     with pytest.raises(ValueError):
         Keys("a/b")
+
+
+# ---------------------------------------------------------------- scene description
+@pytest.fixture(scope="module")
+def description():
+    from realissim.twind.describe import describe_scene
+    from realissim.twind.scene import load_scene
+
+    return describe_scene(load_scene("pusht"))
+
+
+def test_scene_description_round_trips_as_the_scene_answer(description):
+    from realissim.protocol import SceneDescription
+    from realissim.protocol.messages import reply
+
+    payload = reply(True, **description.to_fields())
+    d = decode(payload)
+    # the queryable's documented top-level fields
+    assert {"v", "ok", "name", "hash", "scene_yaml", "static"} <= set(d)
+    back = SceneDescription.decode(payload)
+    assert back.encode() == description.encode()
+    t = back.body("tblock")
+    assert t.goal is not None and t.goal.pos.shape == (3,) and t.shape["kind"] == "tblock"
+    assert np.allclose(t.com, t.spheres.mean(axis=0))  # origin vs centre of mass
+    assert back.robot.tool.tip_offset == pytest.approx(
+        back.robot.tool.offset + back.robot.tool.length)
+    assert back.robot.joints == tuple(f"panda_joint{i}" for i in range(1, 8))
+    assert back.camera("front").K.shape == (3, 3) and back.rate == 60.0
+    with pytest.raises(KeyError, match="no body 'nope'.*tblock"):
+        back.body("nope")
+
+
+def _wire(description):
+    return decode(description.encode())
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda d: d.pop("static"), "missing field 'static'"),
+    (lambda d: d["static"]["bodies"][0].pop("com"), "bodies.tblock: missing field 'com'"),
+    (lambda d: d["static"]["bodies"][0]["goal"].update(quat=[0, 0, 0, 0]),
+     "bodies.tblock.goal: field 'quat' is a zero quaternion"),
+    (lambda d: d["static"]["cameras"][0].update(K=[[0, 0, 0], [0, 0, 0], [0, 0, 1]]),
+     "cameras.front: field 'K' needs positive focal lengths"),
+    (lambda d: d["static"]["robot"].update(q_init=[9.0] * 7), "q_init' lies outside"),
+    (lambda d: d["static"]["robot"]["tool"].update(tip_offset=1.0), "must equal offset"),
+    (lambda d: d["static"]["bodies"].append(d["static"]["bodies"][0]), "names repeat"),
+    (lambda d: d["static"].update(bodies={"a": 1}), "field 'bodies' must be a list"),
+    (lambda d: d["static"]["ground"].update(size=[1.0, float("nan")]), "NaN"),
+])
+def test_scene_description_rejections_name_the_field(description, edit, reason):
+    from realissim.protocol import SceneDescription
+
+    d = _wire(description)
+    edit(d)
+    with pytest.raises(ProtocolError, match=re.escape(reason)):
+        SceneDescription.from_wire(d)
+
+
+def test_public_api_imports_light():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom realissim.protocol import Keys, State, Trajectory, ResetRequest, "
+            "SceneDescription, request, open_session\n"
+            "bad = [m for m in ('mujoco', 'warp', 'pinocchio', 'realissim.twind', 'mcap')"
+            " if m in sys.modules]\nassert not bad, bad\nprint('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

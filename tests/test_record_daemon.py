@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
+from realissim.protocol import request
 from realissim.protocol.messages import RecordRequest, State, Trajectory
-from realissim.twind.dataset import load_recording
+from realissim.protocol.recording import load_recording
 from realissim.twind.scene import load_scene
-from realissim.twind.server import request
 
 from .conftest import Collector, Daemon
 

@@ -13,18 +13,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from realissim.protocol.codec import encode
 from realissim.protocol.messages import State
-from realissim.twind.dataset import (
+from realissim.protocol.recording import (
     ScanInfo,
     iter_messages,
     load_folder,
     load_recording,
 )
+from realissim.protocol.scene import SceneDescription
+from realissim.twind.describe import describe_scene
 from realissim.twind.recording import (
     Recorder,
     RecordingError,
     new_recording_path,
-    scene_payload,
 )
 from realissim.twind.scene import load_scene
 from tests.recording_helpers import (
@@ -108,12 +110,13 @@ def test_round_trip_arrays_equal(tmp_path, scene):
 
     # scene, static, metadata
     assert r.scene_yaml == scene.source and r.scene_hash == scene.hash
-    assert r.scene().hash == scene.hash
-    static = scene_payload(scene)["static"]
-    assert [b["name"] for b in r.static["bodies"]] == [b.name for b in scene.bodies]
-    assert np.array_equal(r.static["bodies"][0]["spheres"], scene.bodies[0].spheres)
-    assert np.array_equal(r.static["bodies"][0]["goal"]["pos"], static["bodies"][0]["goal"]["pos"])
-    assert np.array_equal(r.static["cameras"][0]["K"], scene.cameras[0].K)
+    assert isinstance(r.scene, SceneDescription) and r.scene.hash == scene.hash
+    assert r.scene.encode() == describe_scene(scene).encode()  # the description, byte for byte
+    assert [b.name for b in r.scene.bodies] == [b.name for b in scene.bodies]
+    assert np.array_equal(r.scene.bodies[0].spheres, scene.bodies[0].spheres)
+    assert np.array_equal(r.scene.bodies[0].goal.pos, scene.bodies[0].goal.pos)
+    assert np.array_equal(r.scene.cameras[0].K, scene.cameras[0].K)
+    assert r.rate == scene.physics.rate
     assert r.metadata["operator"] == "pytest" and r.metadata["scene_hash"] == scene.hash
     assert r.success is True and r.metadata["note"] == "pushed it home"
     assert r.metadata["start_pose"]["q"] == pytest.approx(states[0].q.tolist())
@@ -141,7 +144,8 @@ def test_round_trip_arrays_equal(tmp_path, scene):
 
     # other topics stay reachable through iter_messages
     topics = {m.topic for m in iter_messages(path)}
-    assert {"robot/measured", "events", "scene/static", "meta/end", "camera/front/info"} <= topics
+    assert {"robot/measured", "events", "scene/description", "meta/end",
+            "camera/front/info"} <= topics
 
 
 def test_truncated_files_keep_every_complete_chunk(tmp_path, scene):
@@ -204,7 +208,7 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
 
     r = load_recording(path)
     assert not r.complete  # no footer: the writer never finished
-    assert r.metadata["operator"] == "killed" and r.static["name"] == "pusht"
+    assert r.metadata["operator"] == "killed" and r.scene.name == "pusht"
     best = r.longest_run()
     assert best is not None and best.duration >= 4.0, r.runs
     dt = np.diff(r.t[best.start:best.stop])
@@ -289,3 +293,72 @@ def test_new_recording_path_is_fresh(tmp_path):
     a.write_bytes(b"")
     b = new_recording_path(tmp_path / "demos")
     assert a != b and a.parent == b.parent and b.suffix == ".mcap"
+
+
+def _legacy_static(scene) -> dict:
+    """The ``scene/static`` map recorders wrote before ``scene/description`` (old layout)."""
+    def pose(p):
+        return {"pos": np.asarray(p.pos), "quat": np.asarray(p.quat)}
+    rb = scene.robot
+    return {
+        "name": scene.name, "hash": scene.hash, "rate": float(scene.physics.rate),
+        "substeps": int(scene.physics.substeps),
+        "ground": {"z": float(scene.ground.z), "size": np.asarray(scene.ground.size),
+                   "color": np.asarray(scene.ground.color),
+                   "friction": float(scene.ground.friction)},
+        "bodies": [{"name": b.name, "spheres": np.asarray(b.spheres),
+                    "radii": np.full(len(b.spheres), float(b.radius)), "radius": float(b.radius),
+                    "mass": float(b.mass), "com": np.asarray(b.com), "color": np.asarray(b.color),
+                    "visual_forces": bool(b.visual_forces), "shape": dict(b.shape),
+                    "init": pose(b.init), "goal": pose(b.goal) if b.goal else None}
+                   for b in scene.bodies],
+        "robot": {"model": rb.model, "joints": [f"panda_joint{i}" for i in range(1, 8)],
+                  "base": pose(rb.base), "q_init": np.asarray(rb.q_init),
+                  "kp": np.asarray(rb.kp), "kv": np.asarray(rb.kv), "color": np.asarray(rb.color),
+                  "tool": {"link": rb.tool.link, "radius": float(rb.tool.radius),
+                           "length": float(rb.tool.length), "offset": float(rb.tool.offset)}},
+        "cameras": [{"name": c.name, "real": bool(c.real), "width": int(c.width),
+                     "height": int(c.height), "K": np.asarray(c.K), "T": np.asarray(c.T),
+                     "attach": c.attach, "rate": float(c.rate)} for c in scene.cameras],
+    }
+
+
+def _write_legacy(path: Path, scene, static: dict, states: list[State]) -> None:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="realissim", library="old")
+        sid = w.register_schema("realissim.Message", "", b"")
+        ch = {t: w.register_channel(t, "msgpack", sid)
+              for t in ("meta/start", "scene/source", "scene/static", "state")}
+        w.add_message(ch["meta/start"], 0, encode({"v": 1, "rate": 60.0}), 0)
+        w.add_message(ch["scene/source"], 0, encode({"v": 1, "yaml": scene.source,
+                                                      "hash": scene.hash}), 0)
+        w.add_message(ch["scene/static"], 0, encode({"v": 1, **static}), 0)
+        for s in states:
+            w.add_message(ch["state"], int(s.sim_time * 1e9), s.encode(), 0)
+        w.finish()
+
+
+def test_recordings_from_before_the_scene_description_still_load(tmp_path, scene):
+    states = [synth_state(scene, i) for i in range(10)]
+    old = tmp_path / "old.mcap"
+    _write_legacy(old, scene, _legacy_static(scene), states)
+    r = load_recording(old)
+    assert r.complete and len(r) == 10
+    want = describe_scene(scene)
+    assert r.scene.name == want.name and r.scene.hash == want.hash
+    assert r.scene_yaml == scene.source
+    assert r.scene.robot.tool.tip_offset == pytest.approx(scene.robot.tool.tip_offset)
+    assert np.array_equal(r.scene.robot.q_min, want.robot.q_min)
+    assert np.array_equal(r.scene.bodies[0].com, want.bodies[0].com)
+    assert np.array_equal(r.scene.bodies[0].goal.quat, want.bodies[0].goal.quat)
+    assert r.scene.cameras[0].K.tolist() == want.cameras[0].K.tolist()
+
+    broken = _legacy_static(scene)
+    del broken["robot"]
+    bad = tmp_path / "broken.mcap"
+    _write_legacy(bad, scene, broken, states)
+    with pytest.raises(RecordingError, match="broken.mcap.*scene/static.*robot"):
+        load_recording(bad)
