@@ -16,12 +16,13 @@ import pytest
 import rerun.chunk as rrc
 
 from realissim.clients.viz import ENTITIES, LINKS, PandaModel, entity
-from realissim.protocol.codec import encode
+from realissim.protocol.codec import decode, encode
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import CameraFrame
+from realissim.protocol.messages import CameraFrame, Event, reply
+from realissim.protocol.recording import load_recording
 from realissim.protocol.session import open_session
-from realissim.twind.dataset import load_recording
-from realissim.twind.recording import Recorder, scene_payload
+from realissim.twind.describe import describe_scene
+from realissim.twind.recording import Recorder
 from realissim.twind.scene import load_scene
 from tests.conftest import free_port
 from tests.recording_helpers import (
@@ -183,7 +184,7 @@ def test_live_twin_to_rrd(tmp_path, scene):
     keys = Keys(twin)
     rrd = tmp_path / "live.rrd"
     session = open_session("router", listen=[f"tcp/127.0.0.1:{port}"])
-    payload = encode(scene_payload(scene))
+    payload = reply(True, **describe_scene(scene).to_fields())
     queries = []
 
     def on_query(q) -> None:
@@ -314,12 +315,13 @@ def test_dashboard_survives_malformed_messages(tmp_path, scene):
     rec.set_sinks(rr.FileSink(str(tmp_path / "bad.rrd")))
     dash = Dashboard(rec, PandaModel())
     topics = ["state", "sync", "cmd/trajectory", "robot/measured", "events", "render/front",
-              "camera/front/rgb", "camera/front/info", "scene/static", "scene/source"]
+              "camera/front/rgb", "camera/front/info", "scene/description", "scene/static",
+              "scene/source"]
     garbage = [b"", b"\xc1", encode([1, 2, 3]), encode({"v": 1}), encode({"v": 7, "seq": 0})]
     for topic in topics:
         for g in garbage:
             dash.on_message(topic, g)
-    good = scene_payload(scene)["static"]
+    good = decode(describe_scene(scene).encode())["static"]
     bad_statics = [{**good, "bodies": [{"name": "x"}]},
                    {**good, "cameras": [{"name": "c", "K": "bad"}]},
                    {**good, "ground": {"size": "abc"}},
@@ -327,12 +329,111 @@ def test_dashboard_survives_malformed_messages(tmp_path, scene):
                                          "width": 4, "height": 4}]},
                    {"ground": {}}]
     for st in bad_statics:
-        dash.on_message("scene/static", encode(st))
+        dash.on_message("scene/static", encode(st))  # recordings from before the description
+        dash.on_message("scene/description", encode({"v": 1, "name": "n", "hash": "h",
+                                                      "static": st}))
     # a valid state after all that still gets through
     dash.on_message("state", synth_state(scene, 0).encode(), 0.0)
     assert dash.counts.get("state") == 1
     # scene/source holds only text: any map is fine there, so two of its five pass
-    assert dash.rejected == len(topics) * len(garbage) - 2 + len(bad_statics)
+    assert dash.rejected == len(topics) * len(garbage) - 2 + 2 * len(bad_statics)
     dash.on_message("scene/static", encode(good))
-    assert dash.rejected == len(topics) * len(garbage) - 2 + len(bad_statics)
+    assert dash.rejected == len(topics) * len(garbage) - 2 + 2 * len(bad_statics)
+    dash.on_message("scene/description", describe_scene(scene).encode())
+    assert dash.rejected == len(topics) * len(garbage) - 2 + 2 * len(bad_statics)
+    assert dash.scene is not None and dash.scene.body("tblock").goal is not None
     rec.flush()
+
+
+def _hostile(scene) -> list[tuple[str, bytes]]:
+    """Messages that validate but carry absurd values: times far beyond any clock."""
+    st = synth_state(scene, 3).to_wire()
+    out = []
+    for stamp in (1e300, -1e300, 1e18, 5e-324):
+        out.append(("events", Event("info", "hostile", stamp=stamp).encode()))
+        out.append(("state", encode({"v": 1, **st, "sim_time": stamp, "wall_time": stamp})))
+        sync = synth_sync(scene, 3).to_wire()
+        out.append(("sync", encode({"v": 1, **sync, "stamp": stamp, "tick_ms": stamp})))
+        f = synth_frame("front", 8, 6, 1).to_wire()
+        out.append(("camera/front/rgb", encode({"v": 1, **f, "stamp": stamp, "sim_time": stamp})))
+        out.append(("robot/measured", encode({"v": 1, **synth_measured(scene, 1).to_wire(),
+                                              "stamp": stamp, "tracking_error": stamp})))
+    out.append(("events", encode({"v": 1, "kind": "x" * 100_000, "reason": "r",
+                                  "stamp": 1e300, "detail": {"a": [1e300] * 10}})))
+    return out
+
+
+def test_dashboard_survives_hostile_values(tmp_path, scene):
+    """Issue 12 item 8: an events message stamped 1e300 killed realissim-viz (OverflowError)."""
+    import rerun as rr
+
+    from realissim.clients.viz import Dashboard
+
+    rec = rr.RecordingStream("t")
+    rec.set_sinks(rr.FileSink(str(tmp_path / "hostile.rrd")))
+    dash = Dashboard(rec, PandaModel())
+    dash.on_message("scene/description", describe_scene(scene).encode())
+    dash.on_message("state", synth_state(scene, 0).encode())
+    for topic, payload in _hostile(scene):
+        dash.on_message(topic, payload)  # must not raise
+    assert dash.rejected >= 4  # the absurd sim_times are refused, not logged at 1e300
+    before = dash.counts.get("state", 0)
+    dash.on_message("state", synth_state(scene, 5).encode())
+    assert dash.counts["state"] == before + 1 and dash.sim_time == synth_state(scene, 5).sim_time
+    rec.flush()
+
+
+def rrd_static(path: Path, ent: str, column: str) -> list:
+    """Values of ``column`` in the static rows of ``ent``."""
+    out = []
+    for c in rrc.RrdReader(str(path)).stream():
+        if c.entity_path.lstrip("/") != ent or not c.is_static:
+            continue
+        rb = c.to_record_batch()
+        if column in rb.schema.names:
+            out += [v for v in rb.column(column).to_pylist() if v is not None]
+    return out
+
+
+def test_live_dashboard_of_a_real_twin_draws_goal_and_base(tmp_path, daemon, scene):
+    """A real twind and a live realissim-viz: the goal markers and the robot base are logged,
+    and hostile events/states on the keys it reads do not stop it."""
+    d, session = daemon
+    rrd = tmp_path / "twin.rrd"
+    proc = subprocess.Popen([*VIZ, "--connect", d.endpoint, "--twin", d.twin, "--save", str(rrd),
+                             "--duration", "12", "--image-hz", "0", "--state-hz", "10"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # wait until the viz is subscribed and has the scene before sending hostile input
+        deadline = time.monotonic() + 60
+        lines = []
+        while time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if "got the scene" in line:
+                break
+        assert any("got the scene" in x for x in lines), lines
+        for topic, payload in _hostile(scene):
+            key = {"events": d.keys.events, "state": d.keys.state, "sync": d.keys.sync,
+                   "camera/front/rgb": f"{d.keys.root}/viz-only/none",
+                   "robot/measured": d.keys.robot_measured}[topic]
+            session.put(key, payload)
+        out, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    out = "".join(lines) + out
+    rejected = int(out.split("(")[-1].split(" rejected")[0])
+    assert rejected >= 4, out  # the hostile states were seen and refused
+    goal = scene.body("tblock").goal
+    g = rrd_static(rrd, entity("goal", body="tblock"), "Transform3D:translation")
+    assert g and np.allclose(g[0], goal.pos), g
+    assert rrd_static(rrd, entity("goal_spheres", body="tblock"), "Points3D:positions")
+    base = rrd_static(rrd, entity("robot"), "Transform3D:translation")
+    assert base and np.allclose(base[0], scene.robot.base.pos), base
+    # the twin's own states kept coming in after the hostile ones
+    body = rrd_column(rrd, entity("body", body="tblock"), "Transform3D:translation")
+    assert len(body) > 20
+    assert max(body) > 1e9 * 3  # sim time went on past 3 s: logging never stopped
