@@ -38,11 +38,9 @@ NVAR = 16  # distinct push lines; world w follows line w % NVAR
 
 def push_targets(scene, ticks: int) -> np.ndarray:
     """Joint targets (ticks, NVAR, 7): lower the pusher before the stem, then sweep +y."""
-    from realissim.twind.kinematics import ToolKinematics
-    from realissim.twind.physics.model import build_model
+    from realissim.policy.kinematics import PandaKinematics
 
-    m, idx = build_model(scene)
-    kin = ToolKinematics(m, idx, scene.robot.tool.tip_offset)
+    kin = PandaKinematics.from_scene(scene)
     rate = scene.physics.rate
     out = np.zeros((ticks, NVAR, 7))
     for v, x in enumerate(np.linspace(0.53, 0.59, NVAR)):

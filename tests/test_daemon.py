@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol import request
 from realissim.protocol.codec import encode
 from realissim.protocol.keys import SCHEMA_VERSION
@@ -20,8 +21,6 @@ from realissim.protocol.messages import (
     Sync,
     Trajectory,
 )
-from realissim.twind.kinematics import ToolKinematics, polyline
-from realissim.twind.physics.model import build_model
 from realissim.twind.scene import load_scene, quat_from_yaw, yaw_from_quat
 
 from .conftest import Collector
@@ -30,9 +29,8 @@ SCENE = load_scene("pusht")
 
 
 @pytest.fixture(scope="module")
-def kin() -> ToolKinematics:
-    m, idx = build_model(SCENE)
-    return ToolKinematics(m, idx, SCENE.robot.tool.tip_offset)
+def kin() -> PandaKinematics:
+    return PandaKinematics.from_scene(SCENE)
 
 
 @pytest.fixture()

@@ -1,5 +1,5 @@
-"""The scripted PushT expert: the push model, offline success rate over random starts, and a
-run over Zenoh against a real twind."""
+"""The scripted PushT expert: the push model, offline success rate over random starts
+(``twind eval-expert``), and a run over Zenoh against a real twind with the twin's scene."""
 
 from __future__ import annotations
 
@@ -10,26 +10,24 @@ import numpy as np
 import pytest
 
 from realissim.clients.teleop.client import TwinLink, run_expert
-from realissim.clients.teleop.driver import TipDriver
-from realissim.clients.teleop.expert import (
-    ExpertConfig,
-    PushTExpert,
-    evaluate,
-    random_start,
-    run_expert_offline,
-)
 from realissim.clients.teleop.main import main as teleop_main
-from realissim.clients.teleop.pushing import (
+from realissim.policy.driver import TipDriver
+from realissim.policy.expert import ExpertConfig, PushTExpert
+from realissim.policy.pushing import (
     BlockShape,
     first_contact,
     pose_cost,
     simulate_pushes,
 )
 from realissim.protocol.limits import Q_MAX, Q_MIN
+from realissim.twind.cli import main as twind_main
+from realissim.twind.describe import describe_scene
+from realissim.twind.expert_eval import evaluate, random_start, run_expert_offline
 from realissim.twind.scene import load_scene
 
 SCENE = load_scene("pusht")
-BODY = SCENE.body("tblock")
+DESC = describe_scene(SCENE)
+BODY = DESC.body("tblock")
 GOAL = np.array([0.55, 0.10, math.radians(45)])
 
 
@@ -93,7 +91,7 @@ def test_offline_run_rejects_bad_input():
     with pytest.raises(ValueError, match="start pose"):
         run_expert_offline(SCENE, (0.5, np.nan, 0.0))
     with pytest.raises(KeyError, match="nope"):
-        PushTExpert(SCENE, body="nope")
+        PushTExpert(DESC, body="nope")
 
 
 def test_expert_solves_pusht_from_random_starts():
@@ -117,19 +115,27 @@ def test_expert_solves_pusht_from_random_starts():
 
 def test_cli_evaluate_writes_json(tmp_path, capsys):
     out = tmp_path / "eval.json"
-    assert teleop_main(["--evaluate", "1", "--seed", "3", "--json", str(out)]) == 0
+    assert twind_main(["eval-expert", "--episodes", "1", "--seed", "3", "--json", str(out)]) == 0
     assert "expert: " in capsys.readouterr().out
     rep = json.loads(out.read_text())
     assert rep["n"] == 1 and len(rep["episodes"]) == 1
     assert rep["successes"] == int(rep["episodes"][0]["success"])
+    assert twind_main(["eval-expert", "--episodes", "0"]) == 2
+    assert "--episodes" in capsys.readouterr().err
+    # the offline evaluation lives on the daemon's side now: teleop no longer offers it
+    with pytest.raises(SystemExit) as e:
+        teleop_main(["--evaluate", "1"])
+    assert e.value.code == 2
 
 
 def test_expert_over_zenoh_makes_progress(daemon):
-    """The same expert against a real twind subprocess, at real time."""
+    """The same expert against a real twind subprocess, at real time, from the twin's scene."""
     d, _ = daemon
     link = TwinLink(d.client(), d.keys)
     try:
-        expert = PushTExpert(SCENE, config=ExpertConfig())
+        scene = link.scene()  # what the twin runs, not a file of our own
+        assert scene.hash == SCENE.hash and scene.encode() == DESC.encode()
+        expert = PushTExpert(scene, config=ExpertConfig())
         start = np.array([0.60, -0.05, math.radians(-20.0)])
         ans = link.reset_block("tblock", start, q=SCENE.robot.q_init)
         assert ans["ok"], ans

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from realissim.twind.kinematics import ToolKinematics
+from realissim.policy.kinematics import PandaKinematics
 from realissim.twind.physics.model import panda_urdf
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.render.gaussians import (
@@ -135,7 +135,7 @@ def test_warp_poser_matches_numpy(cell):
 def test_robot_gaussians_follow_the_arm(cell):
     """The pusher's tip Gaussians sit at the tool tip that the kinematics computes."""
     scene, phys, g = cell
-    kin = ToolKinematics(phys.model, phys.idx, scene.robot.tool.tip_offset)
+    kin = PandaKinematics.from_scene(scene)
     pos, quat = phys.link_poses()
     means, _ = world_gaussians(g, pos[0], quat[0])
     tip = kin.tip(scene.robot.q_init)

@@ -186,12 +186,11 @@ def test_block_inertia_is_a_uniform_t():
 
 
 def test_tool_tip_agrees_with_twin_kinematics():
-    from realissim.twind.kinematics import ToolKinematics
-    from realissim.twind.physics.model import build_model
+    from realissim.policy.kinematics import PandaKinematics
     from realissim.twind.scene import load_scene
 
     scene = load_scene("pusht")
-    kin = ToolKinematics(*build_model(scene), scene.robot.tool.tip_offset)
+    kin = PandaKinematics.from_scene(scene)
     lab = Lab(SHIPPED)
     rng = np.random.default_rng(1)
     for q in [SHIPPED.robot.q_init, *(SHIPPED.robot.q_init + rng.uniform(-0.3, 0.3, (3, 7)))]:
@@ -202,8 +201,7 @@ def test_tool_tip_agrees_with_twin_kinematics():
 
 
 def test_block_rests_then_moves_when_pushed():
-    from realissim.twind.kinematics import ToolKinematics, polyline
-    from realissim.twind.physics.model import build_model
+    from realissim.policy.kinematics import PandaKinematics, polyline
     from realissim.twind.scene import load_scene
 
     lab = Lab(SHIPPED)
@@ -215,7 +213,7 @@ def test_block_rests_then_moves_when_pushed():
     np.testing.assert_allclose(b.pos[0, :2], SHIPPED.block.init_xy, atol=1e-5)
 
     scene = load_scene("pusht")
-    kin = ToolKinematics(*build_model(scene), scene.robot.tool.tip_offset)
+    kin = PandaKinematics.from_scene(scene)
     q0 = SHIPPED.robot.q_init
     # behind the stem's end (y = -0.15), down to mid-height, then 0.12 m along +y
     path = np.array([kin.tip(q0), [0.55, -0.21, 0.06], [0.55, -0.21, 0.013],

@@ -15,9 +15,8 @@ import sys
 
 import numpy as np
 
+from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol.messages import LabTruth, State, Trajectory
-from realissim.twind.kinematics import ToolKinematics, polyline
-from realissim.twind.physics.model import build_model
 from realissim.twind.scene import load_scene, parse_scene, with_real_cameras, yaw_from_quat
 
 from .conftest import Collector, Daemon
@@ -41,8 +40,7 @@ def push_trajectory(scene) -> Trajectory:
     The push is centred on the rear face of the lab block's stem (where a policy
     watching the real block would push): a push at its corner made the pusher slide off
     on some runs, and whether the block moved 1 or 8 cm then depended on timing."""
-    m, idx = build_model(scene)
-    kin = ToolKinematics(m, idx, scene.robot.tool.tip_offset)
+    kin = PandaKinematics.from_scene(scene)
     q0 = scene.robot.q_init
     rear = -scene.bodies[0].shape["stem"][1]  # the stem's rear face, block frame (y)
     x = (scene.bodies[0].init.pos[0] + BLOCK_OFFSET[0]

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import warp as wp
 
+from realissim.policy.kinematics import PandaKinematics
 from realissim.protocol.limits import Q_MAX, Q_MIN
-from realissim.twind.kinematics import ToolKinematics
 from realissim.twind.physics import BACKENDS, make_physics
 from realissim.twind.physics.model import build_model
 from realissim.twind.physics.mujoco_backend import MujocoPhysics, quat_rotate
@@ -37,8 +37,7 @@ def new(scene, backend: str, nworld: int = 1):
 def push_q(scene) -> np.ndarray:
     """Joint targets, one per tick, of a 2 s push: lower the pusher to 1.2 cm in front of
     the T's stem and sweep it 14 cm along +y through the stem (slightly off its axis)."""
-    m, idx = build_model(scene)
-    kin = ToolKinematics(m, idx, scene.robot.tool.tip_offset)
+    kin = PandaKinematics.from_scene(scene)
     q0 = scene.robot.q_init
     x, z = 0.56, 0.012
     keys = [(0.0, kin.tip(q0)), (0.3, [x, -0.24, 0.06]), (0.6, [x, -0.24, z]),

@@ -16,8 +16,6 @@ import pytest
 from mcap.reader import make_reader
 
 from realissim.clients.teleop.client import TwinLink, run_teleop
-from realissim.clients.teleop.driver import TipDriver, Workspace
-from realissim.clients.teleop.ik import ARM_JOINTS, IKError, PlanarIK
 from realissim.clients.teleop.inputs import (
     KEYMAPS,
     Command,
@@ -32,31 +30,51 @@ from realissim.clients.teleop.inputs import (
 )
 from realissim.clients.teleop.main import main as teleop_main
 from realissim.clients.teleop.teleop import TeleopController
+from realissim.policy.driver import TipDriver, Workspace
+from realissim.policy.ik import IKError, PlanarIK
+from realissim.protocol import request
 from realissim.protocol.codec import decode
-from realissim.protocol.limits import DQ_MAX, Q_MAX, Q_MIN
+from realissim.protocol.limits import ARM_JOINTS, DQ_MAX, Q_MAX, Q_MIN
 from realissim.protocol.messages import BodyPose, ResetRequest, State
-from realissim.twind.kinematics import ToolKinematics
+from realissim.twind.describe import describe_scene
 from realissim.twind.physics.model import build_model
 from realissim.twind.scene import load_scene
-from realissim.twind.server import request
 from realissim.twind.twin import Twin
 
 from .conftest import Collector
 
 SCENE = load_scene("pusht")
+DESC = describe_scene(SCENE)
 TICK = 1 / 60
 HEIGHT = 0.0125
 
 
 @pytest.fixture(scope="module")
 def ik() -> PlanarIK:
-    return PlanarIK.from_scene(SCENE, height=HEIGHT)
+    return PlanarIK.from_scene(DESC, height=HEIGHT)
+
+
+class TwinTip:
+    """The pusher tip on the twin's own MuJoCo model: the reference the IK must agree with."""
+
+    def __init__(self, scene):
+        import mujoco
+
+        self._mj = mujoco
+        self.m, self.idx = build_model(scene)
+        self.d = mujoco.MjData(self.m)
+        self.local = np.array([0.0, 0.0, scene.robot.tool.tip_offset])
+
+    def tip(self, q: np.ndarray) -> np.ndarray:
+        self.d.qpos[self.idx.arm_qpos] = q
+        self._mj.mj_kinematics(self.m, self.d)
+        b = self.idx.tool_body
+        return self.d.xpos[b] + self.d.xmat[b].reshape(3, 3) @ self.local
 
 
 @pytest.fixture(scope="module")
-def kin() -> ToolKinematics:
-    m, idx = build_model(SCENE)
-    return ToolKinematics(m, idx, SCENE.robot.tool.tip_offset)
+def kin() -> TwinTip:
+    return TwinTip(SCENE)
 
 
 # ---------------------------------------------------------------- IK
@@ -411,5 +429,7 @@ def test_cli_rejects_bad_arguments(capsys):
     assert teleop_main(["--twin", "bad/name"]) == 2
     assert "twin name" in capsys.readouterr().err
     assert teleop_main(["--scene", "no-such-scene.yaml"]) == 2
-    assert "no such file" in capsys.readouterr().err
+    assert "give a recording" in capsys.readouterr().err
+    assert teleop_main(["--scene", "missing.mcap"]) == 2
+    assert "no such recording" in capsys.readouterr().err
     assert teleop_main(["--waypoints", "0"]) == 2
