@@ -715,3 +715,38 @@ def test_bad_option_exit_code_of_the_command(tmp_path):
     r = subprocess.run([*CLI, "opencv", "--file", str(tmp_path / "none.avi"), "--name", "x"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "none.avi: no such file" in r.stderr
+
+
+# ---------------------------------------------------------------- calibration from the twin
+def test_scene_calibration_is_asked_of_the_twin(daemon, tmp_path):
+    """--calib twin / a scene name / a scene file: K, T and size come from the twin's scene
+    queryable, so the grabber parses no scene and cannot disagree with the daemon."""
+    from realissim.clients.camera.calib import (
+        calibration_from_scene,
+        calibration_from_twin,
+        load_calibration,
+    )
+    from realissim.twind.describe import describe_scene
+
+    scene = load_scene("pusht")
+    scene_file = tmp_path / "my.yaml"
+    scene_file.write_text(scene.source)
+    for given in ("twin", "pusht", str(scene_file)):
+        cal = load_calibration(given, "front")
+        assert cal.from_twin and cal.K is None, given
+    d, s = daemon
+    got = calibration_from_twin(s, d.keys, "front", load_calibration("twin", "front"))
+    front = scene.camera("front")
+    assert np.array_equal(got.K, front.K) and np.array_equal(got.T_world_cam, front.T)
+    assert (got.width, got.height) == (front.width, front.height) and not got.from_twin
+    plain = Calibration(np.eye(3), None, 4, 4, "file")
+    assert calibration_from_twin(s, d.keys, "front", plain) is plain  # files pass through
+    with pytest.raises(CameraConfigError, match="has no camera 'nope'"):
+        calibration_from_twin(s, d.keys, "nope", load_calibration("twin", "nope"))
+    with pytest.raises(CameraConfigError, match="cannot get the twin's scene"):
+        calibration_from_twin(s, Keys("nobody"), "front", load_calibration("twin", "front"),
+                              timeout=0.5)
+    desc = describe_scene(scene)
+    desc.cameras[0].attach = "panda_hand"
+    with pytest.raises(CameraConfigError, match="attached"):
+        calibration_from_scene(desc, desc.cameras[0].name)

@@ -85,10 +85,21 @@ class TwinLink:
                 self._new.wait(left)
             return self._state
 
-    def scene(self, timeout: float | None = None) -> SceneDescription:
-        """The scene the twin runs, from its ``scene`` queryable (TimeoutError if none answers)."""
-        ans = request(self.session, self.keys.scene, None,
-                      self.query_timeout if timeout is None else timeout)
+    def scene(self, wait: float = 0.0) -> SceneDescription:
+        """The scene the twin runs, from its ``scene`` queryable.
+
+        Asks again for up to ``wait`` s while no twin answers (one starting up), then
+        raises TimeoutError; a malformed or refused answer raises ProtocolError.
+        """
+        end = time.monotonic() + wait
+        while True:
+            try:
+                ans = request(self.session, self.keys.scene, None, self.query_timeout)
+                break
+            except TimeoutError:
+                if time.monotonic() >= end:
+                    raise
+                time.sleep(0.5)
         if not ans.get("ok", False):
             raise ProtocolError(f"scene: the twin refused: {ans.get('reason', '?')}")
         return SceneDescription.from_wire(ans)

@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "each new trajectory restarts from the q' the twin holds")
     p.add_argument("--waypoints", type=int, default=4, help="waypoints per command (1/60 s apart)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--wait", type=float, default=30.0,
+                   help="seconds to wait for the twin's scene (a twin starting up)")
     p.add_argument("--record-dir", default="", help="folder on the twin's machine for "
                    "recordings (default: the twin's own)")
     g = p.add_argument_group("scripted expert")
@@ -178,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if scene is None:
             try:
-                scene = link.scene()
+                scene = link.scene(wait=args.wait)
             except ProtocolError as e:
                 print(f"realissim-teleop: the twin's scene is unusable: {e}", file=sys.stderr)
                 return 2
