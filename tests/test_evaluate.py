@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol.limits import Q_MAX, Q_MIN
 from realissim.twind.core import build, load_state
 from realissim.twind.eval_cli import load_starts
@@ -22,7 +23,6 @@ from realissim.twind.evaluate import (
     save_failures,
     wilson,
 )
-from realissim.twind.kinematics import ToolKinematics, polyline
 from realissim.twind.scene import load_scene
 from realissim.twind.twin import Twin
 
@@ -68,7 +68,7 @@ STARTS = [(0.50, 0.05, 0.1), (0.58, -0.06, -0.25), (0.46, 0.10, 0.3)]
 
 @pytest.fixture(scope="module")
 def kin(model):
-    return ToolKinematics(model.mjm, model.idx, SCENE.robot.tool.tip_offset)
+    return PandaKinematics.from_scene(SCENE)
 
 
 def test_batching_does_not_change_outcomes(model, kin):
@@ -138,8 +138,8 @@ def test_shipped_starts_and_cli_report(tmp_path):
 
 
 def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path):
+    from realissim.protocol import request
     from realissim.protocol.messages import ResetRequest, State
-    from realissim.twind.server import request
 
     from .conftest import Collector, Daemon
 

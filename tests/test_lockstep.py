@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 
+from realissim.protocol import request
 from realissim.protocol.keys import Keys
 from realissim.protocol.messages import CameraFrame, ModeRequest, ResetRequest, State, Trajectory
 from realissim.twind.scene import load_scene, with_real_cameras
-from realissim.twind.server import request
 
 from .conftest import Collector, Daemon
 

@@ -53,7 +53,9 @@ def make_policy(spec: str, model, device: str):
     if spec == "expert":
         from realissim.policy.batched import ExpertPolicy
 
-        return ExpertPolicy.from_scene_description(model.scene.describe()), None
+        from .describe import describe_scene
+
+        return ExpertPolicy(describe_scene(model.scene)), None
     path = Path(spec)
     if not path.exists():
         raise FileNotFoundError(f"policy {spec!r}: not 'hold', 'expert' or a checkpoint file")

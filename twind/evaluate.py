@@ -16,35 +16,14 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Protocol
 
 import numpy as np
 
+from realissim.policy.base import Chunk, Policy
 from realissim.protocol.messages import BodyState, State
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
 from .core import Control, TwinModel, TwinState, make_state, step
-
-
-@dataclass
-class Chunk:
-    """One command of a policy: m waypoints x (q' (7), progress) over ``horizon`` s."""
-
-    waypoints: np.ndarray
-    horizon: float = 1.0
-    ident: str = ""
-
-
-class Policy(Protocol):
-    """A policy evaluated offline: one call decides for every active world."""
-
-    period: int  # ticks between two calls
-
-    def reset(self, nworld: int, seeds: Sequence[int]) -> None:
-        """New episodes begin in all ``nworld`` worlds (``seeds`` one per world)."""
-
-    def act(self, states: Sequence[State | None]) -> list[Chunk | None]:
-        """A chunk (or None: keep the current one) for each world; None states are inactive."""
 
 
 @dataclass(frozen=True)

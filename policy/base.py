@@ -1,0 +1,36 @@
+"""What a policy is to the twin: chunks of waypoints, asked for by one call for many worlds."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from realissim.protocol.messages import State
+
+
+@dataclass
+class Chunk:
+    """One command of a policy: m waypoints x (q' (7), progress) over ``horizon`` s."""
+
+    waypoints: np.ndarray
+    horizon: float = 1.0
+    ident: str = ""
+
+
+class Policy(Protocol):
+    """A policy evaluated offline (``twind eval``): one call decides for every active world.
+
+    A policy may also offer ``act_batch(obs, points, active) -> (worlds, waypoints (k, m, 8),
+    horizon)`` over arrays of all worlds, which the evaluator then prefers.
+    """
+
+    period: int  # ticks between two calls
+
+    def reset(self, nworld: int, seeds: Sequence[int]) -> None:
+        """New episodes begin in all ``nworld`` worlds (``seeds`` one per world)."""
+
+    def act(self, states: Sequence[State | None]) -> list[Chunk | None]:
+        """A chunk (or None: keep the current one) per world; None states are inactive."""
