@@ -16,8 +16,11 @@ import numpy as np
 from .codec import DecodeError, decode, encode
 from .keys import SCHEMA_VERSION
 from .limits import DOF, Q_MAX, Q_MIN
+from .poses import quat_normalize
+from .strict import Fields, is_int, show, to_array
 
 MODES = ("online", "offline")
+LEVELS = ("debug", "info", "warning", "error")
 # Joint targets may sit this far outside the datasheet limits (numerical slack
 # for targets computed by IK right at a limit); anything further is rejected.
 Q_TOLERANCE = 1e-3
@@ -30,65 +33,14 @@ class ProtocolError(ValueError):
 
 
 # ---------------------------------------------------------------- field checks
-def _get(d: dict, name: str, default: Any = ..., where: str = "") -> Any:
-    if name in d:
-        return d[name]
-    if default is ...:
-        raise ProtocolError(f"{where}missing field '{name}'")
-    return default
-
-
-def _num(d: dict, name: str, default: Any = ..., lo: float | None = None,
-         hi: float | None = None, where: str = "") -> float:
-    v = _get(d, name, default, where)
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ProtocolError(f"{where}field '{name}' must be a number, got {type(v).__name__}")
-    v = float(v)
-    if not np.isfinite(v):
-        raise ProtocolError(f"{where}field '{name}' is not finite ({v})")
-    if lo is not None and v < lo:
-        raise ProtocolError(f"{where}field '{name}' = {v} is below {lo}")
-    if hi is not None and v > hi:
-        raise ProtocolError(f"{where}field '{name}' = {v} is above {hi}")
-    return v
-
-
-def _int(d: dict, name: str, default: Any = ..., lo: int | None = None, where: str = "") -> int:
-    v = _get(d, name, default, where)
-    if isinstance(v, bool) or not isinstance(v, int | np.integer):
-        raise ProtocolError(f"{where}field '{name}' must be an integer, got {type(v).__name__}")
-    if lo is not None and v < lo:
-        raise ProtocolError(f"{where}field '{name}' = {v} is below {lo}")
-    return int(v)
-
-
-def _str(d: dict, name: str, default: Any = ..., choices: tuple | None = None,
-         where: str = "") -> str:
-    v = _get(d, name, default, where)
-    if not isinstance(v, str):
-        raise ProtocolError(f"{where}field '{name}' must be a string, got {type(v).__name__}")
-    if choices is not None and v not in choices:
-        raise ProtocolError(f"{where}field '{name}' = {v!r} is not one of {list(choices)}")
-    return v
+def fields(d: Any, path: str = "") -> Fields:
+    """A strict reader of a decoded map whose errors are ProtocolErrors naming the field."""
+    return Fields(d, path, ProtocolError, root="payload", quote=True)
 
 
 def as_array(v: Any, name: str, shape: tuple, finite: bool = True, where: str = "") -> np.ndarray:
     """Coerce a wire value (ndarray map or nested list) to float64 of ``shape`` (-1 = any)."""
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise ProtocolError(f"{where}field '{name}' is not a numeric array ({e})") from None
-    if a.ndim != len(shape) or any(s != -1 and s != n for s, n in zip(shape, a.shape)):
-        want = "x".join("N" if s == -1 else str(s) for s in shape) or "scalar"
-        got = "x".join(str(n) for n in a.shape) or "scalar"
-        raise ProtocolError(f"{where}field '{name}' has shape {got}, expected {want}")
-    if finite and not np.all(np.isfinite(a)):
-        raise ProtocolError(f"{where}field '{name}' contains NaN or Inf")
-    return a
-
-
-def _arr(d: dict, name: str, shape: tuple, default: Any = ..., where: str = "") -> np.ndarray:
-    return as_array(_get(d, name, default, where), name, shape, where=where)
+    return to_array(v, f"{where}field '{name}'", shape, ProtocolError, finite)
 
 
 def check_joint_limits(q: np.ndarray, name: str = "q") -> None:
@@ -105,12 +57,14 @@ def check_joint_limits(q: np.ndarray, name: str = "q") -> None:
         )
 
 
-def _quat(d: dict, name: str, where: str = "") -> np.ndarray:
-    q = _arr(d, name, (4,), where=where)
-    n = np.linalg.norm(q)
-    if n < 1e-6:
-        raise ProtocolError(f"{where}field '{name}' is a zero quaternion")
-    return q / n
+def _quat(f: Fields, name: str) -> np.ndarray:
+    try:
+        return quat_normalize(f.array(name, 4), 1e-6)
+    except ProtocolError:
+        raise
+    except ValueError:
+        f.fail(name, "is a zero quaternion")
+        raise  # unreachable: fail raises
 
 
 # ---------------------------------------------------------------- base class
@@ -139,15 +93,22 @@ class Message:
         v = d.get("v")
         if v is None:
             raise ProtocolError(f"{cls.KIND}: missing schema version field 'v'")
+        # an array, True or 1.0 is not the version 1 (and an array must not reach `!=`)
+        if not is_int(v):
+            raise ProtocolError(f"{cls.KIND}: schema version field 'v' must be an integer, "
+                                f"got {show(v)}")
         if v != SCHEMA_VERSION:
             raise ProtocolError(
-                f"{cls.KIND}: unsupported schema version v={v!r} "
+                f"{cls.KIND}: unsupported schema version v={int(v)} "
                 f"(this twin speaks v={SCHEMA_VERSION})"
             )
         try:
             return cls.parse(d)
         except ProtocolError as e:
             raise ProtocolError(f"{cls.KIND}: {e}") from None
+        except Exception as e:  # a check we missed must still be a rejection, not a traceback
+            raise ProtocolError(f"{cls.KIND}: malformed message "
+                                f"({type(e).__name__}: {str(e)[:120]})") from None
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Any:
@@ -176,7 +137,8 @@ class Trajectory(Message):
 
     @classmethod
     def parse(cls, d: dict) -> Trajectory:
-        w = _arr(d, "waypoints", (-1, DOF + 1))
+        f = fields(d)
+        w = f.array("waypoints", (-1, DOF + 1))
         if not 1 <= w.shape[0] <= MAX_WAYPOINTS:
             raise ProtocolError(
                 f"field 'waypoints' must have 1..{MAX_WAYPOINTS} rows, got {w.shape[0]}")
@@ -184,8 +146,8 @@ class Trajectory(Message):
         p = w[:, DOF]
         if p.min() < -1e-6 or p.max() > 1 + 1e-6:
             raise ProtocolError("field 'waypoints' progress column must lie in [0, 1]")
-        horizon = _num(d, "horizon", 1.0, lo=1e-3, hi=MAX_HORIZON_S)
-        return cls(w, horizon, _int(d, "state_seq", -1), _str(d, "id", ""))
+        horizon = f.num("horizon", 1.0, lo=1e-3, hi=MAX_HORIZON_S)
+        return cls(w, horizon, f.int("state_seq", -1), f.str("id", ""))
 
 
 @dataclass
@@ -203,15 +165,14 @@ class BodyState:
                 "linvel": self.linvel, "angvel": self.angvel}
 
     @classmethod
-    def parse(cls, d: Any) -> BodyState:
-        if not isinstance(d, dict):
-            raise ProtocolError("field 'bodies' must be a map")
-        names = _get(d, "names", where="bodies: ")
-        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-            raise ProtocolError("bodies: field 'names' must be a list of strings")
+    def parse(cls, d: Any, path: str = "bodies") -> BodyState:
+        f = fields(d, path)
+        names = f.list("names")
+        if not all(isinstance(n, str) for n in names):
+            f.fail("names", "must be a list of strings")
         n = len(names)
-        return cls(names, _arr(d, "pos", (n, 3)), _arr(d, "quat", (n, 4)),
-                   _arr(d, "linvel", (n, 3)), _arr(d, "angvel", (n, 3)))
+        return cls(names, f.array("pos", (n, 3)), f.array("quat", (n, 4)),
+                   f.array("linvel", (n, 3)), f.array("angvel", (n, 3)))
 
 
 @dataclass
@@ -242,14 +203,13 @@ class State(Message):
 
     @classmethod
     def parse(cls, d: dict) -> State:
-        t = _get(d, "traj", {})
-        if not isinstance(t, dict):
-            raise ProtocolError("field 'traj' must be a map")
-        return cls(_int(d, "seq", lo=0), _num(d, "sim_time"), _num(d, "wall_time"),
-                   _str(d, "mode", choices=MODES), _arr(d, "q", (DOF,)), _arr(d, "qd", (DOF,)),
-                   _arr(d, "q_des", (DOF,)), BodyState.parse(_get(d, "bodies")),
-                   _arr(d, "ee_pos", (3,), np.zeros(3)), _str(t, "id", ""),
-                   _int(t, "index", -1), _num(t, "progress", 0.0), bool(t.get("done", True)))
+        f = fields(d)
+        t = f.sub("traj", {})
+        return cls(f.int("seq", lo=0), f.num("sim_time"), f.num("wall_time"),
+                   f.str("mode", choices=MODES), f.array("q", DOF), f.array("qd", DOF),
+                   f.array("q_des", DOF), BodyState.parse(f.get("bodies")),
+                   f.array("ee_pos", 3, np.zeros(3)), t.str("id", ""),
+                   t.int("index", -1), t.num("progress", 0.0), t.bool("done", True))
 
 
 @dataclass
@@ -269,10 +229,11 @@ class RobotQ(Message):
 
     @classmethod
     def parse(cls, d: dict) -> RobotQ:
-        q = _arr(d, "q", (DOF,))
+        f = fields(d)
+        q = f.array("q", DOF)
         check_joint_limits(q)
-        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _num(d, "sim_time", 0.0), q,
-                   _str(d, "mode", "online", choices=MODES))
+        return cls(f.int("seq", lo=0), f.num("stamp"), f.num("sim_time", 0.0), q,
+                   f.str("mode", "online", choices=MODES))
 
 
 @dataclass
@@ -293,10 +254,11 @@ class Event(Message):
 
     @classmethod
     def parse(cls, d: dict) -> Event:
+        f = fields(d)
         detail = d.get("detail", {})
-        return cls(_str(d, "kind"), _str(d, "reason"), _str(d, "source", ""),
-                   _str(d, "level", "info", choices=("debug", "info", "warning", "error")),
-                   _num(d, "stamp", 0.0), detail if isinstance(detail, dict) else {})
+        return cls(f.str("kind"), f.str("reason"), f.str("source", ""),
+                   f.str("level", "info", choices=LEVELS),
+                   f.num("stamp", 0.0), detail if isinstance(detail, dict) else {})
 
 
 @dataclass
@@ -321,15 +283,12 @@ class Sync(Message):
 
     @classmethod
     def parse(cls, d: dict) -> Sync:
-        ph = _get(d, "phases_ms", {})
-        cams = _get(d, "cameras", {})
-        wr = _get(d, "wrenches", {})
-        if not isinstance(ph, dict) or not isinstance(cams, dict) or not isinstance(wr, dict):
-            raise ProtocolError("fields 'phases_ms', 'cameras', 'wrenches' must be maps")
-        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _num(d, "period_ms"),
-                   _num(d, "tick_ms"), {str(k): float(v) for k, v in ph.items()},
-                   _int(d, "overruns", lo=0), cams,
-                   {str(k): as_array(v, f"wrenches.{k}", (6,)) for k, v in wr.items()})
+        f = fields(d)
+        ph, wr = f.sub("phases_ms", {}), f.sub("wrenches", {})
+        return cls(f.int("seq", lo=0), f.num("stamp"), f.num("period_ms"),
+                   f.num("tick_ms"), {str(k): ph.num(k) for k in list(ph.d)},
+                   f.int("overruns", lo=0), f.map("cameras", {}),
+                   {str(k): wr.array(k, 6) for k in list(wr.d)})
 
 
 ENCODINGS = ("rgb8", "jpeg")
@@ -356,17 +315,18 @@ class CameraFrame(Message):
 
     @classmethod
     def parse(cls, d: dict) -> CameraFrame:
-        w = _int(d, "width", lo=1)
-        h = _int(d, "height", lo=1)
-        enc = _str(d, "encoding", "rgb8", choices=ENCODINGS)
-        data = _get(d, "data")
+        f = fields(d)
+        w = f.int("width", lo=1)
+        h = f.int("height", lo=1)
+        enc = f.str("encoding", "rgb8", choices=ENCODINGS)
+        data = f.get("data")
         if not isinstance(data, bytes | bytearray):
             raise ProtocolError("field 'data' must be bytes")
         if enc == "rgb8" and len(data) != w * h * 3:
             raise ProtocolError(
                 f"field 'data' has {len(data)} bytes, rgb8 {w}x{h} needs {w * h * 3}")
-        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), w, h, bytes(data), enc,
-                   _num(d, "sim_time", -1.0), _int(d, "state_seq", -1))
+        return cls(f.int("seq", lo=0), f.num("stamp"), w, h, bytes(data), enc,
+                   f.num("sim_time", -1.0), f.int("state_seq", -1))
 
     def image(self) -> np.ndarray:
         """The frame as an (H, W, 3) uint8 RGB array (decodes JPEG with OpenCV)."""
@@ -402,14 +362,15 @@ class CameraInfo(Message):
 
     @classmethod
     def parse(cls, d: dict) -> CameraInfo:
-        K = _arr(d, "K", (3, 3))
+        f = fields(d)
+        K = f.array("K", (3, 3))
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ProtocolError("field 'K' must have positive focal lengths")
-        T = _arr(d, "T_world_cam", (4, 4))
+        T = f.array("T_world_cam", (4, 4))
         R = T[:3, :3]
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
             raise ProtocolError("field 'T_world_cam' rotation is not orthonormal")
-        return cls(_int(d, "width", lo=1), _int(d, "height", lo=1), K, T)
+        return cls(f.int("width", lo=1), f.int("height", lo=1), K, T)
 
 
 @dataclass
@@ -432,9 +393,10 @@ class RobotMeasured(Message):
 
     @classmethod
     def parse(cls, d: dict) -> RobotMeasured:
-        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _arr(d, "q", (DOF,)),
-                   _arr(d, "dq", (DOF,)), _str(d, "status"), _num(d, "tracking_error", lo=0),
-                   _int(d, "twin_seq", -1))
+        f = fields(d)
+        return cls(f.int("seq", lo=0), f.num("stamp"), f.array("q", DOF),
+                   f.array("dq", DOF), f.str("status"), f.num("tracking_error", lo=0),
+                   f.int("twin_seq", -1))
 
 
 @dataclass
@@ -465,20 +427,17 @@ class ResetRequest(Message):
 
     @classmethod
     def parse(cls, d: dict) -> ResetRequest:
-        raw = _get(d, "bodies", {})
-        if not isinstance(raw, dict):
-            raise ProtocolError("field 'bodies' must be a map of name -> {pos, quat}")
+        f = fields(d)
+        raw = f.sub("bodies", {})
         bodies = {}
-        for name, b in raw.items():
-            if not isinstance(b, dict):
-                raise ProtocolError(f"bodies.{name} must be a map with 'pos' and 'quat'")
-            w = f"bodies.{name}: "
-            bodies[str(name)] = BodyPose(_arr(b, "pos", (3,), where=w), _quat(b, "quat", where=w))
+        for name in list(raw.d):
+            b = raw.sub(name)
+            bodies[str(name)] = BodyPose(b.array("pos", 3), _quat(b, "quat"))
         q = None
-        if d.get("q") is not None:
-            q = _arr(d, "q", (DOF,))
+        if f.get("q", None) is not None:
+            q = f.array("q", DOF)
             check_joint_limits(q)
-        return cls(bodies, q, bool(d.get("to_initial", False)))
+        return cls(bodies, q, f.bool("to_initial", False))
 
 
 @dataclass
@@ -493,7 +452,7 @@ class ModeRequest(Message):
 
     @classmethod
     def parse(cls, d: dict) -> ModeRequest:
-        return cls(_str(d, "mode", choices=MODES))
+        return cls(fields(d).str("mode", choices=MODES))
 
 
 @dataclass
@@ -513,11 +472,9 @@ class RecordRequest(Message):
 
     @classmethod
     def parse(cls, d: dict) -> RecordRequest:
-        s = d.get("success")
-        if s is not None and not isinstance(s, bool):
-            raise ProtocolError("field 'success' must be true, false or nil")
-        return cls(_str(d, "action", choices=("start", "stop", "status")), _str(d, "path", ""),
-                   _str(d, "note", ""), s, bool(d.get("with_frames", False)))
+        f = fields(d)
+        return cls(f.str("action", choices=("start", "stop", "status")), f.str("path", ""),
+                   f.str("note", ""), f.opt_bool("success"), f.bool("with_frames", False))
 
 
 def reply(ok: bool, **fields: Any) -> bytes:
@@ -541,8 +498,8 @@ class JointState(Message):
 
     @classmethod
     def parse(cls, d: dict) -> JointState:
-        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _arr(d, "q", (DOF,)),
-                   _arr(d, "dq", (DOF,)))
+        f = fields(d)
+        return cls(f.int("seq", lo=0), f.num("stamp"), f.array("q", DOF), f.array("dq", DOF))
 
 
 @dataclass
@@ -562,5 +519,6 @@ class LabTruth(Message):
 
     @classmethod
     def parse(cls, d: dict) -> LabTruth:
-        return cls(_int(d, "seq", lo=0), _num(d, "stamp"), _num(d, "sim_time"),
-                   _arr(d, "q", (DOF,)), BodyState.parse(_get(d, "bodies")))
+        f = fields(d)
+        return cls(f.int("seq", lo=0), f.num("stamp"), f.num("sim_time"),
+                   f.array("q", DOF), BodyState.parse(f.get("bodies")))

@@ -60,7 +60,7 @@ def test_calibration_is_the_twin_scene_cameras():
 
 
 @pytest.mark.parametrize("edit, needle", [
-    (("block:", "block:\n  colour: [1, 0, 0]"), "block: unknown key(s) ['colour']"),
+    (("block:", "block:\n  colour: [1, 0, 0]"), "block.colour: unknown field"),
     (("intrinsics: [259.3325871411, 259.3325871411, 240.0, 135.0]",
       "intrinsics: [-1, 259.3, 240.0, 135.0]"), "cameras[0].intrinsics: fx and fy"),
     (("- [1.0, 0.0, 0.0, 0.0]", "- [1.0, 0.5, 0.0, 0.0]"), "cameras[0].T_world_cam: rotation"),

@@ -52,11 +52,11 @@ def _wp(n: int, progress=None) -> np.ndarray:
 
 
 @pytest.mark.parametrize("fields, reason", [
-    ({"waypoints": _wp(32), "horizon": -1.0}, "below"),
+    ({"waypoints": _wp(32), "horizon": -1.0}, "'horizon': must be >= 0.001"),
     ({"waypoints": np.zeros((0, 8))}, "1..1024 rows"),
     ({"waypoints": _wp(3, [0, 2, 1])}, "progress"),
     ({"waypoints": [Q_OK + [0], Q_OK]}, "not a numeric array"),
-    ({"waypoints": _wp(3), "horizon": "1"}, "must be a number"),
+    ({"waypoints": _wp(3), "horizon": "1"}, "'horizon': must be a finite number"),
 ])
 def test_trajectory_validation_reasons(fields, reason):
     with pytest.raises(ProtocolError, match=reason):

@@ -18,96 +18,21 @@ import yaml
 
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
 
+# quat_from_yaw / yaw_from_quat are re-exported: scene users have always imported them from here
+from realissim.protocol.poses import quat_from_yaw as quat_from_yaw
+from realissim.protocol.poses import quat_normalize
+from realissim.protocol.poses import yaw_from_quat as yaw_from_quat
+from realissim.protocol.strict import Fields
+
 
 class SceneError(ValueError):
     """A scene file that cannot be used; the message names the bad field."""
 
 
 # ---------------------------------------------------------------- helpers
-class _Reader:
-    """Typed access to one YAML mapping that knows its path for error messages."""
-
-    def __init__(self, d: Any, path: str):
-        if not isinstance(d, dict):
-            raise SceneError(f"{path}: must be a mapping, got {type(d).__name__}")
-        self.d, self.path = d, path
-        self.used: set[str] = set()
-
-    def _p(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def has(self, key: str) -> bool:
-        return key in self.d
-
-    def raw(self, key: str, default: Any = ...) -> Any:
-        self.used.add(key)
-        if key not in self.d:
-            if default is ...:
-                raise SceneError(f"{self._p(key)}: required field is missing")
-            return default
-        return self.d[key]
-
-    def num(self, key: str, default: Any = ..., lo: float | None = None,
-            hi: float | None = None, strict_lo: bool = False) -> float:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise SceneError(f"{self._p(key)}: must be a finite number, got {v!r}")
-        if lo is not None and (v <= lo if strict_lo else v < lo):
-            raise SceneError(f"{self._p(key)}: must be {'>' if strict_lo else '>='} {lo}, got {v}")
-        if hi is not None and v > hi:
-            raise SceneError(f"{self._p(key)}: must be <= {hi}, got {v}")
-        return float(v)
-
-    def int(self, key: str, default: Any = ..., lo: int | None = None) -> int:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise SceneError(f"{self._p(key)}: must be an integer, got {v!r}")
-        if lo is not None and v < lo:
-            raise SceneError(f"{self._p(key)}: must be >= {lo}, got {v}")
-        return v
-
-    def str(self, key: str, default: Any = ..., choices: tuple | None = None) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise SceneError(f"{self._p(key)}: must be a string, got {v!r}")
-        if choices and v not in choices:
-            raise SceneError(f"{self._p(key)}: must be one of {list(choices)}, got {v!r}")
-        return v
-
-    def bool(self, key: str, default: Any = ...) -> bool:
-        v = self.raw(key, default)
-        if not isinstance(v, bool):
-            raise SceneError(f"{self._p(key)}: must be true or false, got {v!r}")
-        return v
-
-    def vec(self, key: str, n: int, default: Any = ...) -> np.ndarray:
-        v = self.raw(key, default)
-        try:
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise SceneError(f"{self._p(key)}: must be a list of {n} numbers, got {v!r}") from None
-        if a.shape != (n,) or not np.all(np.isfinite(a)):
-            raise SceneError(f"{self._p(key)}: must be a list of {n} finite numbers, got {v!r}")
-        return a
-
-    def sub(self, key: str, default: Any = ...) -> _Reader:
-        return _Reader(self.raw(key, default), self._p(key))
-
-    def done(self) -> None:
-        extra = sorted(set(self.d) - self.used)
-        if extra:
-            raise SceneError(f"{self._p(extra[0])}: unknown field (known: {sorted(self.used)})")
-
-
-def quat_from_yaw(yaw: float) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a rotation by ``yaw`` rad about world z."""
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-
-
-def yaw_from_quat(q: np.ndarray) -> float:
-    """Heading about world z of a (w, x, y, z) quaternion."""
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+def _fields(d: Any, path: str) -> Fields:
+    """A strict reader of one scene mapping whose errors are SceneErrors naming the path."""
+    return Fields(d, path, SceneError, root="scene")
 
 
 @dataclass
@@ -118,15 +43,16 @@ class Pose:
     quat: np.ndarray
 
     @staticmethod
-    def read(r: _Reader) -> Pose:
+    def read(r: Fields) -> Pose:
         pos = r.vec("pos", 3)
         if r.has("quat") and r.has("yaw_deg"):
             raise SceneError(f"{r.path}: give either 'quat' or 'yaw_deg', not both")
         if r.has("quat"):
             q = r.vec("quat", 4)
-            if np.linalg.norm(q) < 1e-9:
-                raise SceneError(f"{r.path}.quat: zero quaternion")
-            q = q / np.linalg.norm(q)
+            try:
+                q = quat_normalize(q, 1e-9)
+            except ValueError:
+                raise SceneError(f"{r.path}.quat: zero quaternion") from None
         else:
             q = quat_from_yaw(math.radians(r.num("yaw_deg", 0.0)))
         r.done()
@@ -319,9 +245,9 @@ def tblock_spheres(bar: tuple[float, float], stem: tuple[float, float], radius: 
     return np.column_stack([p, np.full(len(p), radius)])
 
 
-def _body(r: _Reader, base_dir: Path) -> BodyConfig:
+def _body(r: Fields, base_dir: Path) -> BodyConfig:
     name = r.str("name")
-    radius = r.num("sphere_radius", lo=0.0, strict_lo=True)
+    radius = r.num("sphere_radius", above=0.0)
     sources = [k for k in ("shape", "spheres", "spheres_file") if r.has(k)]
     if len(sources) != 1:
         raise SceneError(f"{r.path}: give exactly one of 'shape', 'spheres', 'spheres_file'")
@@ -366,7 +292,7 @@ def _body(r: _Reader, base_dir: Path) -> BodyConfig:
     if (color < 0).any() or (color > 1).any():
         raise SceneError(f"{r.path}.color: components must lie in [0, 1]")
     b = BodyConfig(name=name, spheres=spheres, radius=radius,
-                   mass=r.num("mass", lo=0.0, strict_lo=True),
+                   mass=r.num("mass", above=0.0),
                    friction=r.num("friction", 0.5, lo=0.0), init=init, goal=goal, color=color,
                    visual_forces=r.bool("visual_forces", True),
                    correction_dofs=r.str("correction_dofs", "planar", choices=("planar", "full")),
@@ -375,7 +301,7 @@ def _body(r: _Reader, base_dir: Path) -> BodyConfig:
     return b
 
 
-def _robot(r: _Reader) -> RobotConfig:
+def _robot(r: Fields) -> RobotConfig:
     q = r.vec("q_init", DOF)
     bad = np.nonzero((q < Q_MIN) | (q > Q_MAX))[0]
     if len(bad):
@@ -389,8 +315,8 @@ def _robot(r: _Reader) -> RobotConfig:
     if r.has("tool"):
         t = r.sub("tool")
         tool = ToolConfig(link=t.str("link", "panda_hand"),
-                          radius=t.num("radius", 0.012, lo=0, strict_lo=True),
-                          length=t.num("length", 0.10, lo=0, strict_lo=True),
+                          radius=t.num("radius", 0.012, above=0),
+                          length=t.num("length", 0.10, above=0),
                           offset=t.num("offset", 0.0), mass=t.num("mass", 0.1, lo=0),
                           friction=t.num("friction", 0.3, lo=0))
         t.done()
@@ -417,7 +343,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return T
 
 
-def _camera(r: _Reader) -> CameraConfig:
+def _camera(r: Fields) -> CameraConfig:
     name = r.str("name")
     w, h = r.int("width", lo=1), r.int("height", lo=1)
     if r.has("fovy_deg"):
@@ -434,8 +360,8 @@ def _camera(r: _Reader) -> CameraConfig:
         T = look_at(la.vec("eye", 3), la.vec("target", 3), la.vec("up", 3, [0, 0, 1]))
         la.done()
     else:
-        T = np.asarray(r.raw("T"), dtype=np.float64)
-        if T.shape != (4, 4) or np.abs(T[:3, :3] @ T[:3, :3].T - np.eye(3)).max() > 1e-4:
+        T = r.array("T", (4, 4))
+        if np.abs(T[:3, :3] @ T[:3, :3].T - np.eye(3)).max() > 1e-4:
             raise SceneError(f"{r.path}.T: must be a 4x4 rigid transform")
     c = CameraConfig(name=name, real=r.bool("real", False), width=w, height=h, K=K, T=T,
                      attach=r.str("attach", ""), rate=r.num("rate", 10.0, lo=0))
@@ -449,7 +375,7 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise SceneError(f"{path or 'scene'}: not valid YAML: {e}") from None
-    r = _Reader(data, "")
+    r = _fields(data, "")
     base_dir = base_dir or Path(".")
     phys = PhysicsConfig()
     if r.has("physics"):
@@ -472,7 +398,7 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     raw_bodies = r.raw("bodies", [])
     if not isinstance(raw_bodies, list):
         raise SceneError("bodies: must be a list")
-    bodies = [_body(_Reader(b, f"bodies[{i}]"), base_dir) for i, b in enumerate(raw_bodies)]
+    bodies = [_body(_fields(b, f"bodies[{i}]"), base_dir) for i, b in enumerate(raw_bodies)]
     names = [b.name for b in bodies]
     if len(set(names)) != len(names):
         raise SceneError(f"bodies: names must be unique, got {names}")
@@ -480,7 +406,7 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     raw_cams = r.raw("cameras", [])
     if not isinstance(raw_cams, list):
         raise SceneError("cameras: must be a list")
-    cams = [_camera(_Reader(c, f"cameras[{i}]")) for i, c in enumerate(raw_cams)]
+    cams = [_camera(_fields(c, f"cameras[{i}]")) for i, c in enumerate(raw_cams)]
     if len({c.name for c in cams}) != len(cams):
         raise SceneError("cameras: names must be unique")
     corr = CorrectionConfig()
@@ -505,13 +431,13 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     return scene
 
 
-def _masks(c: _Reader, base_dir: Path, real: list[str]) -> dict[str, CameraMask]:
+def _masks(c: Fields, base_dir: Path, real: list[str]) -> dict[str, CameraMask]:
     raw = c.raw("masks")
     if not isinstance(raw, dict):
         raise SceneError(f"{c.path}.masks: must be a mapping of real camera names")
     out = {}
     for name in raw:
-        r = _Reader(raw[name], f"{c.path}.masks.{name}")
+        r = _fields(raw[name], f"{c.path}.masks.{name}")
         if name not in real:
             raise SceneError(f"{r.path}: {name!r} is not a real camera (real cameras: {real})")
         rects = r.raw("ignore", [])

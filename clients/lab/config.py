@@ -1,7 +1,8 @@
 """The lab's configuration: its own YAML schema, validated, with CLI-style overrides.
 
-Written apart from the twin's scene loader on purpose: the lab is the "real
-world" and must not share a parsing or geometry mistake with the twin.
+Its schema and geometry are written apart from the twin's scene loader on purpose:
+the lab is the "real world" and must not share a modelling mistake with the twin.
+Only the generic field reader (``realissim.protocol.strict``) is shared.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import yaml
 
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
+from realissim.protocol.strict import Fields
 
 from .optics import scale_intrinsics
 
@@ -27,88 +29,9 @@ class LabConfigError(ValueError):
 
 
 # ---------------------------------------------------------------- a strict reader
-class _Fields:
-    """Reads one YAML map, remembering which keys were used so leftovers are errors."""
-
-    def __init__(self, d: Any, path: str):
-        if not isinstance(d, dict):
-            raise LabConfigError(f"{path or 'config'}: must be a map, got {type(d).__name__}")
-        self.d, self.path, self.used = d, path, set()
-
-    def _name(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def has(self, key: str) -> bool:
-        return key in self.d
-
-    def get(self, key: str, default: Any = ...) -> Any:
-        self.used.add(key)
-        if key in self.d:
-            return self.d[key]
-        if default is ...:
-            raise LabConfigError(f"{self._name(key)}: missing")
-        return default
-
-    def num(self, key: str, default: Any = ..., lo: float | None = None,
-            hi: float | None = None, above: float | None = None) -> float:
-        v = self.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise LabConfigError(f"{self._name(key)}: must be a finite number, got {v!r}")
-        v = float(v)
-        if lo is not None and v < lo:
-            raise LabConfigError(f"{self._name(key)}: {v} is below {lo}")
-        if hi is not None and v > hi:
-            raise LabConfigError(f"{self._name(key)}: {v} is above {hi}")
-        if above is not None and v <= above:
-            raise LabConfigError(f"{self._name(key)}: {v} must be > {above}")
-        return v
-
-    def int(self, key: str, default: Any = ..., lo: int | None = None) -> int:
-        v = self.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise LabConfigError(f"{self._name(key)}: must be an integer, got {v!r}")
-        if lo is not None and v < lo:
-            raise LabConfigError(f"{self._name(key)}: {v} is below {lo}")
-        return v
-
-    def bool(self, key: str, default: Any = ...) -> bool:
-        v = self.get(key, default)
-        if not isinstance(v, bool):
-            raise LabConfigError(f"{self._name(key)}: must be true or false, got {v!r}")
-        return v
-
-    def str(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
-        v = self.get(key, default)
-        if not isinstance(v, str) or not v:
-            raise LabConfigError(f"{self._name(key)}: must be a non-empty string, got {v!r}")
-        if choices and v not in choices:
-            raise LabConfigError(f"{self._name(key)}: {v!r} is not one of {list(choices)}")
-        return v
-
-    def vec(self, key: str, n: int | tuple[int, ...], default: Any = ...,
-            lo: float | None = None) -> np.ndarray:
-        v = self.get(key, default)
-        shape = (n,) if isinstance(n, int) else n
-        try:
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise LabConfigError(f"{self._name(key)}: must be numbers, got {v!r}") from None
-        if a.shape != shape:
-            raise LabConfigError(f"{self._name(key)}: must have shape {list(shape)}, "
-                                 f"got {list(a.shape)}")
-        if not np.all(np.isfinite(a)):
-            raise LabConfigError(f"{self._name(key)}: contains NaN or Inf")
-        if lo is not None and np.any(a < lo):
-            raise LabConfigError(f"{self._name(key)}: values must be >= {lo}")
-        return a
-
-    def sub(self, key: str, default: Any = ...) -> _Fields:
-        return _Fields(self.get(key, default), self._name(key))
-
-    def done(self) -> None:
-        extra = sorted(set(map(str, self.d)) - self.used)
-        if extra:
-            raise LabConfigError(f"{self.path or 'config'}: unknown key(s) {extra}")
+def _fields(d: Any, path: str) -> Fields:
+    """The shared strict reader, raising LabConfigError; every string must be non-empty."""
+    return Fields(d, path, LabConfigError, root="config", nonempty=True)
 
 
 # ---------------------------------------------------------------- the schema
@@ -291,18 +214,18 @@ class LabConfig:
 
 
 # ---------------------------------------------------------------- parsing
-def _rgb(f: _Fields, key: str, default: Any) -> tuple[float, float, float]:
+def _rgb(f: Fields, key: str, default: Any) -> tuple[float, float, float]:
     c = f.vec(key, 3, default)
     if np.any(c < 0) or np.any(c > 1):
-        raise LabConfigError(f"{f._name(key)}: colour components must lie in [0, 1]")
+        raise LabConfigError(f"{f.name(key)}: colour components must lie in [0, 1]")
     return tuple(float(x) for x in c)
 
 
-def _pair(f: _Fields, key: str, default: Any = ..., positive: bool = False
+def _pair(f: Fields, key: str, default: Any = ..., positive: bool = False
           ) -> tuple[float, float]:
     v = f.vec(key, 2, default)
     if positive and np.any(v <= 0):
-        raise LabConfigError(f"{f._name(key)}: values must be > 0")
+        raise LabConfigError(f"{f.name(key)}: values must be > 0")
     return float(v[0]), float(v[1])
 
 
@@ -319,7 +242,7 @@ def _rotation_ok(T: np.ndarray, where: str) -> np.ndarray:
     return T
 
 
-def _camera(f: _Fields) -> CameraCal:
+def _camera(f: Fields) -> CameraCal:
     name = f.str("name")
     w, h = f.int("width", lo=1), f.int("height", lo=1)
     k = f.vec("intrinsics", 4)
@@ -355,7 +278,7 @@ def parse_config(text: str, source: str = "lab config") -> LabConfig:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise LabConfigError(f"{source}: not valid YAML: {e}") from None
-    top = _Fields(data, "")
+    top = _fields(data, "")
     name = top.str("name", "lab")
 
     p = top.sub("physics", {})
@@ -412,7 +335,7 @@ def parse_config(text: str, source: str = "lab config") -> LabConfig:
     if not isinstance(raw_lights, list) or not raw_lights:
         raise LabConfigError("lights: must be a non-empty list")
     for i, ld in enumerate(raw_lights):
-        lf = _Fields(ld, f"lights[{i}]")
+        lf = _fields(ld, f"lights[{i}]")
         light = LightCfg(pos=lf.vec("pos", 3), target=lf.vec("target", 3),
                          diffuse=lf.num("diffuse", 0.6, lo=0, hi=1),
                          specular=lf.num("specular", 0.2, lo=0, hi=1),
@@ -434,7 +357,7 @@ def parse_config(text: str, source: str = "lab config") -> LabConfig:
     raw_cams = top.get("cameras")
     if not isinstance(raw_cams, list) or not raw_cams:
         raise LabConfigError("cameras: must be a non-empty list")
-    cams = tuple(_camera(_Fields(c, f"cameras[{i}]")) for i, c in enumerate(raw_cams))
+    cams = tuple(_camera(_fields(c, f"cameras[{i}]")) for i, c in enumerate(raw_cams))
     names = [c.name for c in cams]
     if len(set(names)) != len(names):
         raise LabConfigError(f"cameras: duplicate names in {names}")
