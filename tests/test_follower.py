@@ -18,7 +18,7 @@ import pytest
 from realissim.clients.follower.backend import BackendError
 from realissim.clients.follower.core import Follower, FollowerConfig, stop_time_bound
 from realissim.clients.follower.fake import FakeFranka, FrankaReflex
-from realissim.clients.follower.loop import RateLoop
+from realissim.protocol.rate import RateLoop
 from realissim.protocol.keys import Keys
 from realissim.protocol.limits import DDDQ_MAX, DDQ_MAX, DQ_MAX, Q_MAX, Q_MIN
 from realissim.protocol.messages import Event, JointState, RobotMeasured, RobotQ
@@ -223,7 +223,7 @@ def test_rate_loop_keeps_absolute_time_and_counts_missed_cycles():
     def sleep(s: float) -> None:
         now[0] += s + 0.0003  # every sleep overshoots by 0.3 ms
 
-    r = RateLoop(DT, clock=lambda: now[0], sleep=sleep)
+    r = RateLoop.every(DT, clock=lambda: now[0], sleep=sleep)
     for _ in range(100):
         assert r.wait() == 1
     # no drift: the 100th wake is 0.3 ms after its slot, not 30 ms

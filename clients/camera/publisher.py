@@ -21,8 +21,9 @@ import cv2
 import numpy as np
 import zenoh
 
+from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import Keys, check_name
-from realissim.protocol.messages import ENCODINGS, CameraFrame, CameraInfo, Event
+from realissim.protocol.messages import ENCODINGS, CameraFrame, CameraInfo
 
 from .base import CameraConfigError, CameraError, CameraSource, EndOfStream
 from .calib import Calibration, resolve_info
@@ -33,10 +34,15 @@ CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionCon
 
 
 class CameraWire:
-    """The Zenoh side of one or more cameras: rgb and info publishers, events, liveliness."""
+    """The Zenoh side of one or more cameras: rgb and info publishers, events, liveliness.
+
+    Every camera publishes through it: the grabbers of real devices, replay, and the
+    lab's rendered cameras. ``events`` shares a process's publisher (else one is made).
+    """
 
     def __init__(self, session: zenoh.Session, keys: Keys, names: Iterable[str],
-                 congestion: str = "drop", source: str = "camera"):
+                 congestion: str = "drop", source: str = "camera",
+                 events: EventPublisher | None = None):
         if congestion not in CONGESTION:
             raise ValueError(f"congestion must be one of {list(CONGESTION)}, got {congestion!r}")
         self.keys, self.source = keys, source
@@ -47,7 +53,8 @@ class CameraWire:
         self._rgb = {n: session.declare_publisher(keys.camera_rgb(n), express=True,
                                                   congestion_control=cc) for n in self.names}
         self._info = {n: session.declare_publisher(keys.camera_info(n)) for n in self.names}
-        self._events = session.declare_publisher(keys.events)
+        self._own_events = events is None
+        self.events = events or EventPublisher(session, keys, source, log)
         self._tokens = [session.liveliness().declare_token(keys.alive("camera", n))
                         for n in self.names]
 
@@ -73,20 +80,17 @@ class CameraWire:
 
     def events_matched(self) -> bool:
         """Whether a subscriber of ``events`` is known to this session yet."""
-        return self._events.matching_status.matching
+        return self.events.matched()
 
     def event(self, kind: str, reason: str, level: str = "info", **detail: Any) -> None:
-        """Log ``reason`` and publish it as an Event on ``events``."""
-        log.log(logging.WARNING if level in ("warning", "error") else logging.INFO, "%s", reason)
-        try:
-            self._events.put(Event(kind, reason, self.source, level, time.time(),
-                                   detail).encode())
-        except Exception as e:
-            log.debug("event put failed: %s", e)
+        """Log ``reason`` and publish it as an Event on ``events`` (both rate-limited)."""
+        self.events.event(kind, reason, level, **detail)
 
     def close(self) -> None:
         """Undeclare everything (the liveliness tokens last, so presence ends with us)."""
-        for h in [*self._rgb.values(), *self._info.values(), self._events, *self._tokens]:
+        if self._own_events:
+            self.events.close()
+        for h in [*self._rgb.values(), *self._info.values(), *self._tokens]:
             try:
                 h.undeclare()
             except Exception as e:
@@ -140,15 +144,16 @@ class GrabberStats:
 
 
 def encode_frame(img: np.ndarray, seq: int, stamp: float, encoding: str,
-                 jpeg_quality: int = 90) -> bytes:
-    """A CameraFrame payload of an (H, W, 3) uint8 RGB image."""
+                 jpeg_quality: int = 90, sim_time: float = -1.0) -> bytes:
+    """A CameraFrame payload of an (H, W, 3) uint8 RGB image (``sim_time``: lockstep worlds)."""
     h, w = img.shape[:2]
     if encoding == "rgb8":
-        return CameraFrame(seq, stamp, w, h, img.tobytes(), "rgb8").encode()
+        data = np.ascontiguousarray(img, dtype=np.uint8).tobytes()
+        return CameraFrame(seq, stamp, w, h, data, "rgb8", sim_time).encode()
     ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise CameraError(f"JPEG encoding of a {w}x{h} frame failed")
-    return CameraFrame(seq, stamp, w, h, buf.tobytes(), "jpeg").encode()
+    return CameraFrame(seq, stamp, w, h, buf.tobytes(), "jpeg", sim_time).encode()
 
 
 class Grabber:
@@ -306,6 +311,7 @@ class Grabber:
             if now >= next_log:
                 window = self._log_window(window, now - next_log + cfg.log_period_s)
                 next_log = now + cfg.log_period_s
+                self.wire.events.flush()
         st.dropped = self.slot.dropped
         self._log_window(window, cfg.log_period_s, final=True)
 

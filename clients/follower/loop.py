@@ -1,15 +1,15 @@
 """The follower's 1 kHz loop: absolute-time schedule, twin inbox, core, backend.
 
-Cycle k starts at t0 + k*dt (never "sleep dt after the last one", which drifts); a
-late wake-up counts the cycles it skipped as missed and the core advances by all of
-them, so the commanded trajectory keeps real time. A paced backend (a real Franka)
-keeps time itself: ``read`` blocks until its next cycle and says how many passed.
+Cycle k starts at t0 + k*dt (``protocol.rate.RateLoop``: never "sleep dt after the
+last one", which drifts); a late wake-up counts the cycles it skipped as missed and
+the core advances by all of them, so the commanded trajectory keeps real time. A
+paced backend (a real Franka) keeps time itself: ``read`` blocks until its next
+cycle and says how many passed.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -17,39 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from realissim.protocol.rate import RateLoop
+
 from .backend import Backend
 from .core import SHUTDOWN, STOPPED, Follower, stop_time_bound
 
 log = logging.getLogger("realissim.follower")
 REST_CYCLES = 5  # resting commands before a motion is finished
-
-
-class RateLoop:
-    """Absolute-time periodic schedule that counts missed cycles."""
-
-    def __init__(self, dt: float, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep):
-        self.dt, self._clock, self._sleep = float(dt), clock, sleep
-        self.t0 = clock()
-        self.k = 0
-        self.missed = 0
-        self.max_late_s = 0.0
-
-    def wait(self) -> int:
-        """Sleep until the next cycle start; return the cycles advanced (1 + missed)."""
-        self.k += 1
-        due = self.t0 + self.k * self.dt
-        now = self._clock()
-        if now < due:
-            self._sleep(due - now)
-            now = self._clock()
-        late = now - due
-        self.max_late_s = max(self.max_late_s, late)
-        skipped = max(0, math.floor(late / self.dt))
-        if skipped:
-            self.k += skipped
-            self.missed += skipped
-        return 1 + skipped
 
 
 @dataclass
@@ -92,7 +66,7 @@ def run(core: Follower, backend: Backend, inbox: Inbox, shutdown: Callable[[], b
             q_m, dq_m = backend.read()  # blocks until the robot's next cycle
             n = max(1, int(backend.elapsed_cycles))
         else:
-            rate = rate or RateLoop(dt, clock)
+            rate = rate or RateLoop.every(dt, clock)
             n = rate.wait()
             q_m, dq_m = backend.read()
         if stats.cycles == 0:

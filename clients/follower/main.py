@@ -24,9 +24,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import Keys, check_name
 from realissim.protocol.limits import DOF
-from realissim.protocol.messages import Event, ProtocolError, RobotMeasured, RobotQ
+from realissim.protocol.messages import ProtocolError, RobotMeasured, RobotQ
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .backend import Backend, BackendError
@@ -109,11 +110,10 @@ class Wire:
         self.inbox: deque = deque(maxlen=1024)
         self.first = threading.Event()
         self.latest_q: np.ndarray | None = None
-        self._bad_logged = 0.0
         cc = zenoh.CongestionControl
         self.pub_measured = session.declare_publisher(keys.robot_measured, express=True,
                                                       congestion_control=cc.DROP)
-        self.pub_events = session.declare_publisher(keys.events, congestion_control=cc.BLOCK)
+        self.events = EventPublisher(session, keys, self.source, log)
         self.sub = session.declare_subscriber(keys.robot_q, self._on_q)
         self.token = session.liveliness().declare_token(keys.alive("follower", ident))
         self.seq = 0
@@ -124,22 +124,15 @@ class Wire:
             msg = RobotQ.decode(sample.payload.to_bytes())
         except ProtocolError as e:
             self.inbox.append(("bad", str(e), t))
-            if t - self._bad_logged > 1.0:  # one event a second at most for a bad stream
-                self._bad_logged = t
-                self.event("rejected", str(e), "warning")
+            self.event("rejected", str(e), "warning", key=str(sample.key_expr))
             return
         self.inbox.append(("q", msg, t))
         self.latest_q = msg.q
         self.first.set()
 
     def event(self, kind: str, reason: str, level: str = "info", **detail: Any) -> None:
-        """Publish an event and log it."""
-        getattr(log, "warning" if level in ("warning", "error") else "info")("%s: %s", kind, reason)
-        try:
-            self.pub_events.put(Event(kind, reason, self.source, level, time.time(),
-                                      detail).encode())
-        except Exception as e:  # a closing session must not take the loop down
-            log.debug("event publish failed: %s", e)
+        """Publish an event and log it (both rate-limited: see protocol.events)."""
+        self.events.event(kind, reason, level, **detail)
 
     def measured(self, q: np.ndarray, dq: np.ndarray, core: Follower) -> None:
         """Publish one robot/measured message."""
@@ -150,9 +143,12 @@ class Wire:
             self.pub_measured.put(msg.encode())
         except Exception as e:
             log.debug("measured publish failed: %s", e)
+        self.events.flush()  # a flood of bad twin messages is over: say how many were dropped
 
     def close(self) -> None:
-        for h in (self.token, self.sub, self.pub_measured, self.pub_events):
+        """Undeclare everything (events last, after reporting what was suppressed)."""
+        self.events.close()
+        for h in (self.token, self.sub, self.pub_measured):
             try:
                 h.undeclare()
             except Exception as e:

@@ -20,16 +20,11 @@ import mujoco
 import numpy as np
 import zenoh
 
+from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import (
-    CameraFrame,
-    Event,
-    JointState,
-    LabTruth,
-    ProtocolError,
-    State,
-)
+from realissim.protocol.messages import JointState, LabTruth, ProtocolError, State
 
+from ..camera.publisher import CameraWire, encode_frame
 from .config import LabConfig
 from .lab import CameraSensor, camera_info
 from .world import CommandError, LabWorld
@@ -37,8 +32,6 @@ from .world import CommandError, LabWorld
 log = logging.getLogger("realissim.lab")
 
 MAX_LAG_S = 0.05  # real time: further behind than this, the lab slips its clock instead
-# rejection events per key: a burst of 5, then 5 a second; the rest are only counted
-EVENT_BURST, EVENT_RATE = 5.0, 5.0
 IDLE_STATE_PERIOD_S = 0.02  # lockstep: keep the robot state fresh while the twin is quiet
 
 
@@ -72,7 +65,12 @@ class LabStats:
 
 
 class _Cameras:
-    """Renders snapshots and publishes frames (after the configured latency) and infos."""
+    """Renders snapshots and publishes frames (after the configured latency) and infos.
+
+    Frames and infos go out through the real cameras' wire (``camera.publisher``): the
+    same publishers, encoding and liveliness tokens as ``realissim-camera``. Only the
+    clock differs: the lab captures on sim time, so it keeps its own schedule.
+    """
 
     def __init__(self, node: LabNode):
         self.node = node
@@ -80,7 +78,7 @@ class _Cameras:
         self.sensor = CameraSensor(self.cfg.gap.pixel_noise, self.cfg.gap.seed)
         self.renderer = None
         self.view = mujoco.MjData(node.world.model)
-        self.queue: deque[tuple[float, str, bytes]] = deque()  # (due clock, key, payload)
+        self.queue: deque[tuple[float, str, bytes]] = deque()  # (due clock, camera, payload)
         self.frame_seq = 0
 
     def open(self) -> None:
@@ -106,21 +104,22 @@ class _Cameras:
             st.render_s += time.perf_counter() - t0
             st.renders += 1
             img = self.sensor.expose(img)
-            msg = CameraFrame.from_image(img, self.frame_seq, snap.stamp, sim_time=snap.sim_time)
-            self.queue.append((due, self.node.keys.camera_rgb(cal.name), msg.encode()))
+            payload = encode_frame(img, self.frame_seq, snap.stamp, "rgb8",
+                                   sim_time=snap.sim_time)
+            self.queue.append((due, cal.name, payload))
         self.frame_seq += 1
 
     def flush(self, clock: float) -> None:
         """Publish every queued frame whose due time has come on ``clock``."""
         while self.queue and self.queue[0][0] <= clock:
-            _, key, payload = self.queue.popleft()
-            self.node.put(key, payload)
+            _, name, payload = self.queue.popleft()
+            self.node.wire.frame(name, payload)
             self.node.stats.frames += 1
 
     def publish_info(self) -> None:
         """``camera/<name>/info`` for every camera (true calibration)."""
         for cal in self.cfg.cameras:
-            self.node.put(self.node.keys.camera_info(cal.name), camera_info(cal).encode())
+            self.node.wire.info(cal.name, camera_info(cal))
 
 
 class LabNode:
@@ -132,13 +131,10 @@ class LabNode:
         self.keys = Keys(twin)
         self.world = LabWorld(cfg)
         self.stats = LabStats()
-        self.cameras = _Cameras(self)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._twin_time: float | None = None  # newest twin sim_time (lockstep)
         self._offset: float | None = None  # twin time - lab time
-        self._event_budget: dict[str, tuple[float, float]] = {}  # key -> (tokens, time)
-        self._suppressed: dict[str, int] = {}
         self._state_seq = 0
         self._truth_seq = 0
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -148,13 +144,13 @@ class LabNode:
         if lockstep:
             self._handles.append(session.declare_subscriber(k.state, self._on_state))
         self._token = session.liveliness().declare_token(k.alive("lab", ident))
-        # small, frequent messages go out express; frames may be dropped under congestion
-        for key in (k.lab_robot_state, k.lab_truth, k.events):
+        # small, frequent messages go out express
+        for key in (k.lab_robot_state, k.lab_truth):
             self._pubs[key] = session.declare_publisher(key, express=True)
-        for cal in cfg.cameras:
-            self._pubs[k.camera_rgb(cal.name)] = session.declare_publisher(
-                k.camera_rgb(cal.name), congestion_control=zenoh.CongestionControl.DROP)
-            self._pubs[k.camera_info(cal.name)] = session.declare_publisher(k.camera_info(cal.name))
+        self.events = EventPublisher(session, k, "lab", log)
+        self.wire = CameraWire(session, k, [cal.name for cal in cfg.cameras], "drop", "lab",
+                               events=self.events)
+        self.cameras = _Cameras(self)
 
     # ------------------------------------------------------------ wire helpers
     def put(self, key: str, payload: bytes) -> None:
@@ -162,21 +158,8 @@ class LabNode:
         self._pubs[key].put(payload)
 
     def event(self, kind: str, reason: str, level: str = "info", **detail) -> None:
-        """Publish an ``events`` message; rejections are rate-limited per kind of reason."""
-        if kind == "rejected":
-            # a flood of bad commands must not become a flood of events
-            topic, now = str(detail.get("key", "")), time.monotonic()
-            tokens, t_last = self._event_budget.get(topic, (EVENT_BURST, now))
-            tokens = min(EVENT_BURST, tokens + (now - t_last) * EVENT_RATE)
-            if tokens < 1.0:
-                self._event_budget[topic] = (tokens, now)
-                self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
-                return
-            self._event_budget[topic] = (tokens - 1.0, now)
-            detail["suppressed_before"] = self._suppressed.pop(topic, 0)
-        log.log(logging.WARNING if level in ("warning", "error") else logging.INFO,
-                "%s: %s", kind, reason)
-        self.put(self.keys.events, Event(kind, reason, "lab", level, time.time(), detail).encode())
+        """Publish an ``events`` message (rate-limited with its log line: protocol.events)."""
+        self.events.event(kind, reason, level, **detail)
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         try:
@@ -199,12 +182,14 @@ class LabNode:
             self._wake.notify()
 
     def publish_state(self) -> None:
-        """Measured joints on ``lab/robot/state``."""
+        """Measured joints on ``lab/robot/state`` (and what a flood of bad commands cost)."""
         q, dq = self.world.joint_state()
         msg = JointState(self._state_seq, time.time(), q, dq)
         self.put(self.keys.lab_robot_state, msg.encode())
         self._state_seq += 1
         self.stats.states += 1
+        if self._state_seq % 100 == 0:
+            self.events.flush()
 
     def publish_truth(self, sim_time: float) -> None:
         """Ground truth on ``lab/truth``."""
@@ -381,6 +366,8 @@ class LabNode:
 
     def close(self) -> None:
         """Undeclare everything this node declared (the session stays open)."""
+        self.wire.close()  # frames, infos and the cameras' liveliness
+        self.events.close()
         for h in [*self._handles, self._token, *self._pubs.values()]:
             try:
                 h.undeclare()
