@@ -113,6 +113,8 @@ class Fields:
         if key in self.d:
             return self.d[key]
         if default is MISSING:
+            if self.quote:  # reads as a sentence on the wire: "missing field 'q'"
+                raise self.error(f"missing {self.name(key)}")
             self.fail(key, "required field is missing")
         return default
 

@@ -170,7 +170,7 @@ def test_reset_unknown_body_and_bad_mode_rejected(twin):
                   ResetRequest({"nosuch": BodyPose(np.zeros(3), np.array([1.0, 0, 0, 0]))}))
     assert not ans["ok"] and "unknown body 'nosuch'" in ans["reason"]
     ans = request(s, d.keys.ctl_mode, {"mode": "sideways"})
-    assert not ans["ok"] and "not one of" in ans["reason"]
+    assert not ans["ok"] and "must be one of ['online', 'offline']" in ans["reason"]
     events.wait_for(lambda e: e.kind == "rejected" and "sideways" in e.reason, 5)
     ans = request(s, d.keys.ctl_mode, ModeRequest("offline"))
     assert ans["ok"] and ans["mode"] == "offline"
