@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
+from pathlib import Path
 
 from realissim.protocol.keys import Keys
 from realissim.protocol.session import DEFAULT_ENDPOINT, add_session_args, make_config
 
-from .scene import SceneError, load_scene, shipped_scenes
+from .scene import SceneError, load_scene, parse_scene, shipped_scenes, with_real_cameras
 
 log = logging.getLogger("twind")
 
@@ -44,6 +46,12 @@ def cmd_serve(args) -> int:
 
     try:
         scene = load_scene(args.scene)
+        if args.real_camera_size:  # the same lenses delivering smaller images (the demo's lab)
+            w, h = args.real_camera_size
+            if not (8 <= w <= 4096 and 8 <= h <= 4096):
+                raise SceneError(f"--real-camera-size must lie in 8..4096, got {w}x{h}")
+            scene = parse_scene(with_real_cameras(scene.source, w, h), scene.path,
+                                Path(scene.path).parent)
     except SceneError as e:
         print(f"twind: {e}", file=sys.stderr)
         return 2
@@ -80,6 +88,18 @@ def cmd_serve(args) -> int:
         log.info("twind stopped after %d ticks, %d overruns", server.loop.ticks,
                  server.loop.overruns)
     return 0
+
+
+DEMO_MODULE = "realissim.clients.demo"
+
+
+def cmd_demo(args) -> int:
+    """Replace this process with ``python -m realissim.clients.demo <args>``."""
+    argv = [sys.executable, "-m", DEMO_MODULE, *args.demo_args]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, argv)
+    return 1  # unreachable: execv does not return
 
 
 def cmd_router(args) -> int:
@@ -126,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene", default="pusht.yaml",
                    help="scene file, or the name of a shipped scene (default pusht.yaml)")
     s.add_argument("--rate", type=float, default=None, help="tick rate in Hz (default: scene)")
+    s.add_argument("--real-camera-size", type=int, nargs=2, metavar=("W", "H"), default=None,
+                   help="resize every real camera of the scene (K rescaled: the same lens)")
     s.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="where rendering and correction run (warp device)")
     s.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default=None,
@@ -152,19 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, default=None)
     r.set_defaults(fn=cmd_router)
 
-    dm = sub.add_parser("demo", help="the whole online loop without hardware: twin, lab, "
-                        "follower, scripted expert (and dashboard)")
-    dm.add_argument("--duration", type=float, default=30.0, help="seconds of twin time")
-    dm.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    dm.add_argument("--width", type=int, default=192, help="camera width on the CPU")
-    dm.add_argument("--height", type=int, default=108, help="camera height on the CPU")
-    dm.add_argument("--port", type=int, default=7447)
-    dm.add_argument("--twin", default="twin")
-    dm.add_argument("--record", metavar="DIR", default=None, help="record the session")
-    dm.add_argument("--viz", metavar="OUT", default=None,
-                    help="also run the dashboard: a .rrd path to save, or 'serve'")
-    dm.set_defaults(fn=lambda a: __import__("realissim.twind.demo",
-                                            fromlist=["run_demo"]).run_demo(a))
+    # the demo is a client (realissim-demo): twind runs it as a process, never imports it
+    dm = sub.add_parser("demo", add_help=False,
+                        help="the whole online loop without hardware: twin, lab, follower, "
+                        "scripted expert (and dashboard); runs realissim-demo with these "
+                        "arguments (see realissim-demo --help)")
+    dm.set_defaults(fn=cmd_demo)
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.set_defaults(fn=cmd_scenes)
@@ -176,7 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``twind`` console script."""
-    args = build_parser().parse_args(argv)
+    p = build_parser()
+    args, extra = p.parse_known_args(argv)
+    if args.cmd == "demo":
+        args.demo_args = extra  # realissim-demo parses (and rejects) its own arguments
+    elif extra:
+        p.error(f"unrecognized arguments: {' '.join(extra)}")
     _setup_logging(args.verbose)
     return args.fn(args)
 

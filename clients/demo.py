@@ -1,4 +1,4 @@
-"""``twind demo``: the whole online loop on one machine, no hardware.
+"""realissim-demo (also run by ``twind demo``): the whole online loop on one machine, no hardware.
 
 Starts, as separate processes on a loopback Zenoh router: the twin (online, with
 visual correction), the lab (the stand-in real world: its own physics and OpenGL
@@ -8,10 +8,14 @@ well the twin tracks the lab's block, and shuts everything down on Ctrl-C.
 
 On a CPU the lab renders small images and twin and lab run in lockstep (sim time);
 with ``--device cuda`` the twin corrects at full resolution in real time.
+
+A client like the others: it starts ``twind serve`` as a process and reads the wire,
+so it imports nothing of the daemon.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import signal
@@ -25,10 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import LabTruth, State
+from realissim.protocol.messages import LabTruth, ProtocolError, State
+from realissim.protocol.poses import yaw_from_quat
 from realissim.protocol.session import open_session
-
-from .scene import load_scene, with_real_cameras, yaw_from_quat
 
 
 class _Tracker:
@@ -40,12 +43,19 @@ class _Tracker:
         self.lock = threading.Lock()
 
     def on_truth(self, sample) -> None:
+        try:
+            tr = LabTruth.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return  # not the lab's: nothing to compare
         with self.lock:
-            self.truth.append(LabTruth.decode(sample.payload.to_bytes()))
+            self.truth.append(tr)
             del self.truth[:-400]
 
     def on_state(self, sample) -> None:
-        st = State.decode(sample.payload.to_bytes())
+        try:
+            st = State.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
         with self.lock:
             if not self.truth:
                 return
@@ -59,13 +69,35 @@ class _Tracker:
                                 abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))))
 
 
-def _scene_file(width: int, height: int, folder: Path) -> Path:
-    p = folder / "pusht_demo.yaml"
-    p.write_text(with_real_cameras(load_scene("pusht").source, width, height))
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``realissim-demo`` (and ``twind demo``, which runs it)."""
+    p = argparse.ArgumentParser(prog="realissim-demo", description=__doc__.split("\n")[0])
+    p.add_argument("--duration", type=float, default=30.0, help="seconds of twin time")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--width", type=int, default=192, help="camera width on the CPU")
+    p.add_argument("--height", type=int, default=108, help="camera height on the CPU")
+    p.add_argument("--port", type=int, default=7447)
+    p.add_argument("--twin", default="twin")
+    p.add_argument("--record", metavar="DIR", default=None, help="record the session")
+    p.add_argument("--viz", metavar="OUT", default=None,
+                   help="also run the dashboard: a .rrd path to save, or 'serve'")
     return p
 
 
-def run_demo(args) -> int:
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``realissim-demo``."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        p.error(f"--duration must be > 0, got {args.duration}")
+    if not (8 <= args.width <= 4096 and 8 <= args.height <= 4096):
+        p.error(f"--width/--height must lie in 8..4096, got {args.width}x{args.height}")
+    if not 1 <= args.port <= 65535:
+        p.error(f"--port must lie in 1..65535, got {args.port}")
+    return run_demo(args)
+
+
+def run_demo(args: argparse.Namespace) -> int:
     """Run the demo until Ctrl-C or ``--duration`` s of twin time."""
     port = args.port
     ep = f"tcp/127.0.0.1:{port}"
@@ -73,15 +105,16 @@ def run_demo(args) -> int:
     cuda = args.device == "cuda"
     w, h = (480, 270) if cuda else (args.width, args.height)
     folder = Path(tempfile.mkdtemp(prefix="realissim-demo-"))
-    scene = _scene_file(w, h, folder)
     py = sys.executable
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
     common = ["--connect", ep, "--twin", twin]
     lock = [] if cuda else ["--lockstep"]
     cmds = {
-        "twind": [py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene), "--listen",
-                  ep, "--twin", twin, "--device", args.device, *lock,
+        # the twin's real cameras shrunk to the lab's image size (the same lenses)
+        "twind": [py, "-m", "realissim.twind.cli", "serve", "--scene", "pusht.yaml",
+                  "--real-camera-size", str(w), str(h), "--listen", ep, "--twin", twin,
+                  "--device", args.device, *lock,
                   *(["--record", args.record] if args.record else [])],
         "lab": [py, "-m", "realissim.clients.lab.main", *common, *lock, "--width", str(w),
                 "--height", str(h), "--fps", "30",
@@ -155,3 +188,7 @@ def run_demo(args) -> int:
         for f in logs.values():
             f.close()
         print("demo: stopped", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
