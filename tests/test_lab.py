@@ -23,6 +23,7 @@ from realissim.clients.lab.lab import Lab
 from realissim.clients.lab.optics import project
 from realissim.clients.lab.render import LabRenderer
 from realissim.clients.lab.world import CommandError, build_spec, tblock_inertia
+from realissim.protocol.codec import encode
 from realissim.protocol.keys import Keys
 from realissim.protocol.limits import Q_MAX
 from realissim.protocol.messages import (
@@ -376,6 +377,8 @@ def test_lab_process_real_time(router):
                                    atol=1e-4)
         tokens = [str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_all, timeout=3)]
         assert keys.alive("lab", "t1") in tokens
+        # the lab's cameras are published through the real cameras' wire: they are present
+        assert {keys.alive("camera", c) for c in cams} <= set(tokens)
 
         # follow a joint command stream: joint 1 and 4 ramp by +0.15 rad over 0.5 s
         pub = session.declare_publisher(keys.lab_robot_cmd)
@@ -404,6 +407,24 @@ def test_lab_process_real_time(router):
         assert any("not valid msgpack" in r for r in reasons)
         assert any("joint 4" in r and "Franka limit" in r for r in reasons)
         assert any("discontinuous" in r for r in reasons)
+
+        # a version that is an array, a bool or a float is a rejection with a reason too
+        good = JointState(62, time.time(), goal, np.zeros(7)).to_wire()
+        for v in (np.array([1]), True, 1.0):
+            pub.put(encode({**good, "v": v}))
+        ev = inbox.wait(keys.events, lambda m: sum(
+            "'v' must be an integer" in e.reason for _, _, e in m) >= 3, 10, "version rejections")
+        # a flood of bad commands: few events, few log lines, the rest counted and reported
+        for _ in range(500):
+            pub.put(b"\x93not-a-joint-state")
+        summary = inbox.wait(keys.events, lambda m: any(e.kind == "suppressed" for _, _, e in m),
+                             15, "the suppressed-events report")
+        rejected = [e for _, _, e in summary if e.kind == "rejected"]
+        assert len(rejected) <= 6 + 20  # the earlier ones, then one kind's burst allowance
+        report = next(e for _, _, e in summary if e.kind == "suppressed")
+        published_flood = sum("not valid msgpack" in e.reason for e in rejected) - 1
+        noted = sum(e.detail.get("suppressed_before", 0) for e in rejected)
+        assert noted + report.detail["suppressed"]["rejected"] + published_flood == 500
         n_frames = len(inbox.get(keys.camera_rgb_all))
         n_state = len(inbox.get(keys.lab_robot_state))
         time.sleep(1.0)
@@ -417,6 +438,8 @@ def test_lab_process_real_time(router):
         inbox.close()
     assert code == 0, out
     assert "lab stopped" in out
+    assert "Traceback" not in out, out
+    assert out.count("rejected: ") <= 6 + 20, "every rejection was logged: the log floods"
 
 
 def make_state(seq: int, t: float) -> State:
@@ -453,6 +476,8 @@ def test_lab_process_lockstep(router):
         inbox.close()
     assert code == 0, out
     assert "lab stopped" in out
+    assert "Traceback" not in out, out
+    assert out.count("rejected: ") <= 6 + 20, "every rejection was logged: the log floods"
     frames = inbox.get(keys.camera_rgb_all)
     for cam in ("front", "right"):
         sim = np.array([f.sim_time for k, _, f in frames if k == keys.camera_rgb(cam)])

@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from realissim.protocol.poses import matrix_to_quat
+
 # OpenCV camera axes (x right, y down, z forward) -> MuJoCo's (x right, y up, -z forward)
 CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
 
@@ -66,27 +68,7 @@ def project(K: np.ndarray, T_world_cam: np.ndarray, points: np.ndarray) -> np.nd
 def mujoco_camera_quat(T_world_cam: np.ndarray) -> np.ndarray:
     """Orientation (w, x, y, z) of a MuJoCo camera equal to an OpenCV camera pose."""
     R = np.asarray(T_world_cam, np.float64)[:3, :3] @ CV_TO_MJ
-    return mat_to_quat(R)
-
-
-def mat_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, np.float64)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.array(q)
-    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+    return matrix_to_quat(R)
 
 
 def gl_frustum(K: np.ndarray, width: int, height: int, near: float

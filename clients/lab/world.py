@@ -18,13 +18,13 @@ from functools import lru_cache
 import mujoco
 import numpy as np
 
-from realissim.protocol.limits import DOF, Q_MAX, Q_MIN, TAU_MAX
+from realissim.protocol.limits import DOF, JOINT_NAMES, Q_MAX, Q_MIN, TAU_MAX
 from realissim.protocol.messages import BodyState
+from realissim.protocol.poses import quat_from_yaw
 
 from .config import BlockCfg, LabConfig
 from .optics import mujoco_camera_quat
 
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, DOF + 1))
 # links that can touch the block (the rest never reach table height with the tool down)
 CONTACT_LINKS = ("panda_link6", "panda_link7", "panda_hand")
 FINGERS = ("panda_leftfinger", "panda_rightfinger")
@@ -61,10 +61,6 @@ def franka_urdf() -> str:
         if hits:
             return hits[0]
     raise FileNotFoundError("Franka Panda URDF not found: pip install example-robot-data-loaders")
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
 def tblock_prism(b: BlockCfg) -> tuple[np.ndarray, np.ndarray]:
@@ -150,7 +146,7 @@ def build_spec(cfg: LabConfig) -> mujoco.MjSpec:
     for name in CONTACT_LINKS:
         for g in spec.body(name).geoms:
             g.contype, g.conaffinity = _BITS["arm"]
-    for j, name in enumerate(ARM_JOINTS):
+    for j, name in enumerate(JOINT_NAMES):
         jt = spec.joint(name)
         jt.armature = rb.armature
         jt.frictionloss = rb.joint_friction
@@ -205,7 +201,7 @@ def _add_block(spec: mujoco.MjSpec, cfg: LabConfig) -> None:
     dx, dy, dyaw = gap.block_offset
     pos = [b.init_xy[0] + dx, b.init_xy[1] + dy, 0.0]
     body = spec.worldbody.add_body(name=b.name, pos=pos,
-                                   quat=_yaw_quat(math.radians(b.init_yaw_deg + dyaw)))
+                                   quat=quat_from_yaw(math.radians(b.init_yaw_deg + dyaw)))
     body.add_freejoint(name=f"{b.name}_free")
     mass = b.mass * gap.mass_scale
     com, inertia = tblock_inertia(b, mass)
@@ -267,7 +263,7 @@ class LabWorld:
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.dt = float(m.opt.timestep)
-        jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
+        jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
         qadr = [int(m.jnt_qposadr[j]) for j in jids]
         vadr = [int(m.jnt_dofadr[j]) for j in jids]
         # the URDF's arm joints come first; slices keep the 1 kHz loop free of fancy indexing
@@ -393,6 +389,6 @@ class LabWorld:
         with self._lock:
             a, v = self._bq, self._bv
             self.data.qpos[a:a + 3] = [pos[0], pos[1], 0.0]
-            self.data.qpos[a + 3:a + 7] = _yaw_quat(yaw)
+            self.data.qpos[a + 3:a + 7] = quat_from_yaw(yaw)
             self.data.qvel[v:v + 6] = 0
             mujoco.mj_forward(self.model, self.data)

@@ -21,6 +21,10 @@ import mujoco
 import numpy as np
 import warp as wp
 
+# quat_mul / quat_rotate: the shared numpy versions, re-exported for this module's users
+from realissim.protocol.poses import quat_mul as quat_mul
+from realissim.protocol.poses import quat_rotate as quat_rotate
+
 from ..physics.model import ModelIndex, panda_urdf
 from ..scene import BodyConfig, Scene
 
@@ -90,23 +94,6 @@ class SceneGaussians:
 
 
 # ---------------------------------------------------------------- geometry helpers
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (w, x, y, z) quaternions, broadcasting."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4), (w, x, y, z)."""
-    w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def quat_z_to(n: np.ndarray) -> np.ndarray:
     """Quaternions (N, 4) turning +z onto the unit normals ``n`` (N, 3)."""
     n = n / np.linalg.norm(n, axis=1, keepdims=True)
