@@ -2,7 +2,7 @@
 
 A flood of bad input must not become a flood of messages or of log lines, and one
 noisy kind must not silence the others. So every event passes two token buckets:
-one for its kind (a flood of ``rejected`` gets at most 20 through in any second)
+one for its kind (a flood of ``rejected`` gets at most 15 through in any second)
 and one for the process (at most 50 in any second: the documented 50/s). A refused
 event is neither published nor logged, only counted; the next event of its kind
 carries ``detail.suppressed_before`` and says so in its log line, and ``flush``
@@ -23,9 +23,11 @@ from .keys import Keys
 from .messages import LEVELS, Event
 from .rate import TokenBucket
 
-# any one second: at most BURST + RATE events per process, KIND_BURST + KIND_RATE per kind
-EVENT_BURST, EVENT_RATE = 10.0, 40.0
-KIND_BURST, KIND_RATE = 10.0, 10.0
+# any one second: at most BURST + RATE = 50 events per process (the documented 50/s) and
+# KIND_BURST + KIND_RATE of one kind; a kind's burst is half the process's, so a flood of
+# one kind always leaves room for the others
+EVENT_BURST, EVENT_RATE = 20.0, 30.0
+KIND_BURST, KIND_RATE = 10.0, 5.0
 FLUSH_QUIET_S = 1.0  # a flood counts as over after this long without a suppressed event
 _LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING,
                "error": logging.ERROR}

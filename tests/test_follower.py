@@ -18,10 +18,11 @@ import pytest
 from realissim.clients.follower.backend import BackendError
 from realissim.clients.follower.core import Follower, FollowerConfig, stop_time_bound
 from realissim.clients.follower.fake import FakeFranka, FrankaReflex
-from realissim.protocol.rate import RateLoop
+from realissim.protocol.codec import encode
 from realissim.protocol.keys import Keys
 from realissim.protocol.limits import DDDQ_MAX, DDQ_MAX, DQ_MAX, Q_MAX, Q_MIN
 from realissim.protocol.messages import Event, JointState, RobotMeasured, RobotQ
+from realissim.protocol.rate import RateLoop
 from realissim.protocol.session import open_session
 
 from .conftest import Collector, free_port
@@ -523,6 +524,18 @@ def test_follower_process_follows_stops_when_stale_and_exits_on_sigterm(router):
         time.sleep(0.2)
         last = measured.latest()
         assert last.status == "stopped:stale" and np.all(last.dq == 0)
+        # undecodable twin messages (a version that is an array, a bool, a float): each a
+        # rejection with a reason, never a traceback; a flood is counted, not logged per line
+        good = RobotQ(seq, time.time(), seq / RATE, path(seq / RATE)).to_wire()
+        for v in (np.array([1]), True, 1.0):
+            pub.put(encode({**good, "v": v}))
+        events.wait_for(lambda e: e.kind == "rejected" and "'v' must be an integer" in e.reason,
+                        timeout=5.0)
+        for _ in range(300):
+            pub.put(b"\x93garbage")
+        report = events.wait_for(lambda e: e.kind == "suppressed", timeout=10.0)
+        assert report.detail["suppressed"]["rejected"] > 0
+        assert proc.poll() is None and measured.latest().status.startswith("stopped")
         ev = [e for e in events.snapshot() if e.kind == "follower"]
         changes = [e.detail.get("status") for e in ev if "previous" in e.detail]
         assert changes[:3] == ["following", "stopping:stale", "stopped:stale"]
@@ -534,6 +547,9 @@ def test_follower_process_follows_stops_when_stale_and_exits_on_sigterm(router):
         assert rc == 0, open(log_path).read()[-3000:]
         final = events.wait_for(lambda e: "missed" in e.detail, timeout=5.0)
         assert final.detail["cycles"] > 2000
+        out = open(log_path).read()
+        assert "Traceback" not in out, out[-3000:]
+        assert out.count("rejected: ") <= 25, "every rejection was logged: the log floods"
     finally:
         if proc.poll() is None:
             proc.kill()

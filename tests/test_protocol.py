@@ -96,3 +96,102 @@ def test_keys():
     assert k.camera_from_key("rs/lab1/camera/front/rgb") == "front"
     with pytest.raises(ValueError):
         Keys("a/b")
+
+
+# ---------------------------------------------------------------- strict decoding (issue 12.3)
+@pytest.mark.parametrize("v", [np.array([1]), [1], True, 1.0, "1", None, {"a": 1}])
+def test_schema_version_must_be_the_integer(v):
+    d = {"v": v, "seq": 1, "stamp": 0.0, "q": np.array(Q_OK)}
+    with pytest.raises(ProtocolError, match="robot/q: .*'v'"):
+        RobotQ.decode(encode(d))
+
+
+@pytest.mark.parametrize("seq", [True, 1.0, [1], np.array([1]), "1"])
+def test_integer_fields_refuse_bools_floats_and_arrays(seq):
+    d = {"v": SCHEMA_VERSION, "seq": seq, "stamp": 0.0, "q": np.array(Q_OK)}
+    with pytest.raises(ProtocolError, match="field 'seq': must be an integer"):
+        RobotQ.decode(encode(d))
+
+
+def _valid_payloads() -> dict:
+    from realissim.protocol import messages as m
+
+    b = BodyState(["tblock"], np.ones((1, 3)), np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)),
+                  np.zeros((1, 3)))
+    return {
+        m.Trajectory: m.Trajectory(_wp(4)),
+        m.State: State(5, 1.5, 100.0, "online", np.zeros(7), np.ones(7), np.zeros(7), b),
+        m.RobotQ: RobotQ(1, 2.0, 0.5, np.array(Q_OK)),
+        m.Event: m.Event("info", "hello", detail={"a": 1}),
+        m.Sync: m.Sync(1, 2.0, 16.6, 3.0, {"tick": 1.0}, 0, {"front": {"age_ms": 3.0}},
+                       {"tblock": np.zeros(6)}),
+        m.CameraFrame: CameraFrame.from_image(np.zeros((2, 3, 3), np.uint8), 1, 2.0),
+        m.CameraInfo: CameraInfo(6, 4, np.eye(3), np.eye(4)),
+        m.RobotMeasured: m.RobotMeasured(1, 2.0, np.array(Q_OK), np.zeros(7), "following", 0.0),
+        m.ResetRequest: ResetRequest({"tblock": m.BodyPose(np.zeros(3), np.array([1.0, 0, 0, 0]))},
+                                     np.array(Q_OK), True),
+        m.ModeRequest: m.ModeRequest("online"),
+        m.RecordRequest: m.RecordRequest("start", "a.mcap", "note", True, False),
+        m.JointState: m.JointState(1, 2.0, np.array(Q_OK), np.zeros(7)),
+        m.LabTruth: m.LabTruth(1, 2.0, 0.5, np.array(Q_OK), b),
+    }
+
+
+BAD_VALUES = [None, True, False, 1, -1, 2 ** 63, 1.5, 1e300, float("nan"), float("-inf"), "x",
+              "", b"\x00" * 3, [], [1], [[1, 2], [3]], ["a"], {}, {"x": [1]},
+              np.array([1.0, 2.0]), np.zeros((0, 3)), np.array(7.0), np.array([True])]
+
+
+def _mutations(d: dict):
+    """Every field (and every nested map's field) replaced by every bad value, and removed."""
+    for k, val in d.items():
+        for bad in BAD_VALUES:
+            yield {**d, k: bad}
+        yield {x: y for x, y in d.items() if x != k}
+        if isinstance(val, dict):
+            for sub in _mutations(val):
+                yield {**d, k: sub}
+
+
+def test_every_malformed_message_is_a_protocol_error_with_a_reason():
+    n = 0
+    for cls, msg in _valid_payloads().items():
+        good = decode(msg.encode())
+        assert cls.decode(msg.encode()) is not None  # the unmutated message is valid
+        for d in _mutations(good):
+            try:
+                cls.decode(encode(d))
+            except ProtocolError as e:
+                assert str(e).startswith(f"{cls.KIND}: ") and len(str(e)) < 400, str(e)
+            n += 1
+    assert n > 2000
+
+
+def test_strict_reader_paths_unknown_fields_and_error_type():
+    from realissim.protocol.strict import Fields, StrictError
+
+    class MyError(ValueError):
+        pass
+
+    f = Fields({"a": {"b": True, "typo": 1}, "n": "", "k": 3}, error=MyError, root="cfg")
+    a = f.sub("a")
+    with pytest.raises(MyError, match=r"^a\.b: must be a finite number, got True$"):
+        a.num("b")
+    assert a.bool("b") is True
+    with pytest.raises(MyError, match=r"a\.typo: unknown field \(known: \['b'\]\)"):
+        a.done()
+    with pytest.raises(MyError, match="n: must be a non-empty string"):
+        f.str("n", nonempty=True)
+    assert f.str("n") == ""
+    with pytest.raises(MyError, match="k: must be >= 4, got 3"):
+        f.int("k", lo=4)
+    with pytest.raises(MyError, match="missing: required field is missing"):
+        f.num("missing")
+    assert f.num("missing", 2.5) == 2.5
+    with pytest.raises(StrictError, match="cfg: must be a map, got list"):
+        Fields([1], root="cfg")
+    q = Fields({"q": [1, 2]}, error=MyError, quote=True)
+    with pytest.raises(MyError, match=r"field 'q': must be a list of 3 numbers, got shape 2"):
+        q.array("q", 3)
+    with pytest.raises(MyError, match="missing field 'z'"):
+        q.get("z")
