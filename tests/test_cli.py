@@ -69,3 +69,22 @@ def test_demo_runs_the_whole_loop_and_stops_cleanly():
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "ticks compared; median error" in r.stdout and "demo: stopped" in r.stdout
     assert "exited" not in r.stdout, r.stdout  # no process died on the way
+
+
+def _modules_after_import(module: str) -> list[str]:
+    code = f"import sys, {module}; print(' '.join(sorted(sys.modules)))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.split()
+
+
+def test_the_demo_is_a_client_and_twind_only_runs_it():
+    # the launcher reads the wire like any client: nothing of the daemon (nor MuJoCo) loads
+    mods = _modules_after_import("realissim.clients.demo")
+    assert not [m for m in mods if m.startswith("realissim.twind") or m == "mujoco"]
+    # and the daemon's command line never imports a client: `twind demo` execs it
+    mods = _modules_after_import("realissim.twind.cli")
+    assert not [m for m in mods if m.startswith("realissim.clients")]
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "demo", "--width", "2"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "realissim-demo: error: --width/--height" in r.stderr

@@ -125,6 +125,14 @@ def _rejections(events: Collector) -> list[str]:
      "NaN"),
     (encode({"v": SCHEMA_VERSION, "horizon": 1.0}), "missing field 'waypoints'"),
     (encode([1, 2, 3]), "payload must be a map"),
+    # a version that is an array once escaped validation (a traceback, no event); bools and
+    # floats passed as 1
+    (encode({"v": np.array([1]), "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "'v' must be an integer"),
+    (encode({"v": True, "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "'v' must be an integer"),
+    (encode({"v": 1.0, "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "'v' must be an integer"),
 ])
 def test_malformed_trajectory_rejected(twin, payload, expect):
     d, s, states, events = twin
