@@ -16,10 +16,19 @@ import numpy as np
 
 MISSING: Any = ...  # the "no default: the field is required" marker
 _SHOW = 48  # characters of a bad value quoted in an error (input may be huge)
+# tuples, not unions: isinstance is on every field of every message (hot at 1 kHz)
+_INTS = (int, np.integer)
+_NUMBERS = (int, float, np.integer, np.floating)
+_BOOLS = (bool, np.bool_)
+_NOT_ARRAYS = (str, bytes, bytearray, dict)
 
 
 class StrictError(ValueError):
     """A map that breaks its schema; the message names the field's path."""
+
+
+class _Bad(ValueError):
+    """Internal: an unnamed array error, renamed by the reader that caught it."""
 
 
 def show(v: Any) -> str:
@@ -36,24 +45,29 @@ def show(v: Any) -> str:
 
 def is_int(v: Any) -> bool:
     """True for Python and numpy integers, False for bools, floats and arrays."""
-    return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+    return isinstance(v, _INTS) and not isinstance(v, _BOOLS)
 
 
 def is_number(v: Any) -> bool:
     """True for int/float scalars (Python or numpy), False for bools and arrays."""
-    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(
-        v, bool | np.bool_)
+    return isinstance(v, _NUMBERS) and not isinstance(v, _BOOLS)
 
 
 def to_array(v: Any, name: str, shape: Sequence[int], error: type[Exception] = StrictError,
              finite: bool = True, lo: float | None = None) -> np.ndarray:
     """``v`` as float64 of ``shape`` (-1: any length on that axis), or ``error`` naming ``name``."""
-    if isinstance(v, str | bytes | bytearray | dict):
+    if isinstance(v, _NOT_ARRAYS):
         raise error(f"{name}: is not a numeric array, got {show(v)}")
     try:
         a = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as e:
         raise error(f"{name}: is not a numeric array ({type(e).__name__})") from None
+    if a.shape == tuple(shape):  # the common case, checked cheaply
+        if finite and not np.isfinite(a).all():
+            raise error(f"{name}: contains NaN or Inf")
+        if lo is not None and (a < lo).any():
+            raise error(f"{name}: values must be >= {lo}")
+        return a
     if a.ndim != len(shape) or any(s != -1 and s != n for s, n in zip(shape, a.shape)):
         got = "x".join(str(n) for n in a.shape) or "scalar"
         if len(shape) == 1 and shape[0] != -1:
@@ -124,7 +138,7 @@ class Fields:
             hi: float | None = None, above: float | None = None) -> float:
         """A finite number (not a bool) within ``[lo, hi]`` and ``> above``."""
         v = self.get(key, default)
-        if not is_number(v) or not math.isfinite(v):
+        if not (isinstance(v, _NUMBERS) and not isinstance(v, _BOOLS) and math.isfinite(v)):
             self.fail(key, f"must be a finite number, got {show(v)}")
         v = float(v)
         if lo is not None and v < lo:
@@ -139,7 +153,7 @@ class Fields:
             hi: int | None = None) -> int:
         """An integer (bools and floats such as 1.0 are not integers) within ``[lo, hi]``."""
         v = self.get(key, default)
-        if not is_int(v):
+        if not isinstance(v, _INTS) or isinstance(v, _BOOLS):
             self.fail(key, f"must be an integer, got {show(v)}")
         v = int(v)
         if lo is not None and v < lo:
@@ -151,7 +165,7 @@ class Fields:
     def bool(self, key: Any, default: Any = MISSING) -> bool:
         """``true`` or ``false`` (0 and 1 are not booleans)."""
         v = self.get(key, default)
-        if not isinstance(v, bool | np.bool_):
+        if not isinstance(v, _BOOLS):
             self.fail(key, f"must be true or false, got {show(v)}")
         return bool(v)
 
@@ -177,7 +191,11 @@ class Fields:
               lo: float | None = None, finite: bool = True) -> np.ndarray:
         """A float64 array of ``shape`` (an int n: a list of n numbers; -1: any length)."""
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
-        return to_array(self.get(key, default), self.name(key), shape, self.error, finite, lo)
+        v = self.get(key, default)
+        try:
+            return to_array(v, "", shape, _Bad, finite, lo)
+        except _Bad as e:  # named only on failure: building names is most of the cost
+            raise self.error(f"{self.name(key)}{e}") from None
 
     vec = array
 
