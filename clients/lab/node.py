@@ -148,8 +148,10 @@ class LabNode:
         for key in (k.lab_robot_state, k.lab_truth):
             self._pubs[key] = session.declare_publisher(key, express=True)
         self.events = EventPublisher(session, k, "lab", log)
-        self.wire = CameraWire(session, k, [cal.name for cal in cfg.cameras], "drop", "lab",
-                               events=self.events)
+        # lockstep frames are part of the simulation (the twin waits for them): never dropped;
+        # in real time a congested link drops frames, as a real camera's grabber does
+        self.wire = CameraWire(session, k, [cal.name for cal in cfg.cameras],
+                               "block" if lockstep else "drop", "lab", events=self.events)
         self.cameras = _Cameras(self)
 
     # ------------------------------------------------------------ wire helpers
