@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from realissim.protocol.limits import ARM_JOINTS, Q_MAX, Q_MIN
+from realissim.protocol.limits import JOINT_NAMES, Q_MAX, Q_MIN
 
 TIP_FRAME = "pusher_tip"
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
@@ -29,7 +29,7 @@ class KinematicsError(ValueError):
 def check_q(q: Any, name: str = "q") -> np.ndarray:
     """``q`` as 7 finite float64 values, else KinematicsError naming the problem."""
     a = np.asarray(q, np.float64)
-    if a.shape != (len(ARM_JOINTS),):
+    if a.shape != (len(JOINT_NAMES),):
         raise KinematicsError(f"{name} must have shape (7,), got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise KinematicsError(f"{name} contains NaN or Inf")
@@ -62,8 +62,8 @@ def panda_model(tool_link: str = "panda_hand", tip_offset: float = 0.10,
     """Pinocchio model of the 7-joint arm with a ``pusher_tip`` frame, placed at ``base``."""
     model = pin.Model(_arm_model())  # a copy: frames and placements are changed below
     names = tuple(model.names[i] for i in range(1, model.njoints))
-    if names != ARM_JOINTS:
-        raise KinematicsError(f"unexpected Panda joints {names}; expected {ARM_JOINTS}")
+    if names != JOINT_NAMES:
+        raise KinematicsError(f"unexpected Panda joints {names}; expected {JOINT_NAMES}")
     if not model.existFrame(tool_link):
         raise KinematicsError(f"robot.tool.link {tool_link!r} is not a frame of the Panda model")
     if base is not None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 from .keys import SCHEMA_VERSION, Keys
-from .limits import ARM_JOINTS, DOF, Q_MAX, Q_MIN
+from .limits import DOF, JOINT_NAMES, Q_MAX, Q_MIN
 from .messages import (
     BodyPose,
     CameraFrame,
@@ -49,7 +49,7 @@ def __getattr__(name: str) -> Any:
     return getattr(importlib.import_module(f".{mod}", __name__), name)
 
 
-__all__ = ["ARM_JOINTS", "DOF", "Q_MAX", "Q_MIN", "SCHEMA_VERSION", "BodyPose", "CameraFrame",
+__all__ = ["JOINT_NAMES", "DOF", "Q_MAX", "Q_MIN", "SCHEMA_VERSION", "BodyPose", "CameraFrame",
            "CameraInfo", "Event", "Keys", "ModeRequest", "ProtocolError", "RecordRequest",
            "ResetRequest", "RobotMeasured", "RobotQ", "SceneDescription", "State", "Sync",
            "Trajectory", "parse_payload", "request", *_LAZY]

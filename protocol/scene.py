@@ -18,18 +18,47 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .limits import ARM_JOINTS, DOF, Q_MAX, Q_MIN
-from .messages import (
-    BodyPose,
-    Message,
-    ProtocolError,
-    _arr,
-    _get,
-    _int,
-    _num,
-    _quat,
-    _str,
-)
+from .limits import DOF, JOINT_NAMES, Q_MAX, Q_MIN
+from .messages import BodyPose, Message, ProtocolError, fields
+from .poses import quat_normalize
+from .strict import MISSING
+
+
+# Readers in the style of this module (a ``where`` prefix such as "bodies.tblock: "), on the
+# one strict reader of the protocol.
+def _f(d: Any, where: str):
+    return fields(d, where.strip().rstrip(":").strip())
+
+
+def _get(d: dict, name: str, default: Any = MISSING, where: str = "") -> Any:
+    return _f(d, where).get(name, default)
+
+
+def _arr(d: dict, name: str, shape: tuple, default: Any = MISSING, where: str = "") -> np.ndarray:
+    return _f(d, where).array(name, shape, default)
+
+
+def _int(d: dict, name: str, default: Any = MISSING, lo: int | None = None,
+         where: str = "") -> int:
+    return _f(d, where).int(name, default, lo=lo)
+
+
+def _num(d: dict, name: str, default: Any = MISSING, lo: float | None = None,
+         where: str = "") -> float:
+    return _f(d, where).num(name, default, lo=lo)
+
+
+def _str(d: dict, name: str, default: Any = MISSING, where: str = "") -> str:
+    return _f(d, where).str(name, default)
+
+
+def _quat(d: dict, name: str, where: str = "") -> np.ndarray:
+    f = _f(d, where)
+    try:
+        return quat_normalize(f.array(name, 4), 1e-6)
+    except ValueError:
+        f.fail(name, "is a zero quaternion")
+        raise
 
 MAX_BODIES = 64
 MAX_CAMERAS = 64
@@ -190,7 +219,7 @@ class RobotDescription:
     q_init: np.ndarray  # (7,)
     base: BodyPose
     tool: ToolDescription
-    joints: tuple[str, ...] = ARM_JOINTS
+    joints: tuple[str, ...] = JOINT_NAMES
     q_min: np.ndarray = field(default_factory=lambda: Q_MIN.copy())
     q_max: np.ndarray = field(default_factory=lambda: Q_MAX.copy())
     color: np.ndarray = field(default_factory=lambda: np.array([0.92, 0.92, 0.92]))
@@ -205,7 +234,7 @@ class RobotDescription:
     @classmethod
     def parse(cls, d: dict) -> RobotDescription:
         w = "robot: "
-        joints = d.get("joints", list(ARM_JOINTS))
+        joints = d.get("joints", list(JOINT_NAMES))
         if (not isinstance(joints, list) or len(joints) != DOF
                 or not all(isinstance(j, str) for j in joints)):
             raise ProtocolError(f"{w}field 'joints' must be {DOF} joint names")

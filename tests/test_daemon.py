@@ -123,6 +123,14 @@ def _rejections(events: Collector) -> list[str]:
      "NaN"),
     (encode({"v": SCHEMA_VERSION, "horizon": 1.0}), "missing field 'waypoints'"),
     (encode([1, 2, 3]), "payload must be a map"),
+    # a version that is an array once escaped validation (a traceback, no event); bools and
+    # floats passed as 1
+    (encode({"v": np.array([1]), "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "'v' must be an integer"),
+    (encode({"v": True, "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "'v' must be an integer"),
+    (encode({"v": 1.0, "waypoints": np.zeros((32, 8)), "horizon": 1.0}),
+     "'v' must be an integer"),
 ])
 def test_malformed_trajectory_rejected(twin, payload, expect):
     d, s, states, events = twin
@@ -168,7 +176,7 @@ def test_reset_unknown_body_and_bad_mode_rejected(twin):
                   ResetRequest({"nosuch": BodyPose(np.zeros(3), np.array([1.0, 0, 0, 0]))}))
     assert not ans["ok"] and "unknown body 'nosuch'" in ans["reason"]
     ans = request(s, d.keys.ctl_mode, {"mode": "sideways"})
-    assert not ans["ok"] and "not one of" in ans["reason"]
+    assert not ans["ok"] and "must be one of ['online', 'offline']" in ans["reason"]
     events.wait_for(lambda e: e.kind == "rejected" and "sideways" in e.reason, 5)
     ans = request(s, d.keys.ctl_mode, ModeRequest("offline"))
     assert ans["ok"] and ans["mode"] == "offline"

@@ -34,7 +34,7 @@ from realissim.policy.driver import TipDriver, Workspace
 from realissim.policy.ik import IKError, PlanarIK
 from realissim.protocol import request
 from realissim.protocol.codec import decode
-from realissim.protocol.limits import ARM_JOINTS, DQ_MAX, Q_MAX, Q_MIN
+from realissim.protocol.limits import DQ_MAX, JOINT_NAMES, Q_MAX, Q_MIN
 from realissim.protocol.messages import BodyPose, ResetRequest, State
 from realissim.twind.describe import describe_scene
 from realissim.twind.physics.model import build_model
@@ -86,7 +86,7 @@ def test_ik_model_matches_the_twin(ik, kin):
     mj_names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, m.dof_jntid[a])
                 for a in idx.arm_qvel]
     pin_names = [ik.model.names[i] for i in range(1, ik.model.njoints)]
-    assert pin_names == mj_names == list(ARM_JOINTS)
+    assert pin_names == mj_names == list(JOINT_NAMES)
     rng = np.random.default_rng(1)
     err = max(np.abs(ik.tip(q) - kin.tip(q)).max()
               for q in rng.uniform(Q_MIN, Q_MAX, size=(200, 7)))

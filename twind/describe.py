@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from realissim.protocol.limits import ARM_JOINTS, Q_MAX, Q_MIN
+from realissim.protocol.limits import JOINT_NAMES, Q_MAX, Q_MIN
 from realissim.protocol.messages import BodyPose
 from realissim.protocol.scene import (
     BodyDescription,
@@ -45,7 +45,7 @@ def describe_scene(scene: Scene, model: Any = None) -> SceneDescription:
             model=rb.model, q_init=np.asarray(rb.q_init, np.float64).copy(), base=_pose(rb.base),
             tool=ToolDescription(rb.tool.link, float(rb.tool.radius), float(rb.tool.length),
                                  float(rb.tool.offset)),
-            joints=ARM_JOINTS, q_min=Q_MIN.copy(), q_max=Q_MAX.copy(),
+            joints=JOINT_NAMES, q_min=Q_MIN.copy(), q_max=Q_MAX.copy(),
             color=np.asarray(rb.color, np.float64).copy()),
         ground=GroundDescription(float(scene.ground.z),
                                  np.asarray(scene.ground.size, np.float64).copy(),

@@ -24,12 +24,11 @@ from typing import Any
 
 import zenoh
 
-from realissim.protocol.codec import DecodeError
+from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import SCHEMA_VERSION, Keys
 from realissim.protocol.messages import (
     CameraFrame,
     CameraInfo,
-    Event,
     Message,
     ModeRequest,
     ProtocolError,
@@ -39,11 +38,11 @@ from realissim.protocol.messages import (
     Trajectory,
     reply,
 )
+from realissim.protocol.rate import RateLoop
 
 from .correction import SimClock
 from .describe import describe_scene
 from .lockstep import FreeRun, Lockstep
-from .loop import RateLoop
 from .record_paths import RecordPathError, resolve_record_path
 from .recording import Recorder, RecordingError, new_recording_path
 from .twin import CommandError, TickOutput, Twin
@@ -60,23 +59,6 @@ def _version(pkg: str) -> str:
 
 class TwinConflict(RuntimeError):
     """Another twind already serves this twin name on the same Zenoh network."""
-
-
-class EventLimiter:
-    """At most ``rate`` events per second (burst ``rate``); the rest are counted."""
-
-    def __init__(self, rate: float = 50.0):
-        self.rate, self.tokens, self.last, self.suppressed = rate, rate, time.monotonic(), 0
-
-    def allow(self) -> bool:
-        now = time.monotonic()
-        self.tokens = min(self.rate, self.tokens + (now - self.last) * self.rate)
-        self.last = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        self.suppressed += 1
-        return False
 
 
 def instance_id() -> str:
@@ -98,8 +80,6 @@ class TwinServer:
         self.stop_event = threading.Event()
         self.started = time.time()
         self.presence: dict[str, bool] = {}
-        self._limiter = EventLimiter()
-        self._ev_lock = threading.Lock()
         self._scope: ExitStack | None = None
         self.last_timing: dict[str, float] = {}
         self.record_dir = record_dir or "recordings"
@@ -145,7 +125,8 @@ class TwinServer:
                                                  congestion_control=cc.BLOCK,
                                                  priority=zenoh.Priority.REAL_TIME))
         self.pub_sync = declare(s.declare_publisher(k.sync, congestion_control=cc.DROP))
-        self.pub_events = declare(s.declare_publisher(k.events, congestion_control=cc.BLOCK))
+        self.events = EventPublisher(s, k, "twind", log)
+        scope.callback(self.events.close)  # reports what a flood left suppressed, undeclares
         # commands and frames through ONE subscriber: Zenoh runs the callbacks of different
         # subscribers on different threads, so a trajectory sent before a frame could be
         # seen after it, and a lockstep tick would take it a tick late (not repeatable)
@@ -171,21 +152,8 @@ class TwinServer:
 
     def event(self, kind: str, reason: str, source: str = "", level: str = "info",
               **detail: Any) -> None:
-        """Publish an event and log it; both are rate-limited so a flood stalls nothing."""
-        with self._ev_lock:
-            if not self._limiter.allow():
-                return
-            if self._limiter.suppressed:
-                detail["suppressed_before"] = self._limiter.suppressed
-                self._limiter.suppressed = 0
-        getattr(log, "warning" if level in ("warning", "error") else "info")(
-            "%s: %s%s%s", kind, f"[{source}] " if source else "", reason,
-            f" ({detail['suppressed_before']} earlier events suppressed)"
-            if "suppressed_before" in detail else "")
-        try:
-            self.pub_events.put(Event(kind, reason, source, level, time.time(), detail).encode())
-        except Exception as e:  # a closing session must not take the tick down
-            log.debug("event publish failed: %s", e)
+        """Publish an event and log it (both rate-limited: see protocol.events)."""
+        self.events.event(kind, reason, level, source=source or None, **detail)
 
     def _reject(self, source: str, err: Exception) -> None:
         self.event("rejected", str(err), source, "warning")
@@ -193,7 +161,7 @@ class TwinServer:
     def _parse(self, cls: type[Message], sample: zenoh.Sample) -> Any:
         try:
             return cls.decode(sample.payload.to_bytes())
-        except (ProtocolError, DecodeError, ValueError, TypeError) as e:
+        except ProtocolError as e:
             self._reject(str(sample.key_expr), e)
             return None
 
@@ -282,7 +250,7 @@ class TwinServer:
             if body is None:
                 raise ProtocolError(f"{cls.KIND}: query needs a msgpack payload")
             req = cls.decode(body)
-        except (ProtocolError, DecodeError, ValueError, TypeError) as e:
+        except ProtocolError as e:
             self._reject(str(query.key_expr), e)
             self._answer(query, reply(False, reason=str(e)))
             return
@@ -432,6 +400,7 @@ class TwinServer:
             self.event("warning", w, "twind", "warning")
         for cam, img in out.renders.items():
             self._publish_render(cam, img, out)
+        self.events.flush()  # after a flood of bad input: how many events were suppressed
         self.last_timing = out.timing
 
     def _publish(self, out: TickOutput, t0: float | None = None, t1: float | None = None,

@@ -12,11 +12,10 @@ from functools import lru_cache
 import mujoco
 import numpy as np
 
-from realissim.protocol.limits import DOF, TAU_MAX
+from realissim.protocol.limits import JOINT_NAMES, TAU_MAX
 
 from ..scene import Scene
 
-ARM_JOINTS = [f"panda_joint{i}" for i in range(1, DOF + 1)]
 ARM_BODIES = [f"panda_link{i}" for i in range(0, 9)] + ["panda_hand", "panda_hand_tcp"]
 TOOL_GEOM = "pusher"
 # Contact groups: the arm never collides (the paper's twin only needs the tool
@@ -92,7 +91,7 @@ def build_spec(scene: Scene) -> mujoco.MjSpec:
             b.gravcomp = 1.0 if rb.gravcomp else 0.0
     base = spec.body("panda_link0")
     base.pos, base.quat = rb.base.pos, rb.base.quat
-    for j, name in enumerate(ARM_JOINTS):
+    for j, name in enumerate(JOINT_NAMES):
         jt = spec.joint(name)
         jt.armature = rb.armature
         act = spec.add_actuator(name=f"drive{j + 1}", target=name,
@@ -148,7 +147,7 @@ def build_model(scene: Scene) -> tuple[mujoco.MjModel, ModelIndex]:
     ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b.name) for b in scene.bodies],
                    dtype=np.int64)
     jids = [m.body_jntadr[i] for i in ids]
-    arm = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
+    arm = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
     tool_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TOOL_GEOM)
     links = {m.body(i).name: i for i in range(m.nbody) if m.body(i).name.startswith("panda_")}
     idx = ModelIndex(body_ids=ids,
