@@ -646,3 +646,90 @@ def test_twin_driving_into_a_joint_limit_leaves_the_robot_inside_the_margin():
     # it went exactly as far as allowed and still follows (the twin may come back)
     assert abs(q4[-1] - (Q_MAX[3] - cfg.limit_margin_rad)) < 1e-4
     assert sim.statuses() == ["waiting", "following"]
+
+
+# ---------------------------------------------------------------- adversarial property test
+def adversarial_run(seed: int, seconds: float, cfg: FollowerConfig) -> dict:
+    """An adversarial twin stream at 60 Hz through core + fake at 1 kHz, multi-joint.
+
+    The twin chases random targets (half of them within 0.1 rad of a joint limit) at up to
+    12 rad/s, freezes for 30-400 ms, jumps, sends NaN, out-of-limit and offline messages,
+    and restarts where the robot rests so following resumes. Any libfranka rule the fake
+    enforces raises FrankaReflex; the run also reports the closest approach to the limits.
+    """
+    rng = np.random.default_rng(seed)
+    lo, hi = Q_MIN + 0.002, Q_MAX - 0.002
+    q0 = rng.uniform(Q_MIN + 0.3, Q_MAX - 0.3)
+    core = Follower(q0, cfg, allow_slow_move=True)
+    fake = FakeFranka(q0)
+    tw, target, speed = q0.copy(), q0.copy(), 1.0
+    seq, next_tick, freeze_until = 0, 0.0, -1.0
+    closest = math.inf
+    states: set[str] = set()
+    for k in range(int(seconds / DT)):
+        t = k * DT
+        if t >= next_tick:
+            next_tick += 1.0 / RATE
+            if t >= freeze_until:
+                r, mode, q_msg = rng.random(), "online", None
+                if r < 0.02:  # a target near the limits, joint by joint
+                    near_lo = rng.random(7) < 0.5
+                    target = np.where(near_lo, rng.uniform(lo, lo + 0.1), rng.uniform(hi - 0.1, hi))
+                    speed = rng.uniform(0.5, 12.0)
+                elif r < 0.03:
+                    target, speed = rng.uniform(lo, hi), rng.uniform(0.5, 12.0)
+                elif r < 0.035:
+                    freeze_until = t + rng.uniform(0.03, 0.4)
+                elif r < 0.04:
+                    tw = np.clip(tw + rng.uniform(-0.5, 0.5, 7), Q_MIN, Q_MAX)  # a jump
+                elif r < 0.043:
+                    q_msg = np.full(7, np.nan)
+                elif r < 0.045:
+                    q_msg = np.where(rng.random(7) < 0.3, Q_MAX + 0.2, tw)
+                elif r < 0.047:
+                    mode = "offline"
+                elif r < 0.05:
+                    seq += int(rng.integers(2, 5))  # lost ticks
+                elif r < 0.055 or (core.state in ("stopped", "waiting") and r < 0.2):
+                    tw, target, seq = fake.q.copy(), fake.q.copy(), 0  # twin restart at the robot
+                tw = np.clip(tw + np.clip(target - tw, -speed / RATE, speed / RATE), Q_MIN, Q_MAX)
+                core.on_twin(tw.copy() if q_msg is None else q_msg, seq, t + LATENCY, mode, t)
+                seq += 1
+        fake.read()
+        q_c, dq_c = core.step(t)
+        fake.command(q_c, dq_c)  # raises FrankaReflex on any broken rule
+        closest = min(closest, float(np.min(q_c - Q_MIN)), float(np.min(Q_MAX - q_c)))
+        states.add(core.state)
+    return {"peak": dict(fake.peak), "closest": closest, "states": states}
+
+
+ADVERSARIAL_S = float(os.environ.get("REALISSIM_FOLLOWER_SOAK_S", "15"))
+
+
+@pytest.mark.parametrize("seed, scales", [
+    (0, (0.5, 0.5, 0.5)), (1, (0.5, 0.5, 0.5)), (2, (0.5, 0.5, 0.5)), (3, (0.5, 0.5, 0.5)),
+    (4, (0.9, 0.9, 0.9)), (5, (0.9, 0.9, 0.9)), (6, (0.9, 0.3, 0.2)), (8, (0.2, 0.9, 0.9)),
+])
+def test_adversarial_multi_joint_streams_never_break_a_franka_limit(seed, scales):
+    # 8 runs x 15 s at 1 kHz (~10 s of CPU); REALISSIM_FOLLOWER_SOAK_S=300 for a soak
+    sv, sa, sj = scales
+    cfg = FollowerConfig(velocity_scale=sv, acceleration_scale=sa, jerk_scale=sj)
+    res = adversarial_run(seed, ADVERSARIAL_S, cfg)  # a FrankaReflex fails the test
+    # it really followed and really stopped, near the limits
+    assert {"following", "stopping", "stopped"} <= res["states"], res["states"]
+    assert res["closest"] >= 0.5 * cfg.limit_margin_rad - 1e-9, res["closest"]
+    # the stream did drive it to the limits (a coverage check on the adversary's seed)
+    assert res["closest"] < 0.05, res["closest"]
+    # the configured scales hold (the braking profile and following alike)
+    peak = res["peak"]
+    assert peak["velocity"] <= sv + 1e-6 and peak["acceleration"] <= sa + 1e-6
+    assert peak["jerk"] <= sj + 1e-6
+
+
+def test_scales_without_a_margin_to_franka_limits_are_refused():
+    from realissim.clients.follower.core import MAX_SCALE
+
+    for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
+        with pytest.raises(ValueError, match=f"'{name}' must lie in \\(0, {MAX_SCALE}\\]"):
+            FollowerConfig(**{name: 1.0})
+    FollowerConfig(velocity_scale=MAX_SCALE, acceleration_scale=MAX_SCALE, jerk_scale=MAX_SCALE)

@@ -36,6 +36,9 @@ STALE, JUMP, OFFLINE, LIMIT, INVALID, FAR, PLANNER, SHUTDOWN = (
     "stale", "jump", "offline", "limit", "invalid", "far", "planner", "shutdown")
 _MOVING = (SLOW_MOVE, FOLLOWING)
 _REST_EPS = 1e-9  # rad/s, rad/s^2: Ruckig ends a stop at ~1e-17
+# Largest velocity/acceleration/jerk scale: profiles sit exactly on the planner's limits
+# (measured: at scale 1.0 the fake reflexes within 0.4 s of an adversarial stream)
+MAX_SCALE = 0.9
 
 
 class FollowerError(RuntimeError):
@@ -66,10 +69,16 @@ class FollowerConfig:
             v = getattr(self, f.name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"follower config '{f.name}' must be a finite number, got {v!r}")
-        for name in ("velocity_scale", "acceleration_scale", "jerk_scale", "slow_scale"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"follower config '{name}' must lie in (0, 1], "
-                                 f"got {getattr(self, name)}")
+        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
+            if not 0.0 < getattr(self, name) <= MAX_SCALE:
+                raise ValueError(
+                    f"follower config '{name}' must lie in (0, {MAX_SCALE}], got "
+                    f"{getattr(self, name)}: Ruckig plans right up to the limits it is given and "
+                    "Franka's reflexes trigger at its own, so the follower keeps at least "
+                    f"{1 - MAX_SCALE:.0%} below them")
+        if not 0.0 < self.slow_scale <= 1.0:
+            raise ValueError(f"follower config 'slow_scale' must lie in (0, 1], "
+                             f"got {self.slow_scale}")
         for name in ("dt", "stale_s", "jump_rad", "near_rad", "twin_period_s", "tracking_gain"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"follower config '{name}' must be > 0, got {getattr(self, name)}")
@@ -473,6 +482,12 @@ class Follower:
             room = np.where(v_t > 0, self._hi - self.q, self.q - self._lo)
             v_ok = np.minimum(self._v95, 0.9 * np.sqrt(self._a2 * np.maximum(room, 0.0)))
             v_t = _clip(v_t, -v_ok, v_ok)
+            # an acceleration that still speeds the joint up must be able to ramp to zero
+            # before the velocity bound (v + a^2/2j <= v_ok): at the bound with a outward,
+            # each cycle's replan accelerates a little further past it
+            along = a * np.sign(v_t) > 0
+            a_cap = np.sqrt(2.0 * self._jmax * np.maximum(v_ok - np.abs(v_t), 0.0))
+            a = np.where(along, _clip(a, -a_cap, a_cap), a)
             inp.control_interface = ruckig.ControlInterface.Velocity
             # every joint reaches the reference's (v, a) exactly at the next cycle, not
             # sooner: reaching it early and coasting on makes the next cycle correct an
@@ -482,6 +497,15 @@ class Follower:
             inp.target_velocity = v_t.tolist()
             inp.target_acceleration = a.tolist()
             res = self._update()
+            over = self._over_speed()
+            if over.any() and res in (ruckig.Result.Working, ruckig.Result.Finished):
+                # the synchronized profile would let a joint coast past its velocity limit
+                # (a target that moved away faster than the joint could follow): those
+                # joints ramp their acceleration to zero below the bound, each at its own
+                # best, which from a state that can stop in time never passes the bound
+                inp.synchronization = ruckig.Synchronization.No
+                inp.target_acceleration = np.where(over, 0.0, a).tolist()
+                res = self._update()
             inp.minimum_duration = None
             ok = self._planned(res, t) and self._can_brake_inside(t)
         if ok:
@@ -522,6 +546,12 @@ class Follower:
         hi = np.array([e.max for e in ext])
         return self._inside(lo, hi, "moving to the twin's q", now)
 
+    def _over_speed(self) -> np.ndarray:
+        """Joints whose new (v, a) cannot ramp a to zero before the velocity limit."""
+        v, a = np.array(self._out.new_velocity), np.array(self._out.new_acceleration)
+        along = np.maximum(a * np.sign(v), 0.0)
+        return np.abs(v) + along * along / (2 * self._jmax) > self._vmax * (1 + 1e-9)
+
     def _can_brake_inside(self, now: float) -> bool:
         """Whether the robot could still brake inside the limit band from the new command."""
         out = self._out
@@ -551,7 +581,7 @@ class Follower:
             self._apply_limits(False)  # the normal limits brake at least as hard
         inp = self._inp
         inp.control_interface = ruckig.ControlInterface.Velocity
-        inp.synchronization = ruckig.Synchronization.Time
+        inp.synchronization = ruckig.Synchronization.No
         inp.target_velocity = [0.0] * DOF
         inp.target_acceleration = [0.0] * DOF
         res = self._update()

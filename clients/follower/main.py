@@ -30,7 +30,7 @@ from realissim.protocol.messages import Event, ProtocolError, RobotMeasured, Rob
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .backend import Backend, BackendError
-from .core import FAR, STOPPED, Follower, FollowerConfig, FollowerError
+from .core import FAR, MAX_SCALE, STOPPED, Follower, FollowerConfig, FollowerError
 from .fake import FakeFranka, FrankaReflex
 from .loop import LoopStats, drain, run
 
@@ -47,9 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--franka", metavar="IP", help="a real Franka via pylibfranka, e.g. 172.16.0.2")
     d = FollowerConfig()
     p.add_argument("--velocity-scale", type=float, default=d.velocity_scale,
-                   help="fraction of Franka's joint velocity limits (default %(default)s)")
-    p.add_argument("--acceleration-scale", type=float, default=d.acceleration_scale)
-    p.add_argument("--jerk-scale", type=float, default=d.jerk_scale)
+                   help=f"fraction of Franka's joint velocity limits, at most {MAX_SCALE} "
+                   "(default %(default)s)")
+    p.add_argument("--acceleration-scale", type=float, default=d.acceleration_scale,
+                   help=f"fraction of the acceleration limits, at most {MAX_SCALE} "
+                   "(default %(default)s)")
+    p.add_argument("--jerk-scale", type=float, default=d.jerk_scale,
+                   help=f"fraction of the jerk limits, at most {MAX_SCALE} (default %(default)s)")
     p.add_argument("--stale-ms", type=float, default=d.stale_s * 1e3,
                    help="stop when the newest twin q is older (default %(default)s ms)")
     p.add_argument("--jump-rad", type=float, default=d.jump_rad,
