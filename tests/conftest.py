@@ -88,7 +88,7 @@ class Daemon:
 
     def client(self):
         """A Zenoh client session connected to this daemon."""
-        return open_session("client", connect=[self.endpoint])
+        return open_session("client", connect=[self.endpoint], wait=120.0)  # twind may start slowly
 
     def wait_ready(self, session, timeout: float = 60.0) -> None:
         from realissim.protocol.messages import State

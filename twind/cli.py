@@ -8,7 +8,14 @@ import signal
 import sys
 
 from realissim.protocol.keys import Keys
-from realissim.protocol.session import DEFAULT_ENDPOINT, add_session_args, make_config
+from realissim.protocol.session import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_PORT,
+    EXIT_UNREACHABLE,
+    SessionError,
+    add_session_args,
+    open_session,
+)
 
 from .scene import SceneError, load_scene, shipped_scenes
 
@@ -30,11 +37,13 @@ def _install_signals(stop) -> None:
 
 
 def _open_router(args):
-    import zenoh
-
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
-    cfg = make_config("router", listen, args.connect, args.zenoh_config, not args.no_shm)
-    return zenoh.open(cfg), listen
+    try:
+        return open_session("router", listen, args.connect, args.zenoh_config,
+                            not args.no_shm, secure=args.secure), listen
+    except (SessionError, ValueError) as e:  # a busy port, a bad endpoint or --secure file
+        print(f"twind: error: {e}", file=sys.stderr)
+        raise SystemExit(EXIT_UNREACHABLE) from None
 
 
 def cmd_serve(args) -> int:
@@ -158,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     dm.add_argument("--width", type=int, default=192, help="camera width on the CPU")
     dm.add_argument("--height", type=int, default=108, help="camera height on the CPU")
-    dm.add_argument("--port", type=int, default=7447)
+    dm.add_argument("--port", type=int, default=DEFAULT_PORT)
     dm.add_argument("--twin", default="twin")
     dm.add_argument("--record", metavar="DIR", default=None, help="record the session")
     dm.add_argument("--viz", metavar="OUT", default=None,

@@ -26,7 +26,7 @@ import numpy as np
 
 from realissim.protocol.keys import Keys
 from realissim.protocol.messages import LabTruth, State
-from realissim.protocol.session import open_session
+from realissim.protocol.session import SessionError, open_session
 
 from .scene import load_scene, with_real_cameras, yaw_from_quat
 
@@ -105,8 +105,20 @@ def run_demo(args) -> int:
                                       stderr=subprocess.STDOUT, env=env)
     session = None
     try:
-        time.sleep(1.0)
-        session = open_session("client", connect=[ep])
+        # wait for the twin's router while twind lives (a busy port makes it exit at once)
+        while session is None:
+            if stop.is_set():
+                return 0
+            if procs["twind"].poll() is not None:
+                logs["twind"].flush()
+                tail = (folder / "twind.log").read_text().strip().splitlines()[-1:]
+                print(f"demo: twind exited ({procs['twind'].returncode}): "
+                      f"{tail[0] if tail else 'no output'}", flush=True)
+                return 1
+            try:
+                session = open_session("client", connect=[ep], wait=1.0)
+            except SessionError:
+                pass
         keys = Keys(twin)
         tr = _Tracker()
         subs = [session.declare_subscriber(keys.lab_truth, tr.on_truth),
