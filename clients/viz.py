@@ -1,6 +1,6 @@
 """realissim-viz: the Rerun dashboard of a twin, live over Zenoh or replayed from a recording.
 
-    realissim-viz --connect tcp/127.0.0.1:7447 --twin twin       # live, serve the viewer
+    realissim-viz --connect tcp/127.0.0.1:7457 --twin twin       # live, serve the viewer
     realissim-viz --from demo.mcap --save demo.rrd                # recording -> .rrd file
 
 Without ``--save`` the data is served over gRPC on 127.0.0.1 (``--bind`` to change)

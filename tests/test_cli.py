@@ -44,9 +44,9 @@ def test_zenoh_config_file(tmp_path):
 
 
 def test_default_config_is_loopback_without_multicast():
-    cfg = make_config("router", ["tcp/127.0.0.1:7447"])
+    cfg = make_config("router", ["tcp/127.0.0.1:7457"])
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
-    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7457"]
 
 
 def test_check_scene_reports_bad_field(tmp_path):
@@ -59,6 +59,24 @@ def test_check_scene_reports_bad_field(tmp_path):
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "check-scene", "pusht"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "tblock: 28 spheres" in r.stdout
+
+
+def test_check_scene_refuses_unknown_robot_links(tmp_path):
+    from realissim.twind.scene import load_scene
+
+    text = load_scene("pusht").source
+    assert "attach: panda_hand" in text and "tool: {link: panda_hand," in text
+    for field, bad_text in (
+            ("cameras[4].attach (camera 'wrist')", text.replace("attach: panda_hand",
+                                                                "attach: panda_hnd")),
+            ("robot.tool.link", text.replace("tool: {link: panda_hand,", "tool: {link: hand,"))):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(bad_text)
+        r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "check-scene", str(bad)],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert f"{field}: unknown robot link" in r.stderr, r.stderr
+        assert "links: panda_link0, " in r.stderr and "panda_hand_tcp" in r.stderr
 
 
 def test_demo_runs_the_whole_loop_and_stops_cleanly():

@@ -277,3 +277,16 @@ def test_secure_files_are_checked_before_connecting(tmp_path):
         make_config("router", listen=["tcp/127.0.0.1:1"], secure=odd)
     p = Proc([*FOLLOWER, "--connect", "tcp/127.0.0.1:1", "--secure", str(loose)])
     assert p.finish(60) == 1 and "chmod 600" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_demo_on_a_busy_port_stops_with_twinds_one_line_error():
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        r = subprocess.run([PY, "-m", "realissim.twind.cli", "demo", "--port", str(port)],
+                           capture_output=True, text=True, timeout=180)
+    assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
+    assert (f"demo: twind exited (1): twind: error: cannot listen on tcp/127.0.0.1:{port}"
+            in r.stdout), r.stdout[-2000:]
+    assert "demo: stopped" in r.stdout

@@ -9,9 +9,11 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 
 import numpy as np
 import yaml
@@ -499,10 +501,40 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
                   bodies=bodies, robot=robot, cameras=cams, correction=corr, source=text,
                   path=path)
     r.done()
-    for cam in cams:
-        if cam.attach and not cam.attach.startswith("panda_"):
-            raise SceneError(f"cameras.{cam.name}.attach: unknown robot link {cam.attach!r}")
+    _check_links(scene)
     return scene
+
+
+# physics/model.py drops the fingers: the pusher tool replaces them
+_LINKS_REPLACED_BY_TOOL = ("panda_leftfinger", "panda_rightfinger")
+
+
+@lru_cache(maxsize=1)
+def robot_links() -> tuple[str, ...]:
+    """Link names of the twin's Panda (its URDF's links, less the fingers the tool replaces)."""
+    from .physics.model import panda_urdf  # the one place that finds the URDF
+
+    root = ElementTree.parse(panda_urdf()).getroot()
+    return tuple(n for n in (e.get("name") for e in root.iter("link"))
+                 if n and n not in _LINKS_REPLACED_BY_TOOL)
+
+
+def _check_links(scene: Scene) -> None:
+    """Every robot link a scene names exists, so a typo fails at load, not every tick."""
+    refs = [("robot.tool.link", scene.robot.tool.link)]
+    for i, cam in enumerate(scene.cameras):
+        if cam.attach:
+            refs.append((f"cameras[{i}].attach (camera {cam.name!r})", cam.attach))
+    try:
+        links = robot_links()
+    except (ImportError, FileNotFoundError):
+        return  # a machine without the robot model (a camera's); the twin's build needs it
+    except (OSError, ElementTree.ParseError) as e:
+        raise SceneError(f"cannot check robot link names: the Panda URDF is unreadable ({e})"
+                         ) from None
+    for where, link in refs:
+        if link not in links:
+            raise SceneError(f"{where}: unknown robot link {link!r} (links: {', '.join(links)})")
 
 
 def _masks(c: _Reader, base_dir: Path, real: list[str]) -> dict[str, CameraMask]:

@@ -1,6 +1,6 @@
 """``realissim-teleop``: drive the twin's pusher in the table plane by hand or by the expert.
 
-    realissim-teleop --connect tcp/127.0.0.1:7447 --twin twin [--device keyboard]
+    realissim-teleop --connect tcp/127.0.0.1:7457 --twin twin [--device keyboard]
     realissim-teleop --expert [--start 0.6,-0.1,30]      # scripted PushT expert over Zenoh
     realissim-teleop --evaluate 20 [--seed 0]            # expert offline, in-process, no Zenoh
 """
