@@ -30,6 +30,11 @@ def _import_pylibfranka():
     return pylibfranka
 
 
+def check_pylibfranka() -> None:
+    """Raise BackendError now if the franka backend could not run (before connecting)."""
+    _import_pylibfranka()
+
+
 class FrankaBackend:
     """Joint position control of a Franka Panda at 1 kHz (JointImpedance controller)."""
 

@@ -210,6 +210,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"realissim-follower: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    if args.franka:
+        from .franka import check_pylibfranka
+
+        try:
+            check_pylibfranka()  # a missing package is reported before any network wait
+        except BackendError as e:
+            print(f"realissim-follower: error: {e}", file=sys.stderr)
+            return EXIT_ERROR
 
     stop = threading.Event()
     hard = threading.Event()
