@@ -6,9 +6,9 @@ A full Zenoh config file (routers, TLS, access control) replaces the defaults;
 ``secure`` adds user-password authentication and role-based access control
 (:mod:`realissim.protocol.secure`).
 
-Connecting never blocks without end: each attempt is bounded by ``TRY_S`` inside
-Zenoh's native code, and the retries happen in Python, where Ctrl-C and SIGTERM are
-handled between attempts.
+Connecting never blocks without end: each attempt is bounded (``TRY_S`` doubling to
+``TRY_MAX_S``) inside Zenoh's native code, and the retries happen in Python, where
+Ctrl-C and SIGTERM are handled between attempts.
 """
 
 from __future__ import annotations
@@ -33,7 +33,10 @@ import zenoh
 DEFAULT_PORT = 7457
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 DEFAULT_WAIT_S = 5.0  # how long a client looks for its router before giving up
-TRY_S = 0.5  # one connect attempt inside native code (Ctrl-C is seen between attempts)
+# One connect attempt inside native code (Ctrl-C is seen between attempts): the first is
+# short, later ones double up to TRY_MAX_S so a slow handshake (a loaded router, TLS over
+# a WAN) still completes
+TRY_S, TRY_MAX_S = 0.5, 2.0
 EXIT_UNREACHABLE = 1  # exit status of a CLI whose router did not answer / could not listen
 
 # Handshake limits of the unicast transport (Zenoh 1.10 defaults in brackets). A peer that
@@ -146,6 +149,9 @@ def open_session(mode: str = "client", listen: Sequence[str] = (),
     attempts = 0
     while True:
         attempts += 1
+        left = deadline - time.monotonic()
+        try_s = min(TRY_MAX_S, TRY_S * 2 ** (attempts - 1), max(left, TRY_S))
+        cfg.insert_json5("connect/timeout_ms", str(int(try_s * 1000)))
         try:
             return zenoh.open(cfg)
         except zenoh.ZError as e:

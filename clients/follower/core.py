@@ -8,7 +8,8 @@ object runs on simulated time in tests and on wall time in the follower process.
 Following is two stages: the 60 Hz twin samples become a smooth (C2) reference that
 predicts the twin a few ticks ahead, and Ruckig tracks that reference under Franka's
 (scaled) velocity, acceleration and jerk limits. Stops are Ruckig with a zero-velocity
-target; the slow move to a far twin q is Ruckig point-to-point at low limits.
+target, each joint braking at its own limits; the slow move to a far twin q is Ruckig
+point-to-point at low limits.
 
 Statuses (``Follower.status``) are ``<state>`` or ``<state>:<reason>``:
 ``waiting``, ``slow_move``, ``following``, ``stopping:<reason>``, ``stopped:<reason>``
@@ -37,7 +38,9 @@ STALE, JUMP, OFFLINE, LIMIT, INVALID, FAR, PLANNER, SHUTDOWN = (
 _MOVING = (SLOW_MOVE, FOLLOWING)
 _REST_EPS = 1e-9  # rad/s, rad/s^2: Ruckig ends a stop at ~1e-17
 # Largest velocity/acceleration/jerk scale: profiles sit exactly on the planner's limits
-# (measured: at scale 1.0 the fake reflexes within 0.4 s of an adversarial stream)
+# (at scale 1.0 the fake reflexed within a second of an adversarial stream), and FCI
+# extrapolates lost packets at constant acceleration, for which libfranka's own rate
+# limiter keeps 3 packets' worth of velocity in reserve
 MAX_SCALE = 0.9
 
 
@@ -581,6 +584,8 @@ class Follower:
             self._apply_limits(False)  # the normal limits brake at least as hard
         inp = self._inp
         inp.control_interface = ruckig.ControlInterface.Velocity
+        # each joint brakes at its own limits, the stop _can_brake_inside checks: a time-
+        # synchronized stop stretches the faster joints' braking and overshoots their limits
         inp.synchronization = ruckig.Synchronization.No
         inp.target_velocity = [0.0] * DOF
         inp.target_acceleration = [0.0] * DOF
