@@ -31,7 +31,7 @@ import numpy as np
 from realissim.protocol.keys import Keys
 from realissim.protocol.messages import LabTruth, ProtocolError, State
 from realissim.protocol.poses import yaw_from_quat
-from realissim.protocol.session import open_session
+from realissim.protocol.session import DEFAULT_PORT, SessionError, open_session
 
 
 class _Tracker:
@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--width", type=int, default=192, help="camera width on the CPU")
     p.add_argument("--height", type=int, default=108, help="camera height on the CPU")
-    p.add_argument("--port", type=int, default=7447)
+    p.add_argument("--port", type=int, default=DEFAULT_PORT)
     p.add_argument("--twin", default="twin")
     p.add_argument("--record", metavar="DIR", default=None, help="record the session")
     p.add_argument("--viz", metavar="OUT", default=None,
@@ -138,8 +138,20 @@ def run_demo(args: argparse.Namespace) -> int:
                                       stderr=subprocess.STDOUT, env=env)
     session = None
     try:
-        time.sleep(1.0)
-        session = open_session("client", connect=[ep])
+        # wait for the twin's router while twind lives (a busy port makes it exit at once)
+        while session is None:
+            if stop.is_set():
+                return 0
+            if procs["twind"].poll() is not None:
+                logs["twind"].flush()
+                tail = (folder / "twind.log").read_text().strip().splitlines()[-1:]
+                print(f"demo: twind exited ({procs['twind'].returncode}): "
+                      f"{tail[0] if tail else 'no output'}", flush=True)
+                return 1
+            try:
+                session = open_session("client", connect=[ep], wait=1.0)
+            except SessionError:
+                pass
         keys = Keys(twin)
         tr = _Tracker()
         subs = [session.declare_subscriber(keys.lab_truth, tr.on_truth),

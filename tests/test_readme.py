@@ -22,10 +22,10 @@ def readme_block(heading: str) -> str:
 def test_python_example_talks_to_a_real_twin(daemon):
     d, _ = daemon
     code = readme_block("### Talking to the twin from Python")
-    assert 'Keys("twin")' in code and "tcp/127.0.0.1:7447" in code
+    assert 'Keys("twin")' in code and "tcp/127.0.0.1:7457" in code
     assert "realissim.twind" not in code  # a client needs only the protocol
     code = code.replace('Keys("twin")', f'Keys("{d.twin}")').replace(
-        "tcp/127.0.0.1:7447", d.endpoint)
+        "tcp/127.0.0.1:7457", d.endpoint)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "pusht goal of the T: BodyPose(" in p.stdout, p.stdout[-2000:]

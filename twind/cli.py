@@ -10,7 +10,13 @@ import sys
 from pathlib import Path
 
 from realissim.protocol.keys import Keys
-from realissim.protocol.session import DEFAULT_ENDPOINT, add_session_args, make_config
+from realissim.protocol.session import (
+    DEFAULT_ENDPOINT,
+    EXIT_UNREACHABLE,
+    SessionError,
+    add_session_args,
+    open_session,
+)
 
 from .scene import SceneError, load_scene, parse_scene, shipped_scenes, with_real_cameras
 
@@ -32,11 +38,13 @@ def _install_signals(stop) -> None:
 
 
 def _open_router(args):
-    import zenoh
-
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
-    cfg = make_config("router", listen, args.connect, args.zenoh_config, not args.no_shm)
-    return zenoh.open(cfg), listen
+    try:
+        return open_session("router", listen, args.connect, args.zenoh_config,
+                            not args.no_shm, secure=args.secure), listen
+    except (SessionError, ValueError) as e:  # a busy port, a bad endpoint or --secure file
+        print(f"twind: error: {e}", file=sys.stderr)
+        raise SystemExit(EXIT_UNREACHABLE) from None
 
 
 def cmd_serve(args) -> int:

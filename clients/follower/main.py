@@ -31,7 +31,7 @@ from realissim.protocol.messages import ProtocolError, RobotMeasured, RobotQ
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .backend import Backend, BackendError
-from .core import FAR, STOPPED, Follower, FollowerConfig, FollowerError
+from .core import FAR, MAX_SCALE, STOPPED, Follower, FollowerConfig, FollowerError
 from .fake import FakeFranka, FrankaReflex
 from .loop import LoopStats, drain, run
 
@@ -48,9 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--franka", metavar="IP", help="a real Franka via pylibfranka, e.g. 172.16.0.2")
     d = FollowerConfig()
     p.add_argument("--velocity-scale", type=float, default=d.velocity_scale,
-                   help="fraction of Franka's joint velocity limits (default %(default)s)")
-    p.add_argument("--acceleration-scale", type=float, default=d.acceleration_scale)
-    p.add_argument("--jerk-scale", type=float, default=d.jerk_scale)
+                   help=f"fraction of Franka's joint velocity limits, at most {MAX_SCALE} "
+                   "(default %(default)s)")
+    p.add_argument("--acceleration-scale", type=float, default=d.acceleration_scale,
+                   help=f"fraction of the acceleration limits, at most {MAX_SCALE} "
+                   "(default %(default)s)")
+    p.add_argument("--jerk-scale", type=float, default=d.jerk_scale,
+                   help=f"fraction of the jerk limits, at most {MAX_SCALE} (default %(default)s)")
     p.add_argument("--stale-ms", type=float, default=d.stale_s * 1e3,
                    help="stop when the newest twin q is older (default %(default)s ms)")
     p.add_argument("--jump-rad", type=float, default=d.jump_rad,
@@ -202,6 +206,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"realissim-follower: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    if args.franka:
+        from .franka import check_pylibfranka
+
+        try:
+            check_pylibfranka()  # a missing package is reported before any network wait
+        except BackendError as e:
+            print(f"realissim-follower: error: {e}", file=sys.stderr)
+            return EXIT_ERROR
 
     stop = threading.Event()
     hard = threading.Event()
