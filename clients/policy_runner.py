@@ -1,0 +1,263 @@
+"""``realissim-policy``: drive the twin with a trained flow-matching policy over Zenoh.
+
+    realissim-policy --connect tcp/127.0.0.1:7447 --checkpoint RUN/ckpt-0020000.pt
+
+Subscribes to ``state``; a worker thread samples a chunk (1 s of q') from the newest
+state and publishes it on ``cmd/trajectory`` every replanning period (default 0.5 s of
+sim time), so the next chunk is ready while the current one still runs and the robot
+never waits. Stops when the twin's progress passes the threshold (0.9), on SIGINT,
+or when the twin goes away (no state for ``--twin-timeout`` s); reports on ``events``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from realissim.policy.cfm import CheckpointMismatch, Policy
+from realissim.protocol.codec import decode
+from realissim.protocol.keys import Keys
+from realissim.protocol.messages import Event, ProtocolError, State, Trajectory
+from realissim.protocol.session import add_session_args, session_from_args
+
+log = logging.getLogger("realissim.policy")
+ID_PREFIX = "cfm"
+
+
+@dataclass
+class RunnerConfig:
+    """How the runner replans and when it stops."""
+
+    period_s: float = 0.5  # sim time between chunks; below the chunk's horizon, so no gap
+    stop_progress: float = 0.9
+    twin_timeout_s: float = 3.0  # wall time without a state before the twin counts as gone
+    max_s: float | None = None  # sim time after the first chunk before giving up
+    flow_steps: int | None = None  # None: the checkpoint's
+    seed: int = 0
+    tick_dt: float = 1.0 / 60.0  # the twin's period, to skip waypoints already due
+
+    def __post_init__(self) -> None:
+        if not 0 < self.period_s:
+            raise ValueError(f"period {self.period_s} s must be > 0")
+        if not 0 < self.stop_progress <= 1:
+            raise ValueError(f"stop progress {self.stop_progress} must lie in (0, 1]")
+
+
+@dataclass
+class RunResult:
+    """Why and when the runner stopped, and what it sent."""
+
+    reason: str = ""  # "progress", "stopped", "twin gone", "timeout", "error: ..."
+    chunks: int = 0
+    progress: float = 0.0
+    latencies_ms: list[float] = field(default_factory=list)
+    sent: list[Trajectory] = field(default_factory=list)
+
+
+class PolicyRunner:
+    """Receding-horizon control of one twin by one policy."""
+
+    def __init__(self, session, keys: Keys, policy: Policy, cfg: RunnerConfig | None = None):
+        self.session, self.keys, self.policy = session, keys, policy
+        self.cfg = cfg or RunnerConfig()
+        self.result = RunResult()
+        self._cond = threading.Condition()
+        self._state: State | None = None
+        self._state_wall = 0.0
+        self._stop = threading.Event()
+        self._rng = np.random.default_rng(self.cfg.seed)
+        self._t_start = time.monotonic()
+
+    def _on_state(self, sample) -> None:
+        try:
+            s = State.decode(sample.payload.to_bytes())
+        except ProtocolError as e:
+            log.warning("ignoring a bad state: %s", e)
+            return
+        with self._cond:
+            if self._state is None or s.seq >= self._state.seq:
+                self._state = s
+                self._state_wall = time.monotonic()
+            self._cond.notify_all()
+
+    def stop(self) -> None:
+        """Ask the runner to stop (thread and signal safe)."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    def _event(self, pub, kind: str, reason: str, level: str = "info", **detail) -> None:
+        pub.put(Event(kind, reason, source="policy", level=level, detail=detail).encode())
+
+    def _newest(self, newer_than: int, timeout: float) -> State | None:
+        """The newest state with seq > ``newer_than``; None on stop or twin timeout."""
+        with self._cond:
+            while not self._stop.is_set():
+                s = self._state
+                if s is not None and s.seq > newer_than:
+                    return s
+                since = self._state_wall if s is not None else self._t_start
+                left = since + timeout - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.05))
+        return None
+
+    def chunk(self, s: State) -> np.ndarray:
+        """Waypoints (m, 8) for state ``s``, clipped to the Franka limits."""
+        b = s.bodies.names.index(self.policy.cfg.body)
+        seed = int(self._rng.integers(2**31))
+        return self.policy.act(s.q, s.q_des, s.bodies.pos[b], s.bodies.quat[b], seed=seed,
+                               steps=self.cfg.flow_steps)
+
+    def run(self) -> RunResult:
+        """Block until a stop condition; returns the result."""
+        cfg, res = self.cfg, self.result
+        self._t_start = time.monotonic()
+        sub = self.session.declare_subscriber(self.keys.state, self._on_state)
+        pub = self.session.declare_publisher(self.keys.cmd_trajectory)
+        ev = self.session.declare_publisher(self.keys.events)
+        worker = threading.Thread(target=self._loop, args=(pub, ev), name="policy", daemon=True)
+        try:
+            self._event(ev, "policy", "policy runner started", repr=self.policy.cfg.repr,
+                        period_s=cfg.period_s)
+            worker.start()
+            while worker.is_alive():
+                worker.join(0.1)
+        finally:
+            self._stop.set()
+            if worker.ident is not None:
+                worker.join(5.0)
+            self._event(ev, "policy", f"policy runner stopped: {res.reason}",
+                        chunks=res.chunks, progress=res.progress)
+            sub.undeclare()
+            pub.undeclare()
+            ev.undeclare()
+        return res
+
+    def _loop(self, pub, ev) -> None:
+        cfg, res = self.cfg, self.result
+        m, horizon = self.policy.cfg.chunk, self.policy.cfg.horizon
+        dt_wp = horizon / m
+        last_seq, next_sim, t_first = -1, -np.inf, None
+        try:
+            while True:
+                s = self._newest(last_seq, cfg.twin_timeout_s)
+                if s is None:
+                    res.reason = "stopped" if self._stop.is_set() else "twin gone"
+                    return
+                last_seq = s.seq
+                if s.traj_id.startswith(ID_PREFIX):
+                    res.progress = s.traj_progress
+                    if s.traj_progress > cfg.stop_progress:
+                        res.reason = "progress"
+                        return
+                if t_first is not None and cfg.max_s is not None and \
+                        s.sim_time - t_first > cfg.max_s:
+                    res.reason = "timeout"
+                    return
+                if s.sim_time + 1e-9 < next_sim:
+                    continue
+                t0 = time.perf_counter()
+                w = self.chunk(s)
+                # the twin went on while we sampled: drop the waypoints already due
+                with self._cond:
+                    now_seq = self._state.seq if self._state is not None else s.seq
+                skip = min(int(round((now_seq - s.seq) * cfg.tick_dt / dt_wp)), m - 1)
+                w = w[skip:]
+                traj = Trajectory(w, horizon * len(w) / m, state_seq=s.seq,
+                                  id=f"{ID_PREFIX}-{res.chunks}")
+                pub.put(traj.encode())
+                lat = (time.perf_counter() - t0) * 1e3
+                res.chunks += 1
+                res.latencies_ms.append(lat)
+                res.sent.append(traj)
+                t_first = s.sim_time if t_first is None else t_first
+                next_sim = s.sim_time + cfg.period_s
+                self._event(ev, "policy", f"chunk {res.chunks} from state {s.seq}",
+                            level="debug", chunk=traj.id, state_seq=s.seq, skipped=skip,
+                            latency_ms=round(lat, 2), progress=float(w[-1, -1]))
+        except Exception as e:  # report, don't die silently in a thread
+            log.exception("policy worker failed")
+            res.reason = f"error: {type(e).__name__}: {e}"
+            self._event(ev, "error", f"policy runner failed: {e}", level="error")
+
+
+def twin_scene_hash(session, keys: Keys, timeout: float = 5.0) -> str | None:
+    """The running twin's scene hash from its ``scene`` queryable (None if it does not answer)."""
+    for r in session.get(keys.scene, timeout=timeout):
+        if r.ok is not None:
+            ans = decode(r.ok.payload.to_bytes())
+            if isinstance(ans, dict) and ans.get("ok", True):
+                return str(ans.get("hash", "")) or None
+    return None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``realissim-policy``."""
+    p = argparse.ArgumentParser(prog="realissim-policy", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_session_args(p)
+    d = RunnerConfig()
+    p.add_argument("--checkpoint", required=True, help="a realissim-train checkpoint")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
+    p.add_argument("--period", type=float, default=d.period_s,
+                   help="replanning period in s of sim time (below the chunk's horizon)")
+    p.add_argument("--stop-progress", type=float, default=d.stop_progress,
+                   help="stop once the twin's progress passes this")
+    p.add_argument("--twin-timeout", type=float, default=d.twin_timeout_s,
+                   help="stop when no state came for this many seconds")
+    p.add_argument("--max-s", type=float, default=None, help="give up after this much sim time")
+    p.add_argument("--flow-steps", type=int, default=None,
+                   help="Euler steps per chunk (default: the checkpoint's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--raw", action="store_true", help="use the raw weights, not the EMA")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns 0 when progress passed the threshold or on SIGINT."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = RunnerConfig(args.period, args.stop_progress, args.twin_timeout, args.max_s,
+                           args.flow_steps, args.seed)
+        policy = Policy.from_checkpoint(args.checkpoint, args.device, ema=not args.raw)
+    except (ValueError, OSError, CheckpointMismatch) as e:
+        print(f"realissim-policy: {e}", file=sys.stderr)
+        return 2
+    if cfg.period_s >= policy.cfg.horizon:
+        print(f"realissim-policy: period {cfg.period_s} s must be below the chunk's horizon "
+              f"{policy.cfg.horizon} s, or the robot waits between chunks", file=sys.stderr)
+        return 2
+    keys = Keys(args.twin)
+    session = session_from_args(args)
+    try:
+        have = twin_scene_hash(session, keys)
+        if have is not None and policy.scene_hash and have != policy.scene_hash:
+            print(f"realissim-policy: {args.checkpoint} was trained on scene "
+                  f"{policy.scene_hash}, the twin runs {have}", file=sys.stderr)
+            return 3
+        runner = PolicyRunner(session, keys, policy, cfg)
+        prev = signal.signal(signal.SIGINT, lambda *_: runner.stop())
+        try:
+            res = runner.run()
+        finally:
+            signal.signal(signal.SIGINT, prev)
+    finally:
+        session.close()
+    lat = np.array(res.latencies_ms) if res.latencies_ms else np.zeros(1)
+    print(f"realissim-policy: {res.reason}: {res.chunks} chunks, progress {res.progress:.2f}, "
+          f"latency median {np.median(lat):.1f} ms, max {lat.max():.1f} ms")
+    return 0 if res.reason in ("progress", "stopped") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

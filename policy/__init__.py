@@ -1,0 +1,1 @@
+"""Policies that act on the twin: the scripted expert and learned policies."""

@@ -1,0 +1,119 @@
+"""Demonstrations to (observation, action chunk) pairs.
+
+A chunk at time t holds the next ``horizon`` seconds of q' resampled to ``chunk``
+waypoints at t + (k+1)·H/m (the times the twin reaches them), as offsets from the
+q' in force at t: the twin starts a new trajectory from that q', so a chunk continues
+the command without a jump (the measured joints lag q' by centimetres in fast moves).
+Progress is elapsed time over the demo's length: every demo ends at 1, at its goal.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from realissim.protocol.limits import DOF
+
+from .config import PolicyConfig
+
+
+@dataclass(frozen=True)
+class DemoArrays:
+    """One recording as the arrays the policy learns from (T states, B bodies)."""
+
+    t: np.ndarray  # (T,) sim time, s
+    q: np.ndarray  # (T, 7) measured joints
+    q_des: np.ndarray  # (T, 7) q' in force
+    body_names: tuple[str, ...]
+    body_pos: np.ndarray  # (T, B, 3)
+    body_quat: np.ndarray  # (T, B, 4) w x y z
+    commands: int = 0  # trajectories the demo sent (informational)
+    success: bool | None = None
+    scene_hash: str = ""
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        n = len(self.t)
+        b = len(self.body_names)
+        where = f"demo {self.name!r}" if self.name else "demo"
+        if n < 2:
+            raise ValueError(f"{where}: needs at least 2 states, has {n}")
+        for field, arr, shape in (("q", self.q, (n, DOF)), ("q_des", self.q_des, (n, DOF)),
+                                  ("body_pos", self.body_pos, (n, b, 3)),
+                                  ("body_quat", self.body_quat, (n, b, 4))):
+            if np.shape(arr) != shape:
+                raise ValueError(f"{where}: {field} has shape {np.shape(arr)}, want {shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{where}: {field} holds NaN or Inf")
+        if np.any(np.diff(self.t) <= 0):
+            raise ValueError(f"{where}: times must increase strictly")
+
+    def body_index(self, body: str) -> int:
+        """Index of ``body`` in the demo's bodies, or a clear error."""
+        try:
+            return self.body_names.index(body)
+        except ValueError:
+            raise ValueError(f"demo {self.name!r} has no body {body!r} "
+                             f"(bodies: {list(self.body_names)})") from None
+
+
+@dataclass(frozen=True)
+class ChunkDataset:
+    """Raw (unnormalised) training pairs and where they came from."""
+
+    obs: np.ndarray  # (N, obs_dim)
+    actions: np.ndarray  # (N, chunk, 8): q' offsets from the q' in force, progress
+    demo: np.ndarray  # (N,) index of the source demo
+    scene_hash: str
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+
+def observation(q: np.ndarray, q_des: np.ndarray, pos: np.ndarray, quat: np.ndarray
+                ) -> np.ndarray:
+    """(…, 21): joints, q' in force, object position, quaternion with w >= 0 (±q: one turn)."""
+    quat = np.asarray(quat, np.float64)
+    quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    quat = np.where(quat[..., :1] < 0, -quat, quat)
+    return np.concatenate([np.asarray(q, np.float64), np.asarray(q_des, np.float64),
+                           np.asarray(pos, np.float64), quat], -1)
+
+
+def _interp(t: np.ndarray, tq: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Linear interpolation of y (T, D) at times tq (...), held past both ends."""
+    out = np.empty(tq.shape + (y.shape[1],))
+    for j in range(y.shape[1]):
+        out[..., j] = np.interp(tq, t, y[:, j])
+    return out
+
+
+def demo_chunks(demo: DemoArrays, cfg: PolicyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (T, obs_dim) and action chunks (T, chunk, 8) of one demo."""
+    i = demo.body_index(cfg.body)
+    obs = observation(demo.q, demo.q_des, demo.body_pos[:, i], demo.body_quat[:, i])
+    t0, t1 = float(demo.t[0]), float(demo.t[-1])
+    ts = demo.t[:, None] + (np.arange(cfg.chunk) + 1) * (cfg.horizon / cfg.chunk)
+    q_future = _interp(demo.t, ts, demo.q_des)  # (T, m, 7)
+    progress = np.clip((ts - t0) / (t1 - t0), 0.0, 1.0)
+    act = np.concatenate([q_future - demo.q_des[:, None, :], progress[..., None]], -1)
+    return obs, act
+
+
+def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig) -> ChunkDataset:
+    """Every state of every demo becomes one pair; all demos must share one scene."""
+    if not demos:
+        raise ValueError("no demonstrations")
+    hashes = {d.scene_hash for d in demos}
+    if len(hashes) != 1:
+        raise ValueError(f"demos come from different scenes: {sorted(hashes)}")
+    obs, act, src = [], [], []
+    for k, d in enumerate(demos):
+        o, a = demo_chunks(d, cfg)
+        obs.append(o)
+        act.append(a)
+        src.append(np.full(len(o), k))
+    return ChunkDataset(np.concatenate(obs), np.concatenate(act), np.concatenate(src),
+                        hashes.pop())

@@ -1,0 +1,162 @@
+"""The training loop: CFM on a chunk dataset, EMA, checkpoints every K steps, resumable."""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
+from .config import PolicyConfig
+from .dataset import ChunkDataset
+from .ema import EMA
+from .flow import cfm_loss
+from .normalize import Normalizer
+from .policy import make_net
+
+CKPT_GLOB = "ckpt-*.pt"
+
+
+@dataclass
+class TrainResult:
+    """What a ``train`` call did."""
+
+    step: int  # the step reached
+    checkpoints: list[Path] = field(default_factory=list)  # written by this call
+    losses: list[float] = field(default_factory=list)  # per step, this call
+    resumed_from: Path | None = None
+
+
+def last_checkpoint(out: str | Path) -> Path | None:
+    """The newest ``ckpt-NNNNNNN.pt`` in ``out`` (by step), or None."""
+    found = sorted(Path(out).glob(CKPT_GLOB))
+    return found[-1] if found else None
+
+
+def checkpoint_steps(out: str | Path) -> list[tuple[int, float, Path]]:
+    """(step, loss, path) of every checkpoint in ``out``, by step."""
+    rows = []
+    for p in sorted(Path(out).glob(CKPT_GLOB)):
+        b = load_checkpoint(p)
+        rows.append((b["step"], b["loss"], p))
+    return rows
+
+
+def _progress(stream: TextIO | None, step: int, total: int, loss: float, rate: float) -> None:
+    if stream is None:
+        return
+    n = 30
+    done = int(n * step / max(total, 1))
+    stream.write(f"\r[{'#' * done}{'.' * (n - done)}] {step}/{total} loss {loss:.4f} "
+                 f"{rate:.1f} steps/s")
+    stream.flush()
+
+
+def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
+          ckpt_every: int = 100, device: str = "cpu", resume: bool = True,
+          progress: TextIO | None = sys.stderr) -> TrainResult:
+    """Train up to ``steps`` total steps, resuming from the last checkpoint in ``out``."""
+    if steps < 1 or ckpt_every < 1:
+        raise ValueError("steps and ckpt_every must be >= 1")
+    if len(data) == 0:
+        raise ValueError("the dataset is empty")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    dev = torch.device(device)
+    net = make_net(cfg).to(dev)
+    ema = EMA(net, cfg.ema_decay)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator(device="cpu")
+    gen.manual_seed(cfg.seed)
+    step = 0
+    res = TrainResult(0)
+    prev = last_checkpoint(out) if resume else None
+    if prev is not None:
+        blob = load_checkpoint(prev, repr=cfg.repr, scene_hash=data.scene_hash, config=cfg)
+        net.load_state_dict(blob["model"])
+        ema.load_state_dict(blob["ema"])
+        opt.load_state_dict(blob["optimizer"])
+        gen.set_state(blob["rng"]["batch"])
+        obs_norm = Normalizer.from_dict(blob["normalizer"]["obs"])
+        act_norm = Normalizer.from_dict(blob["normalizer"]["act"])
+        step = blob["step"]
+        res.resumed_from = prev
+    else:
+        obs_norm, act_norm = Normalizer.fit(data.obs), Normalizer.fit(data.actions)
+    if obs_norm.mean.shape != data.obs.shape[1:] or act_norm.mean.shape != data.actions.shape[1:]:
+        raise CheckpointMismatch(f"{prev}: normalisation of shape {obs_norm.mean.shape}/"
+                                 f"{act_norm.mean.shape} does not fit the data's "
+                                 f"{data.obs.shape[1:]}/{data.actions.shape[1:]}")
+    obs = torch.as_tensor(obs_norm.encode(data.obs), dtype=torch.float32, device=dev)
+    act = torch.as_tensor(act_norm.encode(data.actions), dtype=torch.float32, device=dev)
+    norm = {"obs": obs_norm.to_dict(), "act": act_norm.to_dict()}
+    log_path = out / "loss.csv"
+    new_log = not log_path.exists() or prev is None
+    log = open(log_path, "w" if new_log else "a", newline="")
+    writer = csv.writer(log)
+    if new_log:
+        writer.writerow(["step", "loss"])
+    window: list[float] = []
+    t0, s0 = time.perf_counter(), step
+    net.train()
+    try:
+        while step < steps:
+            idx = torch.randint(len(obs), (min(cfg.batch, len(obs)),), generator=gen)
+            loss = cfm_loss(net, act[idx.to(dev)], obs[idx.to(dev)],
+                            generator=gen if dev.type == "cpu" else None)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            ema.update(net)
+            step += 1
+            lv = float(loss.detach())
+            window.append(lv)
+            res.losses.append(lv)
+            writer.writerow([step, f"{lv:.6g}"])
+            if step % ckpt_every == 0 or step == steps:
+                p = save_checkpoint(out / f"ckpt-{step:07d}.pt", config=cfg,
+                                    model=net.state_dict(), ema=ema.state_dict(),
+                                    optimizer=opt.state_dict(), normalizer=norm, step=step,
+                                    loss=float(np.mean(window)), scene_hash=data.scene_hash,
+                                    rng={"batch": gen.get_state()})
+                res.checkpoints.append(p)
+                window = []
+                log.flush()
+            if step % 10 == 0 or step == steps:
+                _progress(progress, step, steps, lv,
+                          (step - s0) / max(time.perf_counter() - t0, 1e-9))
+    finally:
+        log.close()
+        if progress is not None:
+            progress.write("\n")
+    res.step = step
+    _plot(log_path)
+    return res
+
+
+def _plot(log_path: Path) -> Path | None:
+    """loss.png next to loss.csv when matplotlib is installed (CSV always)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    data = np.loadtxt(log_path, delimiter=",", skiprows=1, ndmin=2)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.semilogy(data[:, 0], data[:, 1], lw=0.6)
+    ax.set_xlabel("step")
+    ax.set_ylabel("CFM loss")
+    fig.tight_layout()
+    png = log_path.with_suffix(".png")
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return png

@@ -1,0 +1,254 @@
+"""The flow-matching policy: trained on real expert recordings, checkpoints, the Zenoh runner."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from realissim.clients.policy_runner import PolicyRunner, RunnerConfig
+from realissim.clients.train import load_demos
+from realissim.policy.cfm import (
+    CheckpointMismatch,
+    Policy,
+    PolicyConfig,
+    build_dataset,
+    load_checkpoint,
+    train,
+)
+from realissim.policy.cfm.train import checkpoint_steps, last_checkpoint
+from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
+from realissim.protocol.messages import BodyPose, ResetRequest, State
+from realissim.twind.scene import load_scene, quat_from_yaw
+from realissim.twind.twin import Twin
+
+from .conftest import Collector, Daemon
+from .policy_demos import record_expert_demos
+
+# block starts near the goal so each expert episode is a few seconds of sim time
+STARTS = [(0.50, 0.05, 0.3), (0.58, 0.14, 1.2), (0.52, 0.16, 0.6), (0.60, 0.05, 0.9)]
+SMALL = dict(channels=(32, 64), cond_dim=64, batch=64, lr=2e-3)
+STEPS, EVERY = 400, 20
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    # the CI box is small and shared: one intra-op thread is several times faster here
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene("pusht.yaml")
+
+
+@pytest.fixture(scope="module")
+def demo_dir(scene, tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("demos")
+    record_expert_demos(scene, STARTS, d, max_sim_s=6.0)
+    return d
+
+
+@pytest.fixture(scope="module")
+def demos(demo_dir):
+    return load_demos(demo_dir, include_failed=True)
+
+
+@pytest.fixture(scope="module")
+def run(demos, one_thread, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    cfg = PolicyConfig(**SMALL)
+    train(cfg, build_dataset(demos, cfg), out, STEPS, EVERY, progress=None)
+    return out
+
+
+class TipFK:
+    """Pusher-tip position from joints, on the twin's own MuJoCo model."""
+
+    def __init__(self, scene):
+        twin = Twin(scene, mode="offline")
+        self.m, self.idx = twin.model.mjm, twin.model.idx
+        self.d = mujoco.MjData(self.m)
+        self.local = np.array([0.0, 0.0, scene.robot.tool.tip_offset])
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        self.d.qpos[self.idx.arm_qpos] = q
+        mujoco.mj_kinematics(self.m, self.d)
+        b = self.idx.tool_body
+        return self.d.xpos[b] + self.d.xmat[b].reshape(3, 3) @ self.local
+
+
+def test_demos_become_chunks_that_end_at_progress_one(demos):
+    cfg = PolicyConfig(**SMALL)
+    data = build_dataset(demos, cfg)
+    assert len(data) == sum(len(d.t) for d in demos)
+    assert data.actions.shape[1:] == (32, DOF + 1)
+    for k, d in enumerate(demos):
+        a = data.actions[data.demo == k]
+        assert a[0, 0, DOF] == pytest.approx(1 / 32 / (d.t[-1] - d.t[0]), rel=1e-6)
+        assert a[-1, :, DOF] == pytest.approx(np.ones(32))  # every demo ends at the goal
+        assert np.all(np.diff(a[:, -1, DOF]) >= 0)
+        # chunk offsets are relative to the q' in force: adding it back gives q' ahead
+        i = len(d.t) // 2
+        tk = d.t[i] + 1.0  # the last waypoint, one horizon ahead
+        want = np.array([np.interp(tk, d.t, d.q_des[:, j]) for j in range(DOF)])
+        np.testing.assert_allclose(a[i, -1, :DOF] + d.q_des[i], want, atol=1e-12)
+
+
+def test_mixed_scenes_and_bad_demos_are_refused(demos):
+    import dataclasses
+
+    other = dataclasses.replace(demos[0], scene_hash="deadbeef")
+    with pytest.raises(ValueError, match="different scenes"):
+        build_dataset([demos[0], other], PolicyConfig(**SMALL))
+    with pytest.raises(ValueError, match="no body 'ball'"):
+        build_dataset(demos, PolicyConfig(**SMALL, body="ball"))
+    with pytest.raises(ValueError, match="NaN"):
+        q = demos[0].q.copy()
+        q[3, 2] = np.nan
+        dataclasses.replace(demos[0], q=q)
+
+
+def test_training_lowers_the_loss_5x(run):
+    rows = checkpoint_steps(run)
+    assert [s for s, _, _ in rows] == list(range(EVERY, STEPS + 1, EVERY))
+    first, last = rows[0][1], rows[-1][1]
+    assert first / last >= 5.0, f"loss {first:.3f} -> {last:.3f}"
+    csv = np.loadtxt(run / "loss.csv", delimiter=",", skiprows=1)
+    assert csv.shape == (STEPS, 2) and csv[-1, 0] == STEPS
+
+
+def test_chunks_are_within_limits_and_start_at_the_current_pose(run, demos, scene):
+    policy = Policy.from_checkpoint(last_checkpoint(run))
+    fk = TipFK(scene)
+    b = demos[0].body_index("tblock")
+    for d in demos:
+        for i in range(0, len(d.t), 40):
+            w = policy.sample(d.q[i], d.q_des[i], d.body_pos[i, b], d.body_quat[i, b], seed=i)
+            assert np.all(w[:, :DOF] >= Q_MIN - 1e-3) and np.all(w[:, :DOF] <= Q_MAX + 1e-3)
+            # the twin starts a chunk from the q' in force, so that is the pose it must
+            # continue (the measured arm lags it by up to ~3 cm in the expert's fast moves)
+            err = np.linalg.norm(fk(w[0, :DOF]) - fk(d.q_des[i]))
+            assert err < 0.01, f"{d.name} state {i}: first waypoint's tip {err * 100:.2f} cm off"
+
+
+def test_checkpoint_round_trips_exactly(run, demos, tmp_path):
+    ck = last_checkpoint(run)
+    a, b = Policy.from_checkpoint(ck), Policy.from_checkpoint(ck)
+    d = demos[1]
+    obs = (d.q[10:15], d.q_des[10:15], d.body_pos[10:15, 0], d.body_quat[10:15, 0])
+    np.testing.assert_array_equal(a.sample(*obs, seed=7), b.sample(*obs, seed=7))
+    assert not np.array_equal(a.sample(*obs, seed=7), a.sample(*obs, seed=8))
+    blob = load_checkpoint(ck)
+    assert blob["step"] == STEPS and blob["scene_hash"] == d.scene_hash
+    assert blob["config"] == PolicyConfig(**SMALL)
+
+
+def test_resume_continues_exactly(demos, one_thread, tmp_path):
+    cfg = PolicyConfig(**SMALL)
+    data = build_dataset(demos, cfg)
+    train(cfg, data, tmp_path / "a", 30, 10, progress=None)
+    train(cfg, data, tmp_path / "b", 20, 10, progress=None)
+    res = train(cfg, data, tmp_path / "b", 30, 10, progress=None)
+    assert res.resumed_from == tmp_path / "b" / "ckpt-0000020.pt" and res.step == 30
+    ka = load_checkpoint(tmp_path / "a" / "ckpt-0000030.pt")
+    kb = load_checkpoint(tmp_path / "b" / "ckpt-0000030.pt")
+    for name in ("model", "ema"):
+        sa = ka[name] if name == "model" else ka[name]["model"]
+        sb = kb[name] if name == "model" else kb[name]["model"]
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), f"{name}.{k} differs after resuming"
+    assert np.loadtxt(tmp_path / "b" / "loss.csv", delimiter=",", skiprows=1).shape == (30, 2)
+
+
+def test_mismatched_checkpoints_are_refused(run, demos, one_thread, tmp_path):
+    ck = last_checkpoint(run)
+    with pytest.raises(CheckpointMismatch, match="representation 'state', not 'static'"):
+        Policy.from_checkpoint(ck, repr="static")
+    with pytest.raises(CheckpointMismatch, match="scene"):
+        Policy.from_checkpoint(ck, scene_hash="0123456789abcdef")
+    with pytest.raises(CheckpointMismatch, match="chunk"):
+        load_checkpoint(ck, config=PolicyConfig(**{**SMALL, "chunk": 16}))
+    # resuming a run with another network shape is refused, and the run is left alone
+    before = sorted(p.name for p in run.glob("*.pt"))
+    cfg = PolicyConfig(**{**SMALL, "channels": (16, 32)})
+    with pytest.raises(CheckpointMismatch, match="channels"):
+        train(cfg, build_dataset(demos, cfg), run, STEPS + 20, EVERY, progress=None)
+    assert sorted(p.name for p in run.glob("*.pt")) == before
+    bad = tmp_path / "ckpt-0000001.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointMismatch, match="not a readable checkpoint"):
+        load_checkpoint(bad)
+
+
+def test_train_cli_refuses_another_shape(run, demo_dir):
+    cmd = [sys.executable, "-m", "realissim.clients.train", "--demos", str(demo_dir),
+           "--out", str(run), "--steps", str(STEPS + 1), "--channels", "16,32", "--quiet",
+           "--include-failed"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 3, p.stderr
+    assert "cannot resume" in p.stderr and "channels" in p.stderr
+
+
+def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, one_thread):
+    policy = Policy.from_checkpoint(last_checkpoint(run))
+    d = Daemon("--mode", "offline")
+    s = d.client()
+    states = None
+    try:
+        d.wait_ready(s)
+        states = Collector(s, d.keys.state, State.decode)
+        x, y, yaw = STARTS[0]
+        z0 = float(scene.body("tblock").init.pos[2])
+        reset = ResetRequest(bodies={"tblock": BodyPose(np.array([x, y, z0]), quat_from_yaw(yaw))},
+                             q=scene.robot.q_init.copy())
+        for r in s.get(d.keys.ctl_reset, payload=reset.encode(), timeout=5.0):
+            assert r.ok is not None
+        runner = PolicyRunner(s, d.keys, policy, RunnerConfig(period_s=0.5, max_s=30.0))
+        done = threading.Thread(target=runner.run)
+        done.start()
+        done.join(120)
+        assert not done.is_alive(), "the runner did not stop"
+        res = runner.result
+        seen = states.snapshot()
+    finally:
+        if states is not None:
+            states.close()
+        s.close()
+        assert d.stop() == 0, d.output()[-3000:]
+    assert res.reason == "progress", res.reason
+    assert res.progress > 0.9 and res.chunks >= 3
+    sent = {t.id: t for t in res.sent}
+    ours = [m for m in seen if m.traj_id in sent]
+    assert ours, "the twin never ran one of the runner's chunks"
+    seqs = [m.seq for m in seen]
+    assert seqs == sorted(seqs)
+    # from the first chunk on, every tick runs a chunk of ours that is not yet finished
+    # (the first tick of a new chunk holds the previous q': at most one such tick)
+    start = next(i for i, m in enumerate(seen) if m.traj_id in sent)
+    idle = 0
+    for m in seen[start:]:
+        if m.traj_id not in sent or m.traj_done:
+            idle += 1
+            assert idle <= 1, f"tick {m.seq}: the robot waited for a chunk"
+        else:
+            idle = 0
+    # q' follows the chunk: between the waypoints around the one being approached
+    for m in ours:
+        w = sent[m.traj_id].waypoints[:, :DOF]
+        k = m.traj_index
+        lo = w[max(k - 1, 0):k + 1].min(0) if k > 0 else None
+        if lo is None:
+            continue
+        hi = w[k - 1:k + 1].max(0)
+        assert np.all(m.q_des >= lo - 1e-6) and np.all(m.q_des <= hi + 1e-6), m.seq
+    assert np.linalg.norm(ours[-1].q - scene.robot.q_init) > 0.05  # the arm moved
