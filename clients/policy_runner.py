@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from realissim.policy.cfm import CheckpointMismatch, Policy
 from realissim.protocol.codec import decode
@@ -219,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Euler steps per chunk (default: the checkpoint's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--raw", action="store_true", help="use the raw weights, not the EMA")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: a batch of one gains nothing from more, "
+                   "and they would compete with a twin on the same machine)")
     return p
 
 
@@ -226,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns 0 when progress passed the threshold or on SIGINT."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     try:
         cfg = RunnerConfig(args.period, args.stop_progress, args.twin_timeout, args.max_s,
                            args.flow_steps, args.seed)

@@ -24,7 +24,7 @@ from realissim.policy.cfm import (
 )
 from realissim.policy.cfm.train import checkpoint_steps, last_checkpoint
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
-from realissim.protocol.messages import BodyPose, ResetRequest, State
+from realissim.protocol.messages import BodyPose, Event, ResetRequest, State
 from realissim.twind.scene import load_scene, quat_from_yaw
 from realissim.twind.twin import Twin
 
@@ -252,3 +252,85 @@ def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, o
         hi = w[k - 1:k + 1].max(0)
         assert np.all(m.q_des >= lo - 1e-6) and np.all(m.q_des <= hi + 1e-6), m.seq
     assert np.linalg.norm(ours[-1].q - scene.robot.q_init) > 0.05  # the arm moved
+
+
+def test_policy_package_imports_only_the_protocol():
+    """policy/ may import realissim.protocol, itself, numpy, torch and the standard library."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1] / "policy"
+    allowed_first_party = ("realissim.protocol", "realissim.policy")
+    allowed_third_party = {"numpy", "torch", "matplotlib"}  # matplotlib: optional loss plot
+    bad = []
+    for f in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            for n in names:
+                top = n.split(".")[0]
+                if n.startswith("realissim"):
+                    ok = n.startswith(allowed_first_party)
+                else:
+                    ok = top in allowed_third_party or top in sys.stdlib_module_names
+                if not ok:
+                    bad.append(f"{f.relative_to(root.parent)}:{node.lineno} imports {n}")
+    assert not bad, "\n".join(bad)
+    assert list(root.rglob("*.py")), "the check found no files"
+
+
+def _start_cli_runner(d: Daemon, ckpt: Path, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "realissim.clients.policy_runner", "--connect", d.endpoint,
+           "--twin", d.twin, "--checkpoint", str(ckpt), "--stop-progress", "1.0", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_runner_cli_stops_on_sigint_and_when_the_twin_goes_away(run):
+    import signal
+
+    ckpt = last_checkpoint(run)
+    d = Daemon("--mode", "offline")
+    s = d.client()
+    try:
+        d.wait_ready(s)
+        states = Collector(s, d.keys.state, State.decode)
+        p = _start_cli_runner(d, ckpt)
+        try:
+            states.wait_for(lambda m: m.traj_id.startswith("cfm-"), 60)
+        finally:
+            p.send_signal(signal.SIGINT)
+            out = p.communicate(timeout=30)[0]
+        states.close()
+        assert p.returncode == 0, out
+        assert "stopped" in out and "chunks" in out
+        # a second runner: the twin goes away under it (once it reported its first chunk)
+        events = Collector(s, d.keys.events, Event.decode)
+        p = _start_cli_runner(d, ckpt, "--twin-timeout", "2")
+        ev = events.wait_for(lambda e: e.source == "policy" and e.reason.startswith("chunk"), 60)
+        assert ev.detail["state_seq"] >= 0 and ev.detail["latency_ms"] > 0
+        events.close()
+    finally:
+        s.close()
+        assert d.stop() == 0, d.output()[-3000:]
+    out = p.communicate(timeout=60)[0]
+    assert p.returncode == 1 and "twin gone" in out, out
+
+
+def test_runner_cli_refuses_a_checkpoint_of_another_scene(run, tmp_path):
+    blob = torch.load(last_checkpoint(run), weights_only=True)
+    blob["scene_hash"] = "0000000000000000"
+    other = tmp_path / "other.pt"
+    torch.save(blob, other)
+    d = Daemon("--mode", "offline")
+    s = d.client()
+    try:
+        d.wait_ready(s)
+        p = _start_cli_runner(d, other)
+        out = p.communicate(timeout=60)[0]
+    finally:
+        s.close()
+        assert d.stop() == 0, d.output()[-3000:]
+    assert p.returncode == 3 and "was trained on scene 0000000000000000" in out, out

@@ -1,0 +1,119 @@
+"""Flow-matching policy speed: inference latency per chunk and training steps per second.
+
+* inference: one ``Policy.act`` call (normalise, ``--flow-steps`` Euler steps of the
+  denoiser, decode, clip) for one observation, batch 1, as the runner calls it;
+  median and p90 over ``--reps`` calls after warm-up (CUDA synchronised).
+* training: optimiser steps per second of ``train`` on a synthetic chunk dataset of
+  ``--samples`` pairs (speed does not depend on the numbers), batch ``--batch``.
+
+Networks: ``small`` is the test/CI size (32,64 / cond 64), ``default`` the
+``realissim-train`` default (64,128 / cond 128).
+
+    python bench/bench_policy.py --device cpu
+    python bench/bench_policy.py --device cuda --reps 200 --train-steps 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from realissim.policy.cfm import ChunkDataset, Policy, PolicyConfig, train
+from realissim.policy.cfm.normalize import Normalizer
+from realissim.policy.cfm.policy import make_net
+from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
+
+NETS = {"small": dict(channels=(32, 64), cond_dim=64), "default": {}}
+
+
+def synthetic(cfg: PolicyConfig, n: int, seed: int = 0) -> ChunkDataset:
+    """Random but in-range observations and chunks (timing only)."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(Q_MIN * 0.5, Q_MAX * 0.5, (n, DOF))
+    quat = rng.normal(size=(n, 4))
+    obs = np.concatenate([q, q + 0.01, rng.uniform(0.3, 0.7, (n, 3)), quat], 1)
+    act = np.concatenate([rng.normal(0, 0.05, (n, cfg.chunk, DOF)),
+                          rng.uniform(0, 1, (n, cfg.chunk, 1))], 2)
+    return ChunkDataset(obs, act, np.zeros(n, int), "bench")
+
+
+def sync(dev: str) -> None:
+    if dev.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def bench_inference(cfg: PolicyConfig, dev: str, steps: int, reps: int) -> dict:
+    data = synthetic(cfg, 256)
+    pol = Policy(cfg, make_net(cfg), Normalizer.fit(data.obs), Normalizer.fit(data.actions), dev)
+    q = data.obs[0, :DOF]
+    qd, pos, quat = data.obs[0, DOF:2 * DOF], data.obs[0, 14:17], data.obs[0, 17:]
+    for _ in range(5):
+        pol.act(q, qd, pos, quat, seed=0, steps=steps)
+    ts = []
+    for k in range(reps):
+        sync(dev)
+        t0 = time.perf_counter()
+        pol.act(q, qd, pos, quat, seed=k, steps=steps)
+        sync(dev)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": float(np.median(ts)), "p90_ms": float(np.percentile(ts, 90))}
+
+
+def bench_train(cfg: PolicyConfig, dev: str, steps: int, samples: int) -> float:
+    data = synthetic(cfg, samples)
+    with tempfile.TemporaryDirectory() as d:
+        train(cfg, data, Path(d), 5, 1000, dev, progress=None)  # warm-up, then time a fresh run
+        t0 = time.perf_counter()
+        train(cfg, data, Path(d) / "t", steps, 10**9, dev, progress=None)
+        sync(dev)
+        return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--nets", default="small,default")
+    p.add_argument("--flow-steps", default="1,4,10")
+    p.add_argument("--reps", type=int, default=50)
+    p.add_argument("--train-steps", type=int, default=60)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--samples", type=int, default=4096)
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: default)")
+    p.add_argument("--out", default="bench/out/policy.json")
+    a = p.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    rows = []
+    for name in a.nets.split(","):
+        cfg = PolicyConfig(batch=a.batch, **NETS[name])
+        n_par = sum(x.numel() for x in make_net(cfg).parameters())
+        lat = {s: bench_inference(cfg, a.device, int(s), a.reps) for s in a.flow_steps.split(",")}
+        sps = bench_train(cfg, a.device, a.train_steps, a.samples)
+        rows.append({"net": name, "params": n_par, "latency": lat, "train_steps_s": sps,
+                     "batch": a.batch})
+    dev = torch.cuda.get_device_name() if a.device.startswith("cuda") else platform.processor()
+    print(f"device {a.device} ({dev}), torch {torch.__version__}, "
+          f"threads {torch.get_num_threads()}, chunk 32x8, batch-1 inference")
+    steps = a.flow_steps.split(",")
+    head = "| net | params | " + " | ".join(f"{s} steps ms (p90)" for s in steps)
+    print(head + f" | train steps/s (batch {a.batch}) |")
+    print("|" + "---|" * (3 + len(steps)))
+    for r in rows:
+        cells = " | ".join(f"{r['latency'][s]['median_ms']:.2f} ({r['latency'][s]['p90_ms']:.2f})"
+                           for s in steps)
+        print(f"| {r['net']} | {r['params'] / 1e6:.2f} M | {cells} | {r['train_steps_s']:.1f} |")
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"device": a.device, "device_name": dev, "torch": torch.__version__,
+                               "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
