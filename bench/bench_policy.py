@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -98,7 +99,8 @@ def main() -> None:
         sps = bench_train(cfg, a.device, a.train_steps, a.samples)
         rows.append({"net": name, "params": n_par, "latency": lat, "train_steps_s": sps,
                      "batch": a.batch})
-    dev = torch.cuda.get_device_name() if a.device.startswith("cuda") else platform.processor()
+    dev = (torch.cuda.get_device_name() if a.device.startswith("cuda")
+           else f"{platform.machine()}, {os.cpu_count()} cores")
     print(f"device {a.device} ({dev}), torch {torch.__version__}, "
           f"threads {torch.get_num_threads()}, chunk 32x8, batch-1 inference")
     steps = a.flow_steps.split(",")

@@ -157,7 +157,9 @@ def test_resume_continues_exactly(demos, one_thread, tmp_path):
     cfg = PolicyConfig(**SMALL)
     data = build_dataset(demos, cfg)
     train(cfg, data, tmp_path / "a", 30, 10, progress=None)
-    train(cfg, data, tmp_path / "b", 20, 10, progress=None)
+    train(cfg, data, tmp_path / "b", 25, 10, progress=None)
+    # as after a crash: the last 5 steps logged, their checkpoint never written
+    (tmp_path / "b" / "ckpt-0000025.pt").unlink()
     res = train(cfg, data, tmp_path / "b", 30, 10, progress=None)
     assert res.resumed_from == tmp_path / "b" / "ckpt-0000020.pt" and res.step == 30
     ka = load_checkpoint(tmp_path / "a" / "ckpt-0000030.pt")
@@ -167,7 +169,10 @@ def test_resume_continues_exactly(demos, one_thread, tmp_path):
         sb = kb[name] if name == "model" else kb[name]["model"]
         for k in sa:
             assert torch.equal(sa[k], sb[k]), f"{name}.{k} differs after resuming"
-    assert np.loadtxt(tmp_path / "b" / "loss.csv", delimiter=",", skiprows=1).shape == (30, 2)
+    log_a = np.loadtxt(tmp_path / "a" / "loss.csv", delimiter=",", skiprows=1)
+    log_b = np.loadtxt(tmp_path / "b" / "loss.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(log_b[:, 0], np.arange(1, 31))  # steps 21-25 not twice
+    np.testing.assert_array_equal(log_a, log_b)
 
 
 def test_mismatched_checkpoints_are_refused(run, demos, one_thread, tmp_path):

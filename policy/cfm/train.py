@@ -98,10 +98,10 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     act = torch.as_tensor(act_norm.encode(data.actions), dtype=torch.float32, device=dev)
     norm = {"obs": obs_norm.to_dict(), "act": act_norm.to_dict()}
     log_path = out / "loss.csv"
-    new_log = not log_path.exists() or prev is None
-    log = open(log_path, "w" if new_log else "a", newline="")
+    _trim_log(log_path, step)
+    log = open(log_path, "a", newline="")
     writer = csv.writer(log)
-    if new_log:
+    if step == 0:
         writer.writerow(["step", "loss"])
     window: list[float] = []
     t0, s0 = time.perf_counter(), step
@@ -139,6 +139,20 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     res.step = step
     _plot(log_path)
     return res
+
+
+def _trim_log(log_path: Path, step: int) -> None:
+    """Keep the header and the rows up to ``step``: steps after the last checkpoint are redone."""
+    if step == 0 or not log_path.exists():
+        log_path.write_text("")
+        return
+    keep = []
+    with open(log_path, newline="") as f:
+        for row in csv.reader(f):
+            if not keep or (row and int(row[0]) <= step):
+                keep.append(row)
+    with open(log_path, "w", newline="") as f:
+        csv.writer(f).writerows(keep)
 
 
 def _plot(log_path: Path) -> Path | None:
