@@ -7,6 +7,8 @@ state and publishes it on ``cmd/trajectory`` every replanning period (default 0.
 sim time), so the next chunk is ready while the current one still runs and the robot
 never waits. Stops when the twin's progress passes the threshold (0.9), on SIGINT,
 or when the twin goes away (no state for ``--twin-timeout`` s); reports on ``events``.
+Exit status: 0 progress reached or SIGINT, 1 twin gone / timeout / error, 2 bad
+arguments or checkpoint, 3 a checkpoint of another scene than the twin's.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,6 +78,9 @@ class PolicyRunner:
         self._stop = threading.Event()
         self._rng = np.random.default_rng(self.cfg.seed)
         self._t_start = time.monotonic()
+        # ids unique to this run, so a chunk another runner left in the twin is not ours
+        self.id_prefix = f"{ID_PREFIX}-{uuid.uuid4().hex[:8]}"
+        self._sent_ids: set[str] = set()
 
     def _on_state(self, sample) -> None:
         try:
@@ -155,7 +161,7 @@ class PolicyRunner:
                     res.reason = "stopped" if self._stop.is_set() else "twin gone"
                     return
                 last_seq = s.seq
-                if s.traj_id.startswith(ID_PREFIX):
+                if s.traj_id in self._sent_ids:
                     res.progress = s.traj_progress
                     if s.traj_progress > cfg.stop_progress:
                         res.reason = "progress"
@@ -174,7 +180,8 @@ class PolicyRunner:
                 skip = min(int(round((now_seq - s.seq) * cfg.tick_dt / dt_wp)), m - 1)
                 w = w[skip:]
                 traj = Trajectory(w, horizon * len(w) / m, state_seq=s.seq,
-                                  id=f"{ID_PREFIX}-{res.chunks}")
+                                  id=f"{self.id_prefix}-{res.chunks}")
+                self._sent_ids.add(traj.id)
                 pub.put(traj.encode())
                 lat = (time.perf_counter() - t0) * 1e3
                 res.chunks += 1
