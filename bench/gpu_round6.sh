@@ -18,3 +18,9 @@ online "$PWD" new2; online "$PWD/.baseline" old2
 physics "$PWD" new; physics "$PWD/.baseline" old
 . bench/gpu_env.sh
 python -m pytest tests/test_correction_graph.py tests/test_core.py -q -x -p no:cacheprovider > $OUT/cuda-tests.txt 2>&1; tail -3 $OUT/cuda-tests.txt
+# Offline evaluation throughput (issue 11): a hold-still policy, 1024 worlds, GPU vs C engine
+. bench/gpu_env.sh
+for be in "mujoco-warp --device cuda" "mujoco"; do
+  python -m realissim.twind.cli eval --policy hold --backend $be --envs 1024 --repeats 52 \
+    --max-sim-s 5 --no-progress --out $OUT/eval-${be%% *} 2>&1 | f | tail -3
+done
