@@ -74,7 +74,7 @@ def run(backend: str, device: str, args) -> dict:
         if args.move_robot:  # the arm sways, so the static layer is redrawn every tick
             q = q0.copy()
             q[0] += 0.2 * np.sin(2 * np.pi * 0.5 * i / scene.physics.rate)
-            twin.traj.hold(q)
+            twin.state.traj.hold(0, q)
         now = time.time()
         for k, c in enumerate(real):
             twin.apply_frame(c.name, CameraFrame.from_image(imgs[k], i, now))

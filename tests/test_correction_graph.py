@@ -318,7 +318,7 @@ def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images
     q[0] += 0.3
     q[3] += 0.2
     twin.physics.set_state(0, q=q)
-    twin.traj.hold(q)
+    twin.state.traj.hold(0, q)
     run(twin, scene, images, 1)
     lp2, lq2 = twin.physics.link_poses()
     rgb2, _ = static_reference(c, lp2[0], lq2[0])

@@ -260,12 +260,14 @@ def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, o
 
 
 def test_policy_package_imports_only_the_protocol():
-    """policy/ may import realissim.protocol, itself, numpy, torch and the standard library."""
+    """policy/ imports realissim.protocol, itself, numpy, torch, the Panda model and the stdlib."""
     import ast
 
     root = Path(__file__).resolve().parents[1] / "policy"
     allowed_first_party = ("realissim.protocol", "realissim.policy")
-    allowed_third_party = {"numpy", "torch", "matplotlib"}  # matplotlib: optional loss plot
+    # matplotlib: the optional loss plot; pinocchio, pink, example_robot_data: kinematics and IK
+    allowed_third_party = {"numpy", "torch", "matplotlib", "pinocchio", "pink",
+                           "example_robot_data"}
     bad = []
     for f in sorted(root.rglob("*.py")):
         for node in ast.walk(ast.parse(f.read_text())):

@@ -241,8 +241,8 @@ def test_secure_roles_decide_who_may_put_robot_q_and_camera_frames(secure_twin):
         assert b"follower-frame" not in seen
         assert b"grabber-measured" not in seen
         # only operators may call ctl/*; every role may read the scene
+        from realissim.protocol import request
         from realissim.protocol.messages import ResetRequest
-        from realissim.twind.server import request
 
         assert request(op, k.ctl_reset, ResetRequest(to_initial=True), timeout=10.0)["ok"]
         with pytest.raises(TimeoutError):  # denied at the router: no answer at all

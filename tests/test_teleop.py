@@ -338,9 +338,12 @@ def test_teleop_client_moves_the_twin_over_zenoh(daemon, ik):
         link.session.close()
 
 
-def test_recording_keys_record_on_the_twin(daemon, ik, tmp_path):
-    """r, s, d in the loop start and end real MCAP recordings in the daemon."""
-    d, s = daemon
+def test_recording_keys_record_on_the_twin(ik, tmp_path):
+    """r, s, d in the loop start and end real MCAP recordings in the daemon's record folder."""
+    from .conftest import Daemon
+
+    d = Daemon("--record-dir", str(tmp_path))
+    d.wait_ready(d.client())
     link = TwinLink(d.client(), d.keys)
 
     class Script:
@@ -360,13 +363,14 @@ def test_recording_keys_record_on_the_twin(daemon, ik, tmp_path):
     msgs: list[str] = []
     try:
         run_teleop(link, Script(), TipDriver(ik), TeleopController(height=HEIGHT), out=msgs.append,
-                   record_dir=str(tmp_path))
+                   record_dir="")
         end = time.monotonic() + 5
         while len(msgs) < 3 and time.monotonic() < end:
             time.sleep(0.05)  # answers come back on the query thread
     finally:
         link.close()
         link.session.close()
+        d.stop()
     assert len(msgs) >= 3 and all(": ok" in m for m in msgs[:3]), msgs
     files = sorted(tmp_path.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
     assert len(files) == 2, files

@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="realissim-teleop", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_session_args(p)
+    p.set_defaults(wait=30.0)  # a twin starting up (the demo) may take this long to answer
     p.add_argument("--device", choices=DEVICES, default="keyboard", help="input device")
     p.add_argument("--keymap", choices=tuple(KEYMAPS), default="arrows",
                    help="keyboard layout: " + "; ".join(f"{k}: {v}" for k, v in HELP_KEYS.items()))
@@ -50,10 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "each new trajectory restarts from the q' the twin holds")
     p.add_argument("--waypoints", type=int, default=4, help="waypoints per command (1/60 s apart)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--wait", type=float, default=30.0,
-                   help="seconds to wait for the twin's scene (a twin starting up)")
-    p.add_argument("--record-dir", default="", help="folder on the twin's machine for "
-                   "recordings (default: the twin's own)")
+    p.add_argument("--record-dir", default="", help="a sub-folder of the twin's record folder "
+                   "for the recordings (default: that folder itself; see twind --record-dir)")
     g = p.add_argument_group("scripted expert")
     g.add_argument("--expert", action="store_true", help="let the scripted PushT expert push")
     g.add_argument("--start", default=None, metavar="X,Y,YAW_DEG",
@@ -180,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if scene is None:
             try:
-                scene = link.scene(wait=args.wait)
+                scene = link.scene(wait=args.wait if args.wait is not None else 1e9)
             except ProtocolError as e:
                 print(f"realissim-teleop: the twin's scene is unusable: {e}", file=sys.stderr)
                 return 2
