@@ -36,9 +36,20 @@ import numpy as np
 NVAR = 16  # distinct push lines; world w follows line w % NVAR
 
 
+# The GPU machine has no Pinocchio: the targets of the shipped scene come precomputed.
+TARGETS_FILE = Path(__file__).parent / "data" / "push_targets.npz"
+
+
 def push_targets(scene, ticks: int) -> np.ndarray:
     """Joint targets (ticks, NVAR, 7): lower the pusher before the stem, then sweep +y."""
-    from realissim.policy.kinematics import PandaKinematics
+    try:
+        from realissim.policy.kinematics import PandaKinematics
+    except ImportError:
+        with np.load(TARGETS_FILE) as f:
+            if str(f["scene_hash"]) != scene.hash or len(f["q"]) < ticks:
+                raise RuntimeError(f"{TARGETS_FILE} is for another scene or fewer ticks; "
+                                   "compute them where Pinocchio is installed") from None
+            return f["q"][:ticks].copy()
 
     kin = PandaKinematics.from_scene(scene)
     rate = scene.physics.rate

@@ -47,12 +47,20 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (..., 3) arrays (spelled out: several times faster than np.cross
+    on the small stacks the tick uses)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
     q, v = np.asarray(q, np.float64), np.asarray(v, np.float64)
     w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -133,6 +141,6 @@ def pose_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return T
 
 
-__all__ = ["IDENTITY", "matrix_to_quat", "pose_matrix", "quat_angle", "quat_conj",
+__all__ = ["IDENTITY", "cross", "matrix_to_quat", "pose_matrix", "quat_angle", "quat_conj",
            "quat_from_yaw", "quat_mul", "quat_normalize", "quat_rotate", "quat_to_matrix",
            "quat_to_rotvec", "rotvec_to_quat", "yaw_from_quat"]

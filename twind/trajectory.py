@@ -116,6 +116,8 @@ class TrajectoryBatch:
     def at(self, now: np.ndarray) -> TrajectoryPoints:
         """q'_desired of every world at sim times ``now`` (N,); finished trajectories end."""
         now = np.broadcast_to(np.asarray(now, np.float64), (self.nworld,))
+        if self.nworld == 1:
+            return self._at_one(float(now[0]))
         q = self.q_hold.copy()
         index, progress = self.last_index.copy(), self.last_progress.copy()
         done = np.ones(self.nworld, bool)
@@ -143,6 +145,34 @@ class TrajectoryBatch:
         self.last_q, self.last_index, self.last_progress, self.last_done = (
             q.copy(), index, progress, done)
         return TrajectoryPoints(q, index.copy(), progress.copy(), done.copy())
+
+    def _at_one(self, now: float) -> TrajectoryPoints:
+        """``at`` for a batch of one world in scalars (the online twin: ~5x less overhead);
+        the same arithmetic as the vector path, so the same numbers."""
+        m = int(self.m[0])
+        if m == 0:
+            q, k, prog, done = self.q_hold[0].copy(), int(self.last_index[0]), \
+                float(self.last_progress[0]), True
+        else:
+            s = (now - float(self.t0[0])) / (float(self.horizon[0]) / m)
+            wp = self.waypoints[0]
+            done = s >= m
+            if done:
+                k = m - 1
+                q = wp[k, :DOF].copy()
+            else:
+                k = min(max(0, int(np.floor(s))), m - 1)
+                frac = min(max(s - k, 0.0), 1.0)
+                prev = self.q_hold[0] if k == 0 else wp[k - 1, :DOF]
+                q = prev + frac * (wp[k, :DOF] - prev)
+            prog = float(wp[k, DOF])
+            if done:
+                self.q_hold[0] = q
+                self.m[0] = 0
+        self.last_q[0] = q
+        self.last_index[0], self.last_progress[0], self.last_done[0] = k, prog, done
+        return TrajectoryPoints(q[None].copy(), np.array([k]), np.array([prog]),
+                                np.array([done]))
 
     # ------------------------------------------------------------ state
     def arrays(self) -> dict[str, np.ndarray]:

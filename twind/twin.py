@@ -88,6 +88,8 @@ class Twin:
         self.frames = FrameStore.from_scene(scene)  # fed from the server's callbacks
         self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.starts: TwinState | None = None  # saved states ctl/reset can return to
+        self._obs = None  # the observation after the last tick, while nothing moved the world
+        self._obs_src = None
 
     # ------------------------------------------------------------ read access
     @property
@@ -147,6 +149,7 @@ class Twin:
         self._after_teleport()
 
     def _after_teleport(self) -> None:
+        self._obs = None
         self.external[:] = 0.0
         self._last_good = None
         if self.corrector is not None:
@@ -231,7 +234,11 @@ class Twin:
         t0 = time.perf_counter()
         cams: dict = {}
         if self.mode == "online" and self.corrector is not None:
-            obs = self.state.observe()
+            # the last tick's observation, unless something moved the world since (the
+            # backend hands out the same state object until it changes)
+            obs = self._obs
+            if obs is None or self._obs_src is not self.physics.state():
+                obs = self.state.observe()
             c = self.corrector.correct(self.frames.latest(), WorldView(
                 self.sim_time(), obs.q[0], obs.body_pos[0], obs.body_quat[0],
                 obs.body_linvel[0], obs.body_angvel[0], obs.link_pos[0], obs.link_quat[0]),
@@ -252,6 +259,7 @@ class Twin:
         if self._unstable(obs):
             warnings.append(self._recover())
             obs = self.state.observe()
+        self._obs, self._obs_src = obs, self.physics.state()  # for the next correction
         state, rq = self._messages(obs, pts.world(0))
         t3 = time.perf_counter()
         renders: dict[str, np.ndarray] = {}
@@ -283,19 +291,17 @@ class Twin:
                                 obs.body_linvel[0], obs.body_angvel[0]),
                       obs.ee_pos[0], self.state.traj.ids[0], point.index, point.progress,
                       point.done)
-        q = obs.q[0]
-        if np.any(q < Q_MIN) or np.any(q > Q_MAX):
-            # contacts can press a joint a little past its limit; the follower must never
-            # be told to go there
-            q = np.clip(q, Q_MIN, Q_MAX)
+        # contacts can press a joint a little past its limit; the follower must never be
+        # told to go there
+        q = np.clip(obs.q[0], Q_MIN, Q_MAX)
         return state, RobotQ(seq, now, sim_time, q, self.mode)
 
     def _unstable(self, obs) -> bool:
         bad = bool(self.physics.unstable()[0])
-        finite = (np.isfinite(obs.q[0]).all() and np.isfinite(obs.body_pos[0]).all()
-                  and np.isfinite(obs.body_quat[0]).all())
+        finite = bool(np.isfinite(obs.q[0].sum() + obs.body_pos[0].sum() + obs.body_quat[0].sum()))
         if finite and not bad:
-            self._last_good = (obs.q[0].copy(), obs.body_pos[0].copy(), obs.body_quat[0].copy())
+            # the observation's arrays are new after every change: keeping them is enough
+            self._last_good = (obs.q[0], obs.body_pos[0], obs.body_quat[0])
         return bad or not finite
 
     def _recover(self) -> str:

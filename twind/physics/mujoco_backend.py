@@ -8,7 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 import mujoco
 import numpy as np
 
-from realissim.protocol.poses import quat_rotate
+from realissim.protocol.poses import cross, quat_rotate
 
 from ..scene import Scene
 from .base import EXACT_STATE, TwinState
@@ -47,10 +47,11 @@ class MujocoPhysics:
             self.reset(w)
         self._warned = self._warning_counts()
 
+    _BAD = [int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQPOS),
+            int(mujoco.mjtWarning.mjWARN_BADQVEL)]
+
     def _warning_counts(self) -> np.ndarray:
-        bad = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-               mujoco.mjtWarning.mjWARN_BADQVEL)
-        return np.array([sum(d.warning[int(k)].number for k in bad) for d in self.datas])
+        return np.array([int(d.warning.number[self._BAD].sum()) for d in self.datas])
 
     def unstable(self) -> np.ndarray:
         """(N,) bool: worlds MuJoCo found unstable (and reset to its defaults) since last asked."""
@@ -134,7 +135,7 @@ class MujocoPhysics:
         r = quat_rotate(quat, np.broadcast_to(self._ipos, (n, b, 3)))
         return TwinState(np.array([d.time for d in self.datas]), qpos[:, idx.arm_qpos],
                          qvel[:, idx.arm_qvel], pose[..., :3].copy(), quat.copy(),
-                         vel[..., :3] + np.cross(w, r), w)
+                         vel[..., :3] + cross(w, r), w)
 
     def set_state(self, world: int, q: np.ndarray | None = None,
                   body_pos: np.ndarray | None = None, body_quat: np.ndarray | None = None
