@@ -20,6 +20,7 @@ from .poses import quat_normalize
 from .strict import Fields, is_int, show, to_array
 
 MODES = ("online", "offline")
+MAX_IMAGE_SIDE = 16384  # pixels: larger frames or calibrations are refused
 LEVELS = ("debug", "info", "warning", "error")
 # Joint targets may sit this far outside the datasheet limits (numerical slack
 # for targets computed by IK right at a limit); anything further is rejected.
@@ -363,14 +364,25 @@ class CameraInfo(Message):
     @classmethod
     def parse(cls, d: dict) -> CameraInfo:
         f = fields(d)
+        width, height = f.int("width", lo=1), f.int("height", lo=1)
+        if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
+            raise ProtocolError(f"camera/info: {width}x{height} is larger than "
+                                f"{MAX_IMAGE_SIDE} pixels a side")
         K = f.array("K", (3, 3))
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ProtocolError("field 'K' must have positive focal lengths")
+        if not (0 < K[0, 0] < 1e6 and 0 < K[1, 1] < 1e6):
+            raise ProtocolError("field 'K' must have positive focal lengths below 1e6 px")
+        if abs(K[0, 1]) > 1e4 or np.abs(K[:2, 2]).max() > 10 * max(width, height) or \
+                np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or K[1, 0] != 0.0:
+            raise ProtocolError("field 'K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
+                                "the principal point near the image")
         T = f.array("T_world_cam", (4, 4))
+        if np.abs(T).max() > 1e3 or np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+            raise ProtocolError("field 'T_world_cam' must be a rigid transform (last row "
+                                "0 0 0 1, translation within 1 km)")
         R = T[:3, :3]
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
-            raise ProtocolError("field 'T_world_cam' rotation is not orthonormal")
-        return cls(f.int("width", lo=1), f.int("height", lo=1), K, T)
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+            raise ProtocolError("field 'T_world_cam' rotation is not a proper orthonormal one")
+        return cls(width, height, K, T)
 
 
 @dataclass

@@ -23,7 +23,7 @@ from ..scene import Scene
 from .controller import PoseController
 from .estimator import PoseEstimator
 from .frames import FrameClock, WallClock
-from .interface import Correction, WorldView
+from .interface import Correction, CorrectionError, WorldView
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,10 @@ class VisualCorrector:
         if (info.width, info.height) != (e.W, e.H):
             return (f"camera/info: {camera!r} is {info.width}x{info.height}, the scene's real "
                     f"cameras are {e.W}x{e.H}")
-        e.set_camera(names.index(camera), info.T_world_cam, info.K)
+        try:
+            e.set_camera(names.index(camera), info.T_world_cam, info.K)
+        except CorrectionError as err:
+            return f"camera/info: {camera!r}: {err}"
         return None
 
     def set_clock(self, clock: FrameClock) -> None:

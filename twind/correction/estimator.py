@@ -268,8 +268,15 @@ class PoseEstimator:
         """New calibration of real camera ``k``; returns whether it changed anything."""
         if np.allclose(self.Ts[k], T_world_cam) and np.allclose(self.Ks[k], K):
             return False
+        old = self.Ts[k].copy(), self.Ks[k].copy()
         self.Ts[k], self.Ks[k] = T_world_cam, K
-        self._apply_cameras()
+        try:
+            self._apply_cameras()
+        except (ValueError, np.linalg.LinAlgError) as e:  # RasterizerError is a ValueError
+            # refused as a whole: the cameras keep the calibration they had
+            self.Ts[k], self.Ks[k] = old
+            self._apply_cameras()
+            raise CorrectionError(f"calibration refused: {e}") from None
         self._static_q = None  # the static layer must be re-rendered for the new view
         return True
 
