@@ -12,8 +12,7 @@ import time
 
 import numpy as np
 import pytest
-
-pytest.importorskip("rosbags")
+import rosbags  # noqa: F401  - the [ros2] extra; .ci/run installs it (no silent skip)
 
 from realissim.clients.ros2 import cdr, xxh3  # noqa: E402
 from realissim.clients.ros2.config import ImageSource  # noqa: E402
