@@ -167,3 +167,19 @@ def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path
     finally:
         s.close()
         assert d.stop() == 0, d.output()[-2000:]
+
+
+def test_the_expert_as_a_policy_reaches_its_known_rate(model):
+    """The scripted expert, wrapped as a batched policy on 20 worlds of the core, succeeds
+    as often as it does on its own in-process Twin (test_expert: >= 90 % over random
+    starts); holding still never does."""
+    from realissim.policy.batched import ExpertPolicy
+    from realissim.twind.describe import describe_scene
+
+    eps = episodes_for(load_starts("pusht"), 1)
+    res = evaluate(model, ExpertPolicy(describe_scene(SCENE)), eps, nworld=20,
+                   config=EvalConfig(max_sim_s=60.0))
+    s = res.summary()["success"]
+    assert s["n"] == 20
+    assert s["wilson95"][1] >= 0.9 and s["rate"] >= 0.8, res.summary()
+    assert all(o.sim_time < 60.0 for o in res.outcomes if o.success)
