@@ -409,15 +409,13 @@ def test_franka_backend_needs_pylibfranka_and_refuses_franky(monkeypatch):
 
 
 def test_missing_pylibfranka_is_reported_before_connecting():
-    try:
-        import pylibfranka  # noqa: F401
-        pytest.skip("pylibfranka is installed here")
-    except ImportError:
-        pass
-    # nothing listens on this endpoint: a network wait would end in "no Zenoh router"
-    r = subprocess.run([sys.executable, "-m", "realissim.clients.follower.main", "--franka",
-                        "172.16.0.2", "--connect", f"tcp/127.0.0.1:{free_port()}",
-                        "--wait", "forever"], capture_output=True, text=True, timeout=60)
+    # pylibfranka made unimportable in the child, installed here or not (no skip); nothing
+    # listens on the endpoint: a network wait would end in "no Zenoh router"
+    code = ("import runpy, sys; sys.modules['pylibfranka'] = None; "
+            "runpy.run_module('realissim.clients.follower.main', run_name='__main__')")
+    r = subprocess.run([sys.executable, "-c", code, "--franka", "172.16.0.2", "--connect",
+                        f"tcp/127.0.0.1:{free_port()}", "--wait", "forever"],
+                       capture_output=True, text=True, timeout=60)
     assert r.returncode == 1, r.stderr
     assert "pip install pylibfranka" in r.stderr and "Zenoh" not in r.stderr
 
