@@ -8,7 +8,6 @@ at least 0.9x what it was before, memory growth bounded.
 
 from __future__ import annotations
 
-import os
 import random
 import time
 
@@ -164,4 +163,3 @@ def test_fuzzed_input_never_stops_or_slows_the_twin(tmp_path):
     rec = tmp_path / "rec"
     outside = [p for p in tmp_path.rglob("*") if p.is_file() and rec not in p.parents]
     assert not outside, outside
-    assert os.path.exists(tmp_path)

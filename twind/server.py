@@ -40,7 +40,6 @@ from realissim.protocol.messages import (
 )
 from realissim.protocol.rate import RateLoop
 
-from .correction import SimClock
 from .describe import describe_scene
 from .lockstep import FreeRun, Lockstep
 from .record_paths import RecordPathError, resolve_record_path
@@ -72,7 +71,7 @@ class TwinServer:
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
                  backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
-                 lockstep: Lockstep | float | None = None, renders=None):
+                 lockstep: Lockstep | None = None):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -84,14 +83,8 @@ class TwinServer:
         self.last_timing: dict[str, float] = {}
         self.record_dir = record_dir or "recordings"
         self.recorder: Recorder | None = None
-        if isinstance(lockstep, int | float) and not isinstance(lockstep, bool):
-            lockstep = Lockstep(float(lockstep))
+        # a lockstep twin's corrector judges frames by sim time (cli.py builds it with SimClock)
         self.pacing: Lockstep | FreeRun = lockstep or FreeRun()
-        if renders is not None and twin.renders is None:
-            twin.renders = renders
-        if isinstance(self.pacing, Lockstep) and twin.corrector is not None:
-            # the world runs on sim time: a frame is as old as the sim time behind it
-            twin.corrector.set_clock(SimClock())
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
         self._last_state: bytes | None = None

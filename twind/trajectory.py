@@ -72,10 +72,7 @@ class TrajectoryBatch:
         w = np.asarray(waypoints, np.float64)
         if w.ndim != 2 or w.shape[1] != DOF + 1 or len(w) < 1:
             raise ValueError(f"waypoints must be (m >= 1, {DOF + 1}), got {w.shape}")
-        if len(w) > self.waypoints.shape[1]:
-            grown = np.zeros((self.nworld, len(w), DOF + 1))
-            grown[:, : self.waypoints.shape[1]] = self.waypoints
-            self.waypoints = grown
+        self._reserve(len(w))
         self.q_hold[world] = self.last_q[world]
         self.waypoints[world, : len(w)] = w
         self.m[world] = len(w)
@@ -91,10 +88,7 @@ class TrajectoryBatch:
         if w.ndim != 3 or w.shape[0] != len(worlds) or w.shape[2] != DOF + 1 or w.shape[1] < 1:
             raise ValueError(f"waypoints must be ({len(worlds)}, m, {DOF + 1}), got {w.shape}")
         m = w.shape[1]
-        if m > self.waypoints.shape[1]:
-            grown = np.zeros((self.nworld, m, DOF + 1))
-            grown[:, : self.waypoints.shape[1]] = self.waypoints
-            self.waypoints = grown
+        self._reserve(m)
         self.q_hold[worlds] = self.last_q[worlds]
         self.waypoints[worlds, :m] = w
         self.m[worlds] = m
@@ -102,6 +96,13 @@ class TrajectoryBatch:
         self.t0[worlds] = np.broadcast_to(np.asarray(now, np.float64), (len(worlds),))
         for k in worlds:
             self.ids[int(k)] = ident
+
+    def _reserve(self, m: int) -> None:
+        """Room for ``m`` waypoints in every world (capacity only grows)."""
+        if m > self.waypoints.shape[1]:
+            grown = np.zeros((self.nworld, m, DOF + 1))
+            grown[:, : self.waypoints.shape[1]] = self.waypoints
+            self.waypoints = grown
 
     def hold(self, world: int, q: np.ndarray) -> None:
         """Cancel ``world``'s trajectory and hold ``q`` (after a reset)."""
@@ -192,10 +193,7 @@ class TrajectoryBatch:
 
     def copy_world(self, src: TrajectoryBatch, i: int, worlds: np.ndarray) -> None:
         """Copy world ``i`` of ``src`` into ``worlds`` of this batch."""
-        if src.waypoints.shape[1] > self.waypoints.shape[1]:
-            grown = np.zeros((self.nworld, src.waypoints.shape[1], DOF + 1))
-            grown[:, : self.waypoints.shape[1]] = self.waypoints
-            self.waypoints = grown
+        self._reserve(src.waypoints.shape[1])
         for f in FIELDS:
             mine, theirs = getattr(self, f), getattr(src, f)
             if f == "waypoints":
