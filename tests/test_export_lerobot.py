@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from realissim.clients.camera.publisher import encode_frame
 from realissim.clients.export import LEROBOT_HINT, SOURCES_FILE, image_key, main
 from realissim.protocol.recording import Recording, load_folder, load_recording
 from realissim.twind.recording import Recorder
@@ -67,15 +68,16 @@ def _readback(venv: Path, out: Path, repo_id: str) -> tuple[dict, dict]:
 
 def _synth_recording(path: Path, scene, ticks: list[int], success: bool | None = True,
                      render_shape_from: int | None = None) -> None:
-    """Synthetic states on ``ticks`` (a jump makes a gap), a real camera at a third of the tick
-    rate and off the tick times, and a twin render every tick."""
+    """Synthetic states on ``ticks`` (a jump makes a gap), a real camera (JPEG, as the grabber
+    sends it) at a third of the tick rate and off the tick times, and a twin render every tick."""
     rec = Recorder(path, scene, {"source": "test-export"})
     for i in ticks:
         s = synth_state(scene, i)
         rec.write_state(s)
         if i % 3 == 0:
-            rec.write_frame("front", synth_frame("front", IMG_W, IMG_H, i,
-                                                 sim_time=s.sim_time + 0.004))
+            img = synth_frame("front", IMG_W, IMG_H, i).image()
+            rec.write_frame("front", encode_frame(img, i, s.wall_time, "jpeg"),
+                            log_time=s.sim_time + 0.004)
         w = IMG_W + 8 if render_shape_from is not None and i >= render_shape_from else IMG_W
         rec.write_frame("static", synth_frame("static", w, IMG_H, i, sim_time=s.sim_time),
                         render=True)
@@ -169,6 +171,7 @@ def test_images_and_gaps_hold_the_mcap_numbers(venv, image_dir, tmp_path):
     assert sorted(meta["camera_keys"]) == ["observation.images.front",
                                            "observation.images.static_render"]
     assert arrays["observation.images.front"].shape == (115, IMG_H, IMG_W, 3)
+    assert load_recording(image_dir / "a.mcap").frames["front"][0].encoding == "jpeg"
     _check_numbers(arrays, meta, sources, image_dir, "pusht")
 
 
