@@ -218,3 +218,13 @@ def test_without_lerobot_it_says_how_to_get_it(scene, tmp_path, monkeypatch, cap
     assert main(["--demos", str(demos), "--to", "lerobot", str(tmp_path / "out")]) == 2
     assert LEROBOT_HINT in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
+
+
+def test_the_venv_script_fails_loudly_where_it_cannot_build(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    env = {**os.environ, "REALISSIM_LEROBOT_VENV": str(blocker / "venv")}
+    r = subprocess.run(["bash", str(VENV_SCRIPT)], capture_output=True, text=True, timeout=300,
+                       env=env)
+    assert r.returncode != 0 and r.stdout == ""
+    assert f"building {blocker / 'venv'}" in r.stderr
