@@ -61,7 +61,8 @@ def make_policy(spec: str, model, device: str):
         raise FileNotFoundError(f"policy {spec!r}: not 'hold', 'expert' or a checkpoint file")
     from realissim.policy.cfm import load_checkpoint_policy
 
-    pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash)
+    pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash,
+                                 body_names=model.body_names, tick_dt=model.dt)
     step = getattr(pol, "step", None)
     if step is None:
         m = re.search(r"(\d+)", path.stem)

@@ -1,13 +1,15 @@
 """Conditional flow matching over action chunks: a policy trained on twin recordings."""
 
+from .batched import CFMBatchPolicy, load_checkpoint_policy
 from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
-from .config import REPRESENTATIONS, PolicyConfig
+from .config import IMAGE_REPRS, REPRESENTATIONS, PolicyConfig
 from .dataset import ChunkDataset, DemoArrays, build_dataset, observation
+from .images import DemoImages
 from .policy import Policy
 from .train import TrainResult, train
 
 __all__ = [
-    "REPRESENTATIONS", "ChunkDataset", "CheckpointMismatch", "DemoArrays", "Policy",
-    "PolicyConfig", "TrainResult", "build_dataset", "load_checkpoint", "observation",
-    "save_checkpoint", "train",
+    "IMAGE_REPRS", "REPRESENTATIONS", "CFMBatchPolicy", "ChunkDataset", "CheckpointMismatch",
+    "DemoArrays", "DemoImages", "Policy", "PolicyConfig", "TrainResult", "build_dataset",
+    "load_checkpoint", "load_checkpoint_policy", "observation", "save_checkpoint", "train",
 ]

@@ -33,8 +33,10 @@ def save_checkpoint(path: str | Path, *, config: PolicyConfig, model: dict, ema:
 
 
 def load_checkpoint(path: str | Path, *, repr: str | None = None, scene_hash: str | None = None,
-                    config: PolicyConfig | None = None) -> dict[str, Any]:
-    """Read a checkpoint; refuse one of another representation, scene or shape."""
+                    config: PolicyConfig | None = None, camera: str | None = None,
+                    image_size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """Read a checkpoint; refuse one of another representation, scene, camera, image size or
+    shape."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
@@ -49,6 +51,13 @@ def load_checkpoint(path: str | Path, *, repr: str | None = None, scene_hash: st
     if repr is not None and cfg.repr != repr:
         raise CheckpointMismatch(f"{path}: trained on representation {cfg.repr!r}, "
                                  f"not {repr!r}")
+    if camera is not None and cfg.camera != camera:
+        raise CheckpointMismatch(f"{path}: trained on camera {cfg.camera or None!r}, "
+                                 f"not {camera!r}")
+    if image_size is not None and (not cfg.images or cfg.image_size != tuple(image_size)):
+        have = f"{cfg.image_size[1]}x{cfg.image_size[0]}" if cfg.images else "no images"
+        raise CheckpointMismatch(f"{path}: trained on images of {have}, not "
+                                 f"{image_size[1]}x{image_size[0]}")
     if scene_hash is not None and blob["scene_hash"] != scene_hash:
         raise CheckpointMismatch(f"{path}: trained on scene {blob['scene_hash']!r}, this is "
                                  f"scene {scene_hash!r}")

@@ -7,9 +7,13 @@ from typing import Any
 
 from realissim.protocol.limits import DOF
 
-REPRESENTATIONS = ("state",)  # image representations (static, wrist, real) are not built yet
+REPRESENTATIONS = ("state", "static", "wrist", "real")
+IMAGE_REPRS = ("static", "wrist", "real")
+# the camera an image representation sees unless told otherwise (pusht.yaml's names)
+DEFAULT_CAMERA = {"static": "top", "wrist": "wrist", "real": "front"}
 # fields that fix the checkpoint's tensor shapes or meaning: a resume or load must match them
-SHAPE_FIELDS = ("repr", "chunk", "horizon", "obs_dim", "channels", "cond_dim", "body")
+SHAPE_FIELDS = ("repr", "chunk", "horizon", "obs_dim", "channels", "cond_dim", "body",
+                "camera", "image_size", "vision_width", "vision_dim")
 
 
 @dataclass(frozen=True)
@@ -28,10 +32,30 @@ class PolicyConfig:
     ema_decay: float = 0.995
     flow_steps: int = 10  # Euler steps at inference
     seed: int = 0
+    # image representations only (ignored by ``state``)
+    camera: str = ""  # "" = DEFAULT_CAMERA[repr]
+    image_size: tuple[int, int] = (96, 96)  # (height, width) the encoder sees
+    vision_width: int = 64  # ResNet-18's first width (64 = torchvision's)
+    vision_dim: int = 64  # the image feature the denoiser is conditioned on
+    aug_shift: int = 4  # random-shift augmentation in pixels at training (0: none)
 
     def __post_init__(self) -> None:
         if self.repr not in REPRESENTATIONS:
             raise ValueError(f"repr {self.repr!r} is not one of {REPRESENTATIONS}")
+        if self.repr in IMAGE_REPRS:
+            if not self.camera:
+                object.__setattr__(self, "camera", DEFAULT_CAMERA[self.repr])
+        elif self.camera:
+            raise ValueError(f"repr 'state' sees no camera (got camera {self.camera!r})")
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        if len(self.image_size) != 2 or min(self.image_size) < 16 or max(self.image_size) > 512:
+            raise ValueError(f"image_size {self.image_size} must be (height, width), 16..512 px")
+        if self.vision_width < 16 or self.vision_width % 16 or self.vision_dim < 1:
+            raise ValueError(f"vision_width {self.vision_width} must be a multiple of 16 "
+                             f"(GroupNorm of channels // 16 groups), vision_dim >= 1")
+        if not 0 <= self.aug_shift < min(self.image_size) // 2:
+            raise ValueError(f"aug_shift {self.aug_shift} px must lie in [0, "
+                             f"{min(self.image_size) // 2})")
         if self.chunk < 4 or self.chunk % (2 ** (len(self.channels) - 1)):
             raise ValueError(f"chunk {self.chunk} must be >= 4 and divisible by "
                              f"{2 ** (len(self.channels) - 1)} (one halving per U-Net level)")
@@ -48,14 +72,25 @@ class PolicyConfig:
         return DOF + 1
 
     @property
+    def images(self) -> bool:
+        """True for the representations that see a camera."""
+        return self.repr in IMAGE_REPRS
+
+    @property
+    def lowdim(self) -> int:
+        """Width of the non-image observation: joints, q' (and the object pose for state)."""
+        return 2 * DOF if self.images else 2 * DOF + 3 + 4
+
+    @property
     def obs_dim(self) -> int:
-        """Current joints, the q' in force, object position and quaternion."""
-        return 2 * DOF + 3 + 4
+        """Width of what conditions the denoiser: the low-dim part (+ the image feature)."""
+        return self.lowdim + (self.vision_dim if self.images else 0)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (saved with the checkpoint)."""
         d = asdict(self)
         d["channels"] = list(self.channels)
+        d["image_size"] = list(self.image_size)
         return d
 
     @classmethod
@@ -68,9 +103,15 @@ class PolicyConfig:
         d = dict(d)
         if "channels" in d:
             d["channels"] = tuple(int(c) for c in d["channels"])
+        if "image_size" in d:
+            d["image_size"] = tuple(int(c) for c in d["image_size"])
         return cls(**d)
 
     def shape_signature(self) -> dict[str, Any]:
         """The fields a checkpoint must share with whoever loads it."""
         d = self.to_dict()
-        return {k: (d[k] if k in d else getattr(self, k)) for k in SHAPE_FIELDS}
+        sig = {k: (d[k] if k in d else getattr(self, k)) for k in SHAPE_FIELDS}
+        if not self.images:  # a state policy has no camera: its image knobs mean nothing
+            for k in ("camera", "image_size", "vision_width", "vision_dim"):
+                sig[k] = None
+        return sig

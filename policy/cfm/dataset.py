@@ -17,6 +17,7 @@ import numpy as np
 from realissim.protocol.limits import DOF
 
 from .config import PolicyConfig
+from .images import DemoImages
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,7 @@ class DemoArrays:
     success: bool | None = None
     scene_hash: str = ""
     name: str = ""
+    images: DemoImages | None = None  # image representations: what the camera saw per state
 
     def __post_init__(self) -> None:
         n = len(self.t)
@@ -49,6 +51,8 @@ class DemoArrays:
                 raise ValueError(f"{where}: {field} holds NaN or Inf")
         if np.any(np.diff(self.t) <= 0):
             raise ValueError(f"{where}: times must increase strictly")
+        if self.images is not None and len(self.images.index) != n:
+            raise ValueError(f"{where}: {len(self.images.index)} image indices for {n} states")
 
     def body_index(self, body: str) -> int:
         """Index of ``body`` in the demo's bodies, or a clear error."""
@@ -67,6 +71,8 @@ class ChunkDataset:
     actions: np.ndarray  # (N, chunk, 8): q' offsets from the q' in force, progress
     demo: np.ndarray  # (N,) index of the source demo
     scene_hash: str
+    images: np.ndarray | None = None  # (K, h, w, 3) uint8, image representations only
+    image_index: np.ndarray | None = None  # (N,) the image each pair sees
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -82,6 +88,11 @@ def observation(q: np.ndarray, q_des: np.ndarray, pos: np.ndarray, quat: np.ndar
                            np.asarray(pos, np.float64), quat], -1)
 
 
+def lowdim_observation(q: np.ndarray, q_des: np.ndarray) -> np.ndarray:
+    """(…, 14): joints and q' in force, the non-image part of an image representation."""
+    return np.concatenate([np.asarray(q, np.float64), np.asarray(q_des, np.float64)], -1)
+
+
 def _interp(t: np.ndarray, tq: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Linear interpolation of y (T, D) at times tq (...), held past both ends."""
     out = np.empty(tq.shape + (y.shape[1],))
@@ -92,8 +103,11 @@ def _interp(t: np.ndarray, tq: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def demo_chunks(demo: DemoArrays, cfg: PolicyConfig) -> tuple[np.ndarray, np.ndarray]:
     """Observations (T, obs_dim) and action chunks (T, chunk, 8) of one demo."""
-    i = demo.body_index(cfg.body)
-    obs = observation(demo.q, demo.q_des, demo.body_pos[:, i], demo.body_quat[:, i])
+    if cfg.images:
+        obs = lowdim_observation(demo.q, demo.q_des)
+    else:
+        i = demo.body_index(cfg.body)
+        obs = observation(demo.q, demo.q_des, demo.body_pos[:, i], demo.body_quat[:, i])
     t0, t1 = float(demo.t[0]), float(demo.t[-1])
     ts = demo.t[:, None] + (np.arange(cfg.chunk) + 1) * (cfg.horizon / cfg.chunk)
     q_future = _interp(demo.t, ts, demo.q_des)  # (T, m, 7)
@@ -109,11 +123,24 @@ def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig) -> ChunkDatase
     hashes = {d.scene_hash for d in demos}
     if len(hashes) != 1:
         raise ValueError(f"demos come from different scenes: {sorted(hashes)}")
-    obs, act, src = [], [], []
+    obs, act, src, imgs, iidx = [], [], [], [], []
+    base = 0
     for k, d in enumerate(demos):
         o, a = demo_chunks(d, cfg)
         obs.append(o)
         act.append(a)
         src.append(np.full(len(o), k))
+        if cfg.images:
+            if d.images is None:
+                raise ValueError(f"demo {d.name!r} has no images for representation "
+                                 f"{cfg.repr!r}")
+            if d.images.images.shape[1:3] != cfg.image_size:
+                raise ValueError(f"demo {d.name!r}: images of {d.images.images.shape[1:3]}, "
+                                 f"the policy wants {cfg.image_size}")
+            imgs.append(d.images.images)
+            iidx.append(d.images.index + base)
+            base += len(d.images.images)
+    images = np.concatenate(imgs) if cfg.images else None
+    index = np.concatenate(iidx) if cfg.images else None
     return ChunkDataset(np.concatenate(obs), np.concatenate(act), np.concatenate(src),
-                        hashes.pop())
+                        hashes.pop(), images, index)

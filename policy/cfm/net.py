@@ -70,6 +70,10 @@ class TemporalUNet(nn.Module):
         self.head = nn.Sequential(ConvBlock(channels[0], channels[0]),
                                   nn.Conv1d(channels[0], action_dim, 1))
 
+    def condition(self, obs: torch.Tensor, images: torch.Tensor | None = None) -> torch.Tensor:
+        """What ``forward`` is conditioned on: the (normalised) observation as it is."""
+        return obs
+
     def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         c = self.cond(torch.cat([obs, time_embedding(t, self.cond_dim)], -1))
         h = x.transpose(1, 2)  # convolve over the chunk's time axis

@@ -19,6 +19,7 @@ from .ema import EMA
 from .flow import cfm_loss
 from .normalize import Normalizer
 from .policy import make_net
+from .vision import random_shift
 
 CKPT_GLOB = "ckpt-*.pt"
 
@@ -66,6 +67,9 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
         raise ValueError("steps and ckpt_every must be >= 1")
     if len(data) == 0:
         raise ValueError("the dataset is empty")
+    if cfg.images != (data.images is not None):
+        raise ValueError(f"representation {cfg.repr!r} "
+                         f"{'needs' if cfg.images else 'takes no'} images in the dataset")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -97,6 +101,11 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     obs = torch.as_tensor(obs_norm.encode(data.obs), dtype=torch.float32, device=dev)
     act = torch.as_tensor(act_norm.encode(data.actions), dtype=torch.float32, device=dev)
     norm = {"obs": obs_norm.to_dict(), "act": act_norm.to_dict()}
+    images = image_index = None
+    if data.images is not None:
+        # uint8 on the device (a quarter of float32); each batch is converted there
+        images = torch.as_tensor(data.images, device=dev)
+        image_index = torch.as_tensor(data.image_index, device=dev)
     log_path = out / "loss.csv"
     _trim_log(log_path, step)
     log = open(log_path, "a", newline="")
@@ -108,9 +117,12 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     net.train()
     try:
         while step < steps:
-            idx = torch.randint(len(obs), (min(cfg.batch, len(obs)),), generator=gen)
-            loss = cfm_loss(net, act[idx.to(dev)], obs[idx.to(dev)],
-                            generator=gen if dev.type == "cpu" else None)
+            idx = torch.randint(len(obs), (min(cfg.batch, len(obs)),), generator=gen).to(dev)
+            img = None
+            if images is not None:
+                img = random_shift(images[image_index[idx]], cfg.aug_shift, gen)
+            cond = net.condition(obs[idx], img)
+            loss = cfm_loss(net, act[idx], cond, generator=gen if dev.type == "cpu" else None)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
