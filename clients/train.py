@@ -1,8 +1,12 @@
 """``realissim-train``: train a flow-matching policy on recorded twin demonstrations.
 
-    realissim-train --demos DIR --repr state --out RUN/ [--steps 20000] [--ckpt-every 1000]
+    realissim-train --demos DIR --repr state|static|wrist|real --out RUN/ [--steps 20000]
 
 Reads every ``*.mcap`` in DIR, builds chunks of the next second of q' (32 waypoints),
+conditioned on the joints and the representation: ``state`` (the object's pose),
+``static``/``wrist`` (a virtual camera's images, rendered from the recorded states by
+``twind render-demos`` in a subprocess and cached by demos, camera and size) or
+``real`` (the real camera frames recorded with the states);
 trains with a progress bar and writes RUN/ckpt-NNNNNNN.pt every K steps and
 RUN/loss.csv (RUN/loss.png with matplotlib). Rerunning with the same RUN resumes
 from its last checkpoint; one of another representation, scene or shape is refused.
@@ -11,10 +15,14 @@ from its last checkpoint; one of another representation, scene or shape is refus
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from realissim.policy.cfm import (
     CheckpointMismatch,
@@ -24,12 +32,34 @@ from realissim.policy.cfm import (
     train,
 )
 from realissim.policy.cfm.config import REPRESENTATIONS
+from realissim.policy.cfm.images import (
+    DemoImages,
+    default_cache_dir,
+    load_cache,
+    newest_at_or_before,
+    parse_size,
+    resize,
+)
 
 log = logging.getLogger("realissim.train")
 
 
-def load_demos(folder: str | Path, include_failed: bool = False) -> list[DemoArrays]:
-    """Every recording in ``folder`` as ``DemoArrays`` (failed ones skipped unless asked)."""
+def real_images(rec, camera: str, size: tuple[int, int]) -> DemoImages:
+    """A recording's frames of real camera ``camera`` at ``size``; each state sees the newest
+    frame not after it."""
+    frames = rec.frames.get(camera)
+    if frames is None or not len(frames):
+        raise ValueError(f"{rec.path.name}: no frames of camera {camera!r} (recorded: "
+                         f"{sorted(rec.frames) or 'none'}; record with frames, e.g. "
+                         f"`twind serve --record-frames`)")
+    imgs = np.stack([resize(frames.image(i), size) for i in range(len(frames))])
+    return DemoImages(imgs, newest_at_or_before(frames.t, rec.t))
+
+
+def load_demos(folder: str | Path, include_failed: bool = False, real_camera: str | None = None,
+               size: tuple[int, int] = (96, 96)) -> list[DemoArrays]:
+    """Every recording in ``folder`` as ``DemoArrays`` (failed ones skipped unless asked);
+    with ``real_camera``, each with that camera's recorded frames."""
     from realissim.protocol.recording import load_folder
 
     demos = []
@@ -44,8 +74,38 @@ def load_demos(folder: str | Path, include_failed: bool = False) -> list[DemoArr
                                 body_names=tuple(rec.body_names), body_pos=rec.body_pos,
                                 body_quat=rec.body_quat, commands=len(rec.commands),
                                 success=rec.success, scene_hash=rec.scene_hash,
-                                name=rec.path.name))
+                                name=rec.path.name,
+                                images=real_images(rec, real_camera, size)
+                                if real_camera else None))
     return demos
+
+
+def rendered_images(folder: str | Path, camera: str, size: tuple[int, int],
+                    cache_dir: str | Path | None = None, device: str = "cpu"
+                    ) -> dict[str, DemoImages]:
+    """The twin's renders of every demo in ``folder`` (by file name), from its cache or made
+    by ``twind render-demos`` in a subprocess (clients do not import the twin)."""
+    cmd = [sys.executable, "-m", "realissim.twind.cli", "render-demos", "--demos", str(folder),
+           "--camera", camera, "--size", f"{size[1]}x{size[0]}",
+           "--cache-dir", str(cache_dir or default_cache_dir()), "--device", device]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        tail = "\n".join(r.stderr.strip().splitlines()[-5:])
+        raise ValueError(f"twind render-demos failed ({r.returncode}): {tail}")
+    path = json.loads(r.stdout.strip().splitlines()[-1])["cache"]
+    meta, images = load_cache(path)
+    if meta.get("camera") != camera or tuple(meta.get("size", ())) != tuple(size):
+        raise ValueError(f"{path}: renders of {meta.get('camera')!r} at {meta.get('size')}, "
+                         f"not {camera!r} at {list(size)}")
+    return images
+
+
+def with_images(demos: list[DemoArrays], images: dict[str, DemoImages]) -> list[DemoArrays]:
+    """``demos`` with their images attached by recording name."""
+    missing = [d.name for d in demos if d.name not in images]
+    if missing:
+        raise ValueError(f"no renders for {missing}")
+    return [dataclasses.replace(d, images=images[d.name]) for d in demos]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,6 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flow-steps", type=int, default=d.flow_steps,
                    help="Euler steps at inference (saved with the policy)")
     p.add_argument("--body", default=d.body, help="the object the state representation sees")
+    p.add_argument("--camera", default="", help="the image representations' camera "
+                   "(default: top for static, wrist for wrist, front for real)")
+    p.add_argument("--image-size", default="96x96", help="WIDTHxHEIGHT the encoder sees")
+    p.add_argument("--vision-width", type=int, default=d.vision_width,
+                   help="ResNet-18's first width (64 as torchvision; 16 for tiny tests)")
+    p.add_argument("--cache-dir", default=None, help="where demo renders are cached "
+                   f"(default {default_cache_dir()})")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
     p.add_argument("--include-failed", action="store_true",
@@ -82,9 +149,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        img = dict(camera=args.camera, image_size=parse_size(args.image_size),
+                   vision_width=args.vision_width) if args.repr != "state" else {}
         cfg = PolicyConfig(repr=args.repr, body=args.body, batch=args.batch, lr=args.lr,
                            channels=tuple(int(c) for c in args.channels.split(",")),
-                           cond_dim=args.cond_dim, flow_steps=args.flow_steps, seed=args.seed)
+                           cond_dim=args.cond_dim, flow_steps=args.flow_steps, seed=args.seed,
+                           **img)
     except ValueError as e:
         print(f"realissim-train: {e}", file=sys.stderr)
         return 2
@@ -93,9 +163,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"realissim-train: {out} already holds checkpoints (--no-resume)", file=sys.stderr)
         return 2
     try:
-        demos = load_demos(args.demos, args.include_failed)
+        demos = load_demos(args.demos, args.include_failed,
+                           cfg.camera if cfg.repr == "real" else None, cfg.image_size)
         if not demos:
             raise ValueError(f"{args.demos}: no usable demonstrations")
+        if cfg.repr in ("static", "wrist"):
+            demos = with_images(demos, rendered_images(args.demos, cfg.camera, cfg.image_size,
+                                                       args.cache_dir, args.device
+                                                       if args.device.startswith("cuda")
+                                                       else "cpu"))
         data = build_dataset(demos, cfg)
         log.info("%d demos, %d chunks, scene %s", len(demos), len(data), data.scene_hash)
         res = train(cfg, data, out, args.steps, args.ckpt_every, args.device,

@@ -223,9 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "arguments (see realissim-demo --help)")
     dm.set_defaults(fn=cmd_demo)
 
-    from . import eval_cli
+    from . import eval_cli, render_demos
 
     eval_cli.add_parser(sub)
+    render_demos.add_parser(sub)
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.set_defaults(fn=cmd_scenes)
