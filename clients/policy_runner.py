@@ -2,13 +2,16 @@
 
     realissim-policy --connect tcp/127.0.0.1:7447 --checkpoint RUN/ckpt-0020000.pt
 
-Subscribes to ``state``; a worker thread samples a chunk (1 s of q') from the newest
-state and publishes it on ``cmd/trajectory`` every replanning period (default 0.5 s of
-sim time), so the next chunk is ready while the current one still runs and the robot
+Subscribes to ``state`` (and, for an image policy, to the twin's ``render/<cam>`` of
+its virtual camera, or to the real ``camera/<cam>/rgb`` for ``real``); a worker thread
+samples a chunk (1 s of q') from the newest state (and the newest image) and
+publishes it on ``cmd/trajectory`` every replanning period (default 0.5 s of sim
+time), so the next chunk is ready while the current one still runs and the robot
 never waits. Stops when the twin's progress passes the threshold (0.9), on SIGINT,
 or when the twin goes away (no state for ``--twin-timeout`` s); reports on ``events``.
 Exit status: 0 progress reached or SIGINT, 1 twin gone / timeout / error, 2 bad
-arguments or checkpoint, 3 a checkpoint of another scene than the twin's.
+arguments or checkpoint, 3 a checkpoint of another scene than the twin's (or of a
+camera the twin does not have).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import torch
 from realissim.policy.cfm import CheckpointMismatch, Policy
 from realissim.protocol.codec import decode
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import Event, ProtocolError, State, Trajectory
+from realissim.protocol.messages import CameraFrame, Event, ProtocolError, State, Trajectory
 from realissim.protocol.session import add_session_args, session_from_args
 
 log = logging.getLogger("realissim.policy")
@@ -46,6 +49,7 @@ class RunnerConfig:
     flow_steps: int | None = None  # None: the checkpoint's
     seed: int = 0
     tick_dt: float = 1.0 / 60.0  # the twin's period, to skip waypoints already due
+    image_timeout_s: float = 10.0  # image policies: wall time to wait for the first image
 
     def __post_init__(self) -> None:
         if not 0 < self.period_s:
@@ -81,6 +85,19 @@ class PolicyRunner:
         # ids unique to this run, so a chunk another runner left in the twin is not ours
         self.id_prefix = f"{ID_PREFIX}-{uuid.uuid4().hex[:8]}"
         self._sent_ids: set[str] = set()
+        self._image: np.ndarray | None = None
+        self.image_key = image_key(keys, policy.cfg.repr, policy.cfg.camera) \
+            if policy.cfg.images else None
+
+    def _on_image(self, sample) -> None:
+        try:
+            img = CameraFrame.decode(sample.payload.to_bytes()).image()
+        except ProtocolError as e:
+            log.warning("ignoring a bad image: %s", e)
+            return
+        with self._cond:
+            self._image = img
+            self._cond.notify_all()
 
     def _on_state(self, sample) -> None:
         try:
@@ -117,10 +134,18 @@ class PolicyRunner:
                 self._cond.wait(min(left, 0.05))
         return None
 
-    def chunk(self, s: State) -> np.ndarray:
-        """Waypoints (m, 8) for state ``s``, clipped to the Franka limits."""
-        b = s.bodies.names.index(self.policy.cfg.body)
+    def chunk(self, s: State) -> np.ndarray | None:
+        """Waypoints (m, 8) for state ``s`` (and the newest image), clipped to the Franka
+        limits; None while an image policy has seen no image yet."""
         seed = int(self._rng.integers(2**31))
+        if self.image_key is not None:
+            with self._cond:
+                img = self._image
+            if img is None:
+                return None
+            return self.policy.act(s.q, s.q_des, seed=seed, steps=self.cfg.flow_steps,
+                                   image=img)
+        b = s.bodies.names.index(self.policy.cfg.body)
         return self.policy.act(s.q, s.q_des, s.bodies.pos[b], s.bodies.quat[b], seed=seed,
                                steps=self.cfg.flow_steps)
 
@@ -129,6 +154,8 @@ class PolicyRunner:
         cfg, res = self.cfg, self.result
         self._t_start = time.monotonic()
         sub = self.session.declare_subscriber(self.keys.state, self._on_state)
+        isub = (self.session.declare_subscriber(self.image_key, self._on_image)
+                if self.image_key is not None else None)
         pub = self.session.declare_publisher(self.keys.cmd_trajectory)
         ev = self.session.declare_publisher(self.keys.events)
         worker = threading.Thread(target=self._loop, args=(pub, ev), name="policy", daemon=True)
@@ -145,6 +172,8 @@ class PolicyRunner:
             self._event(ev, "policy", f"policy runner stopped: {res.reason}",
                         chunks=res.chunks, progress=res.progress)
             sub.undeclare()
+            if isub is not None:
+                isub.undeclare()
             pub.undeclare()
             ev.undeclare()
         return res
@@ -174,6 +203,11 @@ class PolicyRunner:
                     continue
                 t0 = time.perf_counter()
                 w = self.chunk(s)
+                if w is None:  # an image policy before its first image
+                    if time.monotonic() - self._t_start > cfg.image_timeout_s:
+                        res.reason = f"no images on {self.image_key}"
+                        return
+                    continue
                 # the twin went on while we sampled: drop the waypoints already due
                 with self._cond:
                     now_seq = self._state.seq if self._state is not None else s.seq
@@ -198,13 +232,37 @@ class PolicyRunner:
             self._event(ev, "error", f"policy runner failed: {e}", level="error")
 
 
-def twin_scene_hash(session, keys: Keys, timeout: float = 5.0) -> str | None:
-    """The running twin's scene hash from its ``scene`` queryable (None if it does not answer)."""
+def image_key(keys: Keys, repr: str, camera: str) -> str:
+    """Where an image policy's images come from: the twin's render, or the real camera."""
+    return keys.camera_rgb(camera) if repr == "real" else keys.render(camera)
+
+
+def twin_scene(session, keys: Keys, timeout: float = 5.0) -> dict | None:
+    """The running twin's scene description from its ``scene`` queryable (None: no answer)."""
     for r in session.get(keys.scene, timeout=timeout):
         if r.ok is not None:
             ans = decode(r.ok.payload.to_bytes())
             if isinstance(ans, dict) and ans.get("ok", True):
-                return str(ans.get("hash", "")) or None
+                return ans
+    return None
+
+
+def twin_scene_hash(session, keys: Keys, timeout: float = 5.0) -> str | None:
+    """The running twin's scene hash from its ``scene`` queryable (None if it does not answer)."""
+    ans = twin_scene(session, keys, timeout)
+    return (str(ans.get("hash", "")) or None) if ans is not None else None
+
+
+def camera_problem(scene: dict, repr: str, camera: str) -> str | None:
+    """Why the twin's scene cannot feed an image policy of ``repr`` on ``camera`` (None: it can)."""
+    cams = {str(c.get("name")): c for c in scene.get("cameras", []) if isinstance(c, dict)}
+    if camera not in cams:
+        return f"the twin's scene has no camera {camera!r} (cameras: {sorted(cams)})"
+    real = bool(cams[camera].get("real"))
+    if repr == "real" and not real:
+        return f"camera {camera!r} is virtual, a 'real' policy needs a real camera"
+    if repr != "real" and real:
+        return f"camera {camera!r} is a real camera; a {repr!r} policy sees the twin's render"
     return None
 
 
@@ -227,6 +285,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Euler steps per chunk (default: the checkpoint's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--raw", action="store_true", help="use the raw weights, not the EMA")
+    p.add_argument("--repr", default=None, help="refuse a checkpoint of another representation")
+    p.add_argument("--camera", default=None, help="refuse a checkpoint of another camera")
+    p.add_argument("--image-size", default=None, metavar="WxH",
+                   help="refuse a checkpoint of another image size")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: a batch of one gains nothing from more, "
                    "and they would compete with a twin on the same machine)")
@@ -242,7 +304,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = RunnerConfig(args.period, args.stop_progress, args.twin_timeout, args.max_s,
                            args.flow_steps, args.seed)
-        policy = Policy.from_checkpoint(args.checkpoint, args.device, ema=not args.raw)
+        size = None
+        if args.image_size:
+            from realissim.policy.cfm.images import parse_size
+
+            size = parse_size(args.image_size)
+        policy = Policy.from_checkpoint(args.checkpoint, args.device, ema=not args.raw,
+                                        repr=args.repr, camera=args.camera, image_size=size)
     except (ValueError, OSError, CheckpointMismatch) as e:
         print(f"realissim-policy: {e}", file=sys.stderr)
         return 2
@@ -253,10 +321,16 @@ def main(argv: list[str] | None = None) -> int:
     keys = Keys(args.twin)
     session = session_from_args(args)
     try:
-        have = twin_scene_hash(session, keys)
+        scene = twin_scene(session, keys)
+        have = (str(scene.get("hash", "")) or None) if scene is not None else None
         if have is not None and policy.scene_hash and have != policy.scene_hash:
             print(f"realissim-policy: {args.checkpoint} was trained on scene "
                   f"{policy.scene_hash}, the twin runs {have}", file=sys.stderr)
+            return 3
+        why = (camera_problem(scene, policy.cfg.repr, policy.cfg.camera)
+               if scene is not None and policy.cfg.images else None)
+        if why is not None:
+            print(f"realissim-policy: {args.checkpoint}: {why}", file=sys.stderr)
             return 3
         runner = PolicyRunner(session, keys, policy, cfg)
         prev = signal.signal(signal.SIGINT, lambda *_: runner.stop())
