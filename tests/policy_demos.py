@@ -3,7 +3,7 @@ in-process (no Zenoh) and a real ``Recorder`` writes each episode to an MCAP fil
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +20,13 @@ from realissim.twind.twin import Twin
 
 def record_expert_demo(scene: Scene, start: Sequence[float], path: Path, seed: int = 0,
                        max_sim_s: float = 8.0, period: int = 2, m: int = 2,
-                       body: str = "tblock") -> bool:
+                       body: str = "tblock",
+                       on_state: Callable[[Recorder, object], None] | None = None) -> bool:
     """One expert episode from block pose (x, y, yaw) recorded to ``path``; True on success.
 
     The same loop as ``run_expert_offline``: a command of ``m`` waypoints every
     ``period`` ticks, success once the block has been within tolerance for settle_s.
+    ``on_state(recorder, state)`` runs after each state is written (e.g. to add frames).
     """
     twin = Twin(scene, mode="offline")
     z0 = float(scene.body(body).init.pos[2])
@@ -39,6 +41,8 @@ def record_expert_demo(scene: Scene, start: Sequence[float], path: Path, seed: i
     while True:
         st = out.state
         rec.write_state(st)
+        if on_state is not None:
+            on_state(rec, st)
         pose = body_pose(st, body)
         if expert.within(pose) and expert.tip_clearance(st.ee_pos[:2], pose) > 0.002:
             held_since = st.sim_time if held_since is None else held_since
@@ -60,12 +64,14 @@ def record_expert_demo(scene: Scene, start: Sequence[float], path: Path, seed: i
 
 
 def record_expert_demos(scene: Scene, starts: Sequence[Sequence[float]], folder: Path,
-                        max_sim_s: float = 8.0) -> list[Path]:
+                        max_sim_s: float = 8.0,
+                        on_state: Callable[[Recorder, object], None] | None = None
+                        ) -> list[Path]:
     """One recording per start pose, ``demo-NNN.mcap`` in ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for k, s in enumerate(starts):
         p = folder / f"demo-{k:03d}.mcap"
-        record_expert_demo(scene, s, p, seed=k, max_sim_s=max_sim_s)
+        record_expert_demo(scene, s, p, seed=k, max_sim_s=max_sim_s, on_state=on_state)
         paths.append(p)
     return paths

@@ -7,6 +7,12 @@ policy's own progress passes ``stop_progress``, or at ``max_sim_s``. Outcomes ar
 scored two ways (the paper's): the policy's progress and the ground truth (block
 within ``pos_tol``/``yaw_tol`` of its goal). States where an episode got stuck are
 kept as exact world states, to be saved as start states of later runs.
+
+Image policies (a ``camera`` attribute, e.g. ``CFMBatchPolicy`` of a wrist or static
+checkpoint) get that camera's view of every world from one multi-world rasterizer call
+per decision (``batch_views.BatchCameraRenderer``: the daemon's Gaussians and
+rasterizer); all worlds of the batch are rendered, active or not, so the call keeps
+one shape.
 """
 
 from __future__ import annotations
@@ -163,6 +169,7 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
     outcomes: list[Outcome] = []
     failures, failure_info = [], []
     bar = _Progress(len(episodes), progress)
+    renderers: dict[int, object] = {}  # image policies: one renderer per batch size
     t_wall = time.perf_counter()
     world_ticks = 0
     sim_s = 0.0
@@ -185,6 +192,7 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
         max_prog = np.zeros(n)
         stuck = np.zeros(n, bool)
         ended = [None] * n
+        renderer = _renderer(model, policy, n, renderers)
         pts = st.traj.at(st.times())  # the q' in force before the first tick
         obs = st.observe()
         for tick in range(ticks_max + 1):
@@ -226,7 +234,7 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
             if not active.any():
                 break
             if tick % max(1, policy.period) == 0:
-                _ask(model, policy, st, obs, pts, active)
+                _ask(model, policy, st, obs, pts, active, renderer)
             pts = step(model, st, Control())
             obs = st.observe()
             world_ticks += n
@@ -237,12 +245,30 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
                       failures, failure_info)
 
 
-def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray) -> None:
+def _renderer(model: TwinModel, policy: Policy, n: int, cache: dict):
+    """The batched renderer of an image policy's camera for ``n`` worlds (None: no images)."""
+    cam = getattr(policy, "camera", None)
+    if not cam:
+        return None
+    if n not in cache:
+        from .batch_views import BatchCameraRenderer, find_camera
+
+        cache[n] = BatchCameraRenderer(model.scene, model.mjm, model.idx,
+                                       find_camera(model.scene, cam), n, model.device)
+    return cache[n]
+
+
+def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray,
+         renderer=None) -> None:
     """One policy call for every active world; its chunks start now."""
     batched = getattr(policy, "act_batch", None)
     if batched is not None:
         # array policies (e.g. a network over all worlds) skip the per-world messages
-        worlds, waypoints, horizon = batched(obs, pts, active)
+        if renderer is not None:
+            images = renderer.render(obs.link_pos, obs.link_quat)
+            worlds, waypoints, horizon = batched(obs, pts, active, images=images)
+        else:
+            worlds, waypoints, horizon = batched(obs, pts, active)
         if len(worlds):
             st.traj.start_many(np.asarray(worlds), np.asarray(waypoints), float(horizon),
                                st.times()[np.asarray(worlds)], "policy")

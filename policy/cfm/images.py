@@ -43,7 +43,7 @@ def resize(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if a.shape[-3:-1] == (h, w):
         return a
     lead = a.shape[:-3]
-    x = torch.from_numpy(np.ascontiguousarray(a.reshape(-1, *a.shape[-3:]))).permute(0, 3, 1, 2)
+    x = torch.tensor(a.reshape(-1, *a.shape[-3:])).permute(0, 3, 1, 2)  # a copy: a may be read-only
     y = F.interpolate(x.float(), size=(h, w), mode="bilinear", antialias=True,
                       align_corners=False)
     out = y.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
