@@ -9,6 +9,13 @@
 Networks: ``small`` is the test/CI size (32,64 / cond 64), ``default`` the
 ``realissim-train`` default (64,128 / cond 128).
 
+Representations (``--reprs``): ``state`` conditions on the object pose; ``static``,
+``wrist`` and ``real`` on a ``--image-size`` image through the ResNet-18 encoder
+(``--vision-width`` 64 is torchvision's; the three differ only in which camera feeds
+it, so their numbers agree within noise). Image latency includes resizing a
+native-size frame (``--frame``, the wrist camera's 160x120) to the encoder's size,
+as the runner does; it excludes the render (bench_render.py) and the transport.
+
     python bench/bench_policy.py --device cpu
     python bench/bench_policy.py --device cuda --reps 200 --train-steps 300
 """
@@ -27,6 +34,7 @@ import numpy as np
 import torch
 
 from realissim.policy.cfm import ChunkDataset, Policy, PolicyConfig, train
+from realissim.policy.cfm.images import parse_size
 from realissim.policy.cfm.normalize import Normalizer
 from realissim.policy.cfm.policy import make_net
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
@@ -42,7 +50,12 @@ def synthetic(cfg: PolicyConfig, n: int, seed: int = 0) -> ChunkDataset:
     obs = np.concatenate([q, q + 0.01, rng.uniform(0.3, 0.7, (n, 3)), quat], 1)
     act = np.concatenate([rng.normal(0, 0.05, (n, cfg.chunk, DOF)),
                           rng.uniform(0, 1, (n, cfg.chunk, 1))], 2)
-    return ChunkDataset(obs, act, np.zeros(n, int), "bench")
+    if not cfg.images:
+        return ChunkDataset(obs, act, np.zeros(n, int), "bench")
+    k = max(1, n // 6)  # renders at 10 Hz beside 60 Hz states
+    imgs = rng.integers(0, 256, (k, *cfg.image_size, 3), dtype=np.uint8)
+    return ChunkDataset(obs[:, :2 * DOF], act, np.zeros(n, int), "bench", imgs,
+                        np.arange(n) * k // n)
 
 
 def sync(dev: str) -> None:
@@ -50,18 +63,24 @@ def sync(dev: str) -> None:
         torch.cuda.synchronize()
 
 
-def bench_inference(cfg: PolicyConfig, dev: str, steps: int, reps: int) -> dict:
+def bench_inference(cfg: PolicyConfig, dev: str, steps: int, reps: int,
+                    frame: tuple[int, int] = (120, 160)) -> dict:
     data = synthetic(cfg, 256)
     pol = Policy(cfg, make_net(cfg), Normalizer.fit(data.obs), Normalizer.fit(data.actions), dev)
     q = data.obs[0, :DOF]
-    qd, pos, quat = data.obs[0, DOF:2 * DOF], data.obs[0, 14:17], data.obs[0, 17:]
+    qd = data.obs[0, DOF:2 * DOF]
+    pos = quat = img = None
+    if cfg.images:
+        img = np.random.default_rng(0).integers(0, 256, (*frame, 3), dtype=np.uint8)
+    else:
+        pos, quat = data.obs[0, 14:17], data.obs[0, 17:]
     for _ in range(5):
-        pol.act(q, qd, pos, quat, seed=0, steps=steps)
+        pol.act(q, qd, pos, quat, seed=0, steps=steps, image=img)
     ts = []
     for k in range(reps):
         sync(dev)
         t0 = time.perf_counter()
-        pol.act(q, qd, pos, quat, seed=k, steps=steps)
+        pol.act(q, qd, pos, quat, seed=k, steps=steps, image=img)
         sync(dev)
         ts.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(ts)), "p90_ms": float(np.percentile(ts, 90))}
@@ -81,6 +100,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--nets", default="small,default")
+    p.add_argument("--reprs", default="state,wrist", help="state,static,wrist,real")
+    p.add_argument("--image-size", default="96x96", help="WxH the encoder sees")
+    p.add_argument("--vision-width", type=int, default=64, help="ResNet-18 first width")
+    p.add_argument("--frame", default="160x120", help="WxH of the camera frame (resized)")
+    p.add_argument("--image-train-steps", type=int, default=None,
+                   help="training steps timed for image reprs (default --train-steps)")
     p.add_argument("--flow-steps", default="1,4,10")
     p.add_argument("--reps", type=int, default=50)
     p.add_argument("--train-steps", type=int, default=60)
@@ -92,25 +117,34 @@ def main() -> None:
     if a.threads:
         torch.set_num_threads(a.threads)
     rows = []
-    for name in a.nets.split(","):
-        cfg = PolicyConfig(batch=a.batch, **NETS[name])
-        n_par = sum(x.numel() for x in make_net(cfg).parameters())
-        lat = {s: bench_inference(cfg, a.device, int(s), a.reps) for s in a.flow_steps.split(",")}
-        sps = bench_train(cfg, a.device, a.train_steps, a.samples)
-        rows.append({"net": name, "params": n_par, "latency": lat, "train_steps_s": sps,
-                     "batch": a.batch})
+    img = dict(image_size=parse_size(a.image_size), vision_width=a.vision_width)
+    for repr in a.reprs.split(","):
+        for name in a.nets.split(","):
+            cfg = PolicyConfig(repr=repr, batch=a.batch, **NETS[name],
+                               **(img if repr != "state" else {}))
+            n_par = sum(x.numel() for x in make_net(cfg).parameters())
+            lat = {s: bench_inference(cfg, a.device, int(s), a.reps, parse_size(a.frame))
+                   for s in a.flow_steps.split(",")}
+            n_train = a.image_train_steps if cfg.images and a.image_train_steps else \
+                a.train_steps
+            sps = bench_train(cfg, a.device, n_train, a.samples)
+            rows.append({"repr": repr, "net": name, "params": n_par, "latency": lat,
+                         "train_steps_s": sps, "batch": a.batch,
+                         "image_size": list(cfg.image_size) if cfg.images else None})
     dev = (torch.cuda.get_device_name() if a.device.startswith("cuda")
            else f"{platform.machine()}, {os.cpu_count()} cores")
     print(f"device {a.device} ({dev}), torch {torch.__version__}, "
-          f"threads {torch.get_num_threads()}, chunk 32x8, batch-1 inference")
+          f"threads {torch.get_num_threads()}, chunk 32x8, batch-1 inference, images "
+          f"{a.image_size} (ResNet-18 width {a.vision_width}) from {a.frame} frames")
     steps = a.flow_steps.split(",")
-    head = "| net | params | " + " | ".join(f"{s} steps ms (p90)" for s in steps)
+    head = "| repr | net | params | " + " | ".join(f"{s} steps ms (p90)" for s in steps)
     print(head + f" | train steps/s (batch {a.batch}) |")
-    print("|" + "---|" * (3 + len(steps)))
+    print("|" + "---|" * (4 + len(steps)))
     for r in rows:
         cells = " | ".join(f"{r['latency'][s]['median_ms']:.2f} ({r['latency'][s]['p90_ms']:.2f})"
                            for s in steps)
-        print(f"| {r['net']} | {r['params'] / 1e6:.2f} M | {cells} | {r['train_steps_s']:.1f} |")
+        print(f"| {r['repr']} | {r['net']} | {r['params'] / 1e6:.2f} M | {cells} | "
+              f"{r['train_steps_s']:.2f} |")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": a.device, "device_name": dev, "torch": torch.__version__,

@@ -22,17 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from realissim.policy.cfm.images import (
-    DemoImages,
-    cache_path,
-    default_cache_dir,
-    demos_hash,
-    load_cache,
-    newest_at_or_before,
-    parse_size,
-    resize,
-    save_cache,
-)
+# realissim.policy.cfm (and torch) load only when the subcommand runs: `twind serve`
+# builds the same parser and must not pay for them
 
 
 def render_phase(scene, name: str) -> tuple[int, int]:
@@ -48,8 +39,11 @@ def render_phase(scene, name: str) -> tuple[int, int]:
 
 
 def render_recording(rec, camera: str, size: tuple[int, int], device: str = "cpu",
-                     batch: int = 16, model=None, renderer=None) -> DemoImages:
-    """The images of camera ``camera`` a recording's states would have shown, at ``size``."""
+                     batch: int = 16, model=None, renderer=None):
+    """The images (``DemoImages``) of camera ``camera`` a recording's states would have
+    shown, at ``size``."""
+    from realissim.policy.cfm.images import DemoImages, newest_at_or_before, resize
+
     from .batch_views import BatchCameraRenderer, find_camera
     from .core import build, make_state
     from .scene import parse_scene
@@ -81,6 +75,13 @@ def render_demos(folder: str | Path, camera: str, size: tuple[int, int],
                  cache_dir: str | Path | None = None, device: str = "cpu", batch: int = 16,
                  log=None) -> tuple[Path, bool]:
     """Render (or find cached) every recording in ``folder``; (cache file, was cached)."""
+    from realissim.policy.cfm.images import (
+        cache_path,
+        default_cache_dir,
+        demos_hash,
+        load_cache,
+        save_cache,
+    )
     from realissim.protocol.recording import load_recording
 
     from .batch_views import BatchCameraRenderer, find_camera
@@ -127,7 +128,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     r.add_argument("--camera", required=True, help="a camera of the recordings' scene")
     r.add_argument("--size", default="96x96", help="WIDTHxHEIGHT the policy sees (96x96)")
     r.add_argument("--cache-dir", default=None,
-                   help=f"where the cache lives (default {default_cache_dir()})")
+                   help="where the cache lives (default $XDG_CACHE_HOME/realissim)")
     r.add_argument("--device", default="cpu", help="warp device of the rasterizer")
     r.add_argument("--batch", type=int, default=16, help="states per rasterizer call")
     r.set_defaults(fn=cmd_render_demos)
@@ -136,6 +137,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def cmd_render_demos(args) -> int:
     """Print {"cache": path, "cached": bool} as JSON on stdout."""
+    from realissim.policy.cfm.images import parse_size
+
     from .scene import SceneError
 
     try:
