@@ -22,6 +22,7 @@ from realissim.protocol.strict import Fields
 from .optics import scale_intrinsics
 
 DEFAULT_CONFIG = "pusht_lab.yaml"
+RENDERERS = ("opengl", "warp")
 
 
 class LabConfigError(ValueError):
@@ -113,12 +114,15 @@ class LightCfg:
 
 @dataclass(frozen=True)
 class RenderCfg:
-    """Renderer settings."""
+    """Renderer settings (shadow_size and msaa: OpenGL; device and supersample: warp)."""
 
     fps: float = 30.0
     shadows: bool = True
     shadow_size: int = 2048
     msaa: int = 4
+    backend: str = "opengl"
+    device: str = "auto"  # warp: auto (CUDA if present), cpu, cuda or cuda:N
+    supersample: int = 1  # warp: samples per pixel per axis (2: 4 rays a pixel)
 
 
 @dataclass(frozen=True)
@@ -186,8 +190,9 @@ class LabConfig:
 
     def with_overrides(self, *, width: int | None = None, height: int | None = None,
                        fps: float | None = None, cameras: list[str] | None = None,
-                       shadows: bool | None = None, **gap: Any) -> LabConfig:
-        """A copy with render size/rate, camera subset and gap knobs replaced (None = keep)."""
+                       shadows: bool | None = None, renderer: str | None = None,
+                       render_device: str | None = None, **gap: Any) -> LabConfig:
+        """A copy with render settings, camera subset and gap knobs replaced (None = keep)."""
         cams = self.cameras
         if cameras is not None:
             cams = tuple(self.camera(n) for n in cameras)
@@ -205,6 +210,10 @@ class LabConfig:
             render = replace(render, fps=float(fps))
         if shadows is not None:
             render = replace(render, shadows=bool(shadows))
+        if renderer is not None:
+            render = replace(render, backend=_check_backend(renderer, "renderer"))
+        if render_device is not None:
+            render = replace(render, device=_check_device(render_device, "render device"))
         g = {k: v for k, v in gap.items() if v is not None}
         unknown = set(g) - set(GapCfg.__dataclass_fields__)
         if unknown:
@@ -252,6 +261,20 @@ def _camera(f: Fields) -> CameraCal:
     T = _rotation_ok(f.vec("T_world_cam", (4, 4)), f"{f.path}.T_world_cam")
     f.done()
     return CameraCal(name, w, h, K, T)
+
+
+def _check_backend(v: Any, where: str) -> str:
+    if v not in RENDERERS:
+        raise LabConfigError(f"{where}: must be one of {list(RENDERERS)}, got {v!r}")
+    return v
+
+
+def _check_device(v: Any, where: str) -> str:
+    ok = isinstance(v, str) and (v in ("auto", "cpu", "cuda")
+                                 or (v.startswith("cuda:") and v[5:].isdigit()))
+    if not ok:
+        raise LabConfigError(f"{where}: must be auto, cpu, cuda or cuda:N, got {v!r}")
+    return v
 
 
 def _check_gap(g: GapCfg) -> GapCfg:
@@ -351,7 +374,10 @@ def parse_config(text: str, source: str = "lab config") -> LabConfig:
     render = RenderCfg(fps=rd.num("fps", 30.0, above=0, hi=1000),
                        shadows=rd.bool("shadows", True),
                        shadow_size=rd.int("shadow_size", 2048, lo=64),
-                       msaa=rd.int("msaa", 4, lo=0))
+                       msaa=rd.int("msaa", 4, lo=0),
+                       backend=rd.str("backend", "opengl", choices=RENDERERS),
+                       device=_check_device(rd.str("device", "auto"), "render.device"),
+                       supersample=rd.int("supersample", 1, lo=1, hi=4))
     rd.done()
 
     raw_cams = top.get("cameras")

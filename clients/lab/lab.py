@@ -103,11 +103,11 @@ class Lab:
 
     @property
     def renderer(self):
-        """The lazily created LabRenderer (EGL context of the calling thread)."""
+        """The lazily created renderer of ``cfg.render.backend`` (OpenGL: the calling thread's)."""
         if self._renderer is None:
-            from .render import LabRenderer
+            from .render import make_renderer
 
-            self._renderer = LabRenderer(self.world.model, self.cfg.cameras)
+            self._renderer = make_renderer(self.world.model, self.cfg.cameras, self.cfg.render)
         return self._renderer
 
     def render(self, name: str) -> np.ndarray:
@@ -117,8 +117,8 @@ class Lab:
 
     def render_all(self) -> dict[str, np.ndarray]:
         """One image per real camera, all of the same instant."""
-        view = self._view_now()
-        return {c: self.sensor.expose(self.renderer.render(view, c)) for c in self.camera_names}
+        imgs = self.renderer.render_all(self._view_now())
+        return {c: self.sensor.expose(imgs[c]) for c in self.camera_names}
 
     def close(self) -> None:
         """Free the renderer (call from the thread that rendered)."""

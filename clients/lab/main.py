@@ -35,6 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default=None,
                    help="comma-separated subset of the configured cameras")
     p.add_argument("--no-shadows", action="store_true", help="render without shadows (faster)")
+    p.add_argument("--renderer", choices=("opengl", "warp"), default=None,
+                   help="camera renderer: MuJoCo's OpenGL (EGL) or mujoco-warp's ray tracer, "
+                   "which needs no OpenGL (default from config: opengl)")
+    p.add_argument("--render-device", default=None,
+                   help="warp renderer's device: auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--duration", type=float, default=0.0,
                    help="exit after this many wall seconds (0: run until signalled)")
     g = p.add_argument_group("sim-to-real gap")
@@ -63,6 +68,7 @@ def config_from_args(args: argparse.Namespace):
         return cfg.with_overrides(
             width=args.width, height=args.height, fps=args.fps, cameras=cams,
             shadows=False if args.no_shadows else None,
+            renderer=args.renderer, render_device=args.render_device,
             block_offset=tuple(args.block_offset) if args.block_offset else None,
             friction_scale=args.friction_scale, mass_scale=args.mass_scale,
             pixel_noise=args.pixel_noise, frame_latency=args.frame_latency,
@@ -101,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         node = LabNode(session, cfg, twin=args.twin, ident=args.id, lockstep=args.lockstep)
-        log.info("lab up: twin %r, %s, cameras %s", args.twin,
-                 "lockstep" if args.lockstep else "real time", [c.name for c in cfg.cameras])
+        log.info("lab up: twin %r, %s, cameras %s, %s renderer", args.twin,
+                 "lockstep" if args.lockstep else "real time", [c.name for c in cfg.cameras],
+                 cfg.render.backend)
         if not args.lockstep:
             # the physics thread must not wait 5 ms for the GIL while frames are encoded
             sys.setswitchinterval(0.0005)

@@ -82,9 +82,9 @@ class _Cameras:
         self.frame_seq = 0
 
     def open(self) -> None:
-        from .render import LabRenderer  # EGL context of the calling thread
+        from .render import make_renderer  # an OpenGL context belongs to the calling thread
 
-        self.renderer = LabRenderer(self.node.world.model, self.cfg.cameras)
+        self.renderer = make_renderer(self.node.world.model, self.cfg.cameras, self.cfg.render)
 
     def close(self) -> None:
         if self.renderer is not None:
@@ -98,12 +98,12 @@ class _Cameras:
         mujoco.mj_kinematics(m, self.view)
         mujoco.mj_camlight(m, self.view)
         st = self.node.stats
+        t0 = time.perf_counter()
+        imgs = self.renderer.render_all(self.view)  # warp traces every camera in one launch
+        st.render_s += time.perf_counter() - t0
+        st.renders += len(imgs)
         for cal in self.cfg.cameras:
-            t0 = time.perf_counter()
-            img = self.renderer.render(self.view, cal.name)
-            st.render_s += time.perf_counter() - t0
-            st.renders += 1
-            img = self.sensor.expose(img)
+            img = self.sensor.expose(imgs[cal.name])
             payload = encode_frame(img, self.frame_seq, snap.stamp, "rgb8",
                                    sim_time=snap.sim_time)
             self.queue.append((due, cal.name, payload))

@@ -1,20 +1,58 @@
-"""Headless OpenGL (EGL) rendering of the lab's real cameras with MuJoCo's renderer.
+"""The lab's camera renderers behind one interface, and the OpenGL (EGL) one.
 
-The frustum of every camera is set from its OpenCV ``K`` (see ``optics.gl_frustum``),
-so a world point lands on the pixel the pinhole model predicts. An OpenGL
-context belongs to one thread: create, use and close a renderer in the same one.
+Two backends draw the same calibrated cameras of the same model: MuJoCo's OpenGL
+renderer here (headless EGL or OSMesa) and mujoco-warp's ray tracer
+(``render_warp``, CPU or CUDA, no OpenGL). ``make_renderer`` picks one from the
+config; callers see only ``render``, ``render_all``, ``render_geom_ids`` and ``close``.
+
+OpenGL: the frustum of every camera is set from its OpenCV ``K`` (see
+``optics.gl_frustum``), so a world point lands on the pixel the pinhole model
+predicts. An OpenGL context belongs to one thread: create, use and close a
+renderer in the same one.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from typing import Protocol
 
 import mujoco
 import numpy as np
 
-from .config import CameraCal
+from .config import RENDERERS, CameraCal, RenderCfg
 from .optics import gl_frustum
+
+
+class Renderer(Protocol):
+    """What the lab needs from a renderer of its calibrated cameras."""
+
+    cameras: dict[str, CameraCal]
+
+    def render(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        """RGB (H, W, 3) uint8 of camera ``name``."""
+
+    def render_all(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """RGB of every camera, same instant."""
+
+    def render_geom_ids(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        """Geom id per pixel (H, W) int32, -1 for background."""
+
+    def close(self) -> None:
+        """Free the renderer's resources."""
+
+
+def make_renderer(model: mujoco.MjModel, cameras: Sequence[CameraCal], render: RenderCfg
+                  ) -> Renderer:
+    """The renderer ``render.backend`` names (``opengl`` or ``warp``) for these cameras."""
+    if render.backend == "opengl":
+        return OpenGLRenderer(model, cameras)
+    if render.backend == "warp":
+        from .render_warp import WarpRenderer  # imports warp only when asked for
+
+        return WarpRenderer(model, cameras, device=render.device,
+                            samples_per_pixel=render.supersample)
+    raise ValueError(f"render.backend: {render.backend!r} is not one of {RENDERERS}")
 
 
 def _gl_context_class():
@@ -30,22 +68,22 @@ def _gl_context_class():
     return GLContext
 
 
-class LabRenderer:
-    """Offscreen renderer of named cameras of a lab model; ``render(data, name)`` -> RGB."""
+class OpenGLRenderer:
+    """Offscreen OpenGL renderer of named cameras of a lab model; ``render(data, name)`` -> RGB."""
 
     def __init__(self, model: mujoco.MjModel, cameras: Sequence[CameraCal], max_geom: int = 2000):
         if not cameras:
-            raise ValueError("LabRenderer: no cameras to render")
+            raise ValueError("OpenGLRenderer: no cameras to render")
         self.model = model
         self.cameras = {c.name: c for c in cameras}
         self._ids = {}
         for c in cameras:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c.name)
             if cid < 0:
-                raise ValueError(f"LabRenderer: the model has no camera {c.name!r}")
+                raise ValueError(f"OpenGLRenderer: the model has no camera {c.name!r}")
             if c.width > model.vis.global_.offwidth or c.height > model.vis.global_.offheight:
-                raise ValueError(f"LabRenderer: camera {c.name!r} is {c.width}x{c.height}, larger "
-                                 "than the model's offscreen buffer")
+                raise ValueError(f"OpenGLRenderer: camera {c.name!r} is {c.width}x{c.height}, "
+                                 "larger than the model's offscreen buffer")
             self._ids[c.name] = cid
         w = max(c.width for c in cameras)
         h = max(c.height for c in cameras)
@@ -62,10 +100,10 @@ class LabRenderer:
 
     def _draw(self, data: mujoco.MjData, name: str, segmentation: bool) -> np.ndarray:
         if self._con is None:
-            raise RuntimeError("LabRenderer: render called after close")
+            raise RuntimeError("OpenGLRenderer: render called after close")
         cal = self.cameras.get(name)
         if cal is None:
-            raise KeyError(f"LabRenderer: unknown camera {name!r} (have {list(self.cameras)})")
+            raise KeyError(f"OpenGLRenderer: unknown camera {name!r} (have {list(self.cameras)})")
         self._ctx.make_current()
         self._cam.fixedcamid = self._ids[name]
         mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, self._cam,
@@ -85,6 +123,10 @@ class LabRenderer:
     def render(self, data: mujoco.MjData, name: str) -> np.ndarray:
         """RGB image (H, W, 3) uint8 of camera ``name`` showing ``data``'s current poses."""
         return np.ascontiguousarray(self._draw(data, name, False))
+
+    def render_all(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """One RGB image per camera, all of ``data``'s instant."""
+        return {n: self.render(data, n) for n in self.cameras}
 
     def render_geom_ids(self, data: mujoco.MjData, name: str) -> np.ndarray:
         """Per-pixel model geom id (H, W) int32 of camera ``name``, -1 where nothing is hit."""
@@ -110,8 +152,11 @@ class LabRenderer:
             self._ctx.free()
             self._ctx = None
 
-    def __enter__(self) -> LabRenderer:
+    def __enter__(self) -> OpenGLRenderer:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+LabRenderer = OpenGLRenderer  # the name it had before there was a second backend
