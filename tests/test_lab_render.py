@@ -237,9 +237,14 @@ def test_renderer_is_chosen_by_config_and_overrides():
     with pytest.raises(LabConfigError, match="render.device"):
         parse_config(text.replace("  msaa: 4\n", "  msaa: 4\n  device: tpu\n"))
     world = LabWorld(cfg)
+    before = world.model.cam_intrinsic.copy(), world.model.cam_sensorsize.copy()
     r = make_renderer(world.model, cfg.cameras, cfg.render)
     try:
         assert isinstance(r, WarpRenderer) and r.device == "cpu"
+        # the sensor model went to the renderer's copy: the physics model is untouched
+        assert not world.model.cam_sensorsize.any()
+        np.testing.assert_array_equal(world.model.cam_intrinsic, before[0])
+        np.testing.assert_array_equal(world.model.cam_sensorsize, before[1])
     finally:
         r.close()
 
