@@ -8,10 +8,10 @@ git rev-parse --short HEAD 2>/dev/null
 f() { grep -v "^Module\|^Warp\|^   "; }
 # frames/s per camera, 3 cameras; the OpenGL rows say why OpenGL cannot start there
 python bench/bench_lab.py --device cuda --renderers opengl,warp --sizes 480x270,240x135 \
-  --iters 100 --steps 3000 --out $OUT/lab-cuda.json 2>&1 | f
+  --iters 50 --steps 1000 --out $OUT/lab-cuda.json 2>&1 | f
 python bench/bench_lab.py --device cuda --renderers warp --supersample 2 --sizes 480x270 \
-  --iters 100 --steps 0 --out $OUT/lab-cuda-ss2.json 2>&1 | f | tail -5
-# the lab itself in real time with the warp renderer: 3 cameras, 480x270, 90 fps, 15 s
+  --iters 50 --steps 0 --out $OUT/lab-cuda-ss2.json 2>&1 | f | tail -5
+# the lab itself in real time with the warp renderer: 3 cameras, 480x270, 90 fps, 10 s
 timeout 90 python -m realissim.clients.lab.main --listen tcp/127.0.0.1:7461 --renderer warp \
-  --render-device cuda --fps 90 --duration 15 > $OUT/lab-realtime.txt 2>&1
+  --render-device cuda --fps 90 --duration 10 > $OUT/lab-realtime.txt 2>&1
 echo "lab exit $?"; grep -v "^Module\|^Warp\|^   " $OUT/lab-realtime.txt | tail -4
