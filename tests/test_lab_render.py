@@ -304,3 +304,17 @@ def test_lab_process_publishes_warp_frames():
         session.close()
     assert proc.returncode == 0, out
     assert "warp renderer" in out and "Traceback" not in out, out
+
+
+def test_warp_device_errors_are_clear():
+    import warp as wp
+
+    world = LabWorld(BASE)
+    with pytest.raises(ValueError, match="auto, cpu or cuda"):
+        WarpRenderer(world.model, BASE.cameras, device="tpu")
+    with pytest.raises(ValueError, match="no camera 'top'"):
+        WarpRenderer(world.model, [dataclasses.replace(BASE.cameras[0], name="top")],
+                     device="cpu")
+    if not wp.is_cuda_available():
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            WarpRenderer(world.model, BASE.cameras, device="cuda")
