@@ -249,6 +249,25 @@ def test_renderer_is_chosen_by_config_and_overrides():
         r.close()
 
 
+def test_auto_renderer_falls_back_to_warp_without_opengl(monkeypatch):
+    world = LabWorld(BASE)
+    auto = dataclasses.replace(BASE.render, backend="auto", device="cpu")
+    r = make_renderer(world.model, BASE.cameras, auto)
+    try:
+        assert isinstance(r, OpenGLRenderer)  # this machine has EGL (Mesa)
+    finally:
+        r.close()
+    monkeypatch.setenv("MUJOCO_GL", "glfw")  # a windowed backend: no headless OpenGL here
+    with pytest.raises(RuntimeError, match="headless"):
+        make_renderer(world.model, BASE.cameras, dataclasses.replace(auto, backend="opengl"))
+    r = make_renderer(world.model, BASE.cameras, auto)
+    try:
+        assert isinstance(r, WarpRenderer)
+        assert r.render(world.data, "front").shape == (H, W, 3)
+    finally:
+        r.close()
+
+
 def test_lab_renders_all_cameras_with_warp():
     cfg = BASE.with_overrides(renderer="warp", render_device="cpu")
     with Lab(cfg) as lab:
@@ -303,7 +322,7 @@ def test_lab_process_publishes_warp_frames():
         frames.sub.undeclare()
         session.close()
     assert proc.returncode == 0, out
-    assert "warp renderer" in out and "Traceback" not in out, out
+    assert "cameras render with WarpRenderer" in out and "Traceback" not in out, out
 
 
 def test_warp_device_errors_are_clear():

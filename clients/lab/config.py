@@ -22,7 +22,7 @@ from realissim.protocol.strict import Fields
 from .optics import scale_intrinsics
 
 DEFAULT_CONFIG = "pusht_lab.yaml"
-RENDERERS = ("opengl", "warp")
+RENDERERS = ("opengl", "warp", "auto")  # auto: OpenGL where it starts, else warp
 
 
 class LabConfigError(ValueError):

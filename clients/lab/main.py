@@ -35,9 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default=None,
                    help="comma-separated subset of the configured cameras")
     p.add_argument("--no-shadows", action="store_true", help="render without shadows (faster)")
-    p.add_argument("--renderer", choices=("opengl", "warp"), default=None,
-                   help="camera renderer: MuJoCo's OpenGL (EGL) or mujoco-warp's ray tracer, "
-                   "which needs no OpenGL (default from config: opengl)")
+    p.add_argument("--renderer", choices=("opengl", "warp", "auto"), default=None,
+                   help="camera renderer: MuJoCo's OpenGL (EGL), mujoco-warp's ray tracer "
+                   "(no OpenGL needed) or auto: OpenGL where it starts, else warp "
+                   "(default from config: opengl)")
     p.add_argument("--render-device", default=None,
                    help="warp renderer's device: auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--duration", type=float, default=0.0,

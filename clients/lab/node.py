@@ -85,6 +85,7 @@ class _Cameras:
         from .render import make_renderer  # an OpenGL context belongs to the calling thread
 
         self.renderer = make_renderer(self.node.world.model, self.cfg.cameras, self.cfg.render)
+        log.info("cameras render with %s", type(self.renderer).__name__)
 
     def close(self) -> None:
         if self.renderer is not None:

@@ -13,6 +13,7 @@ renderer in the same one.
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 from typing import Protocol
@@ -22,6 +23,8 @@ import numpy as np
 
 from .config import RENDERERS, CameraCal, RenderCfg
 from .optics import gl_frustum
+
+log = logging.getLogger("realissim.lab")
 
 
 class Renderer(Protocol):
@@ -44,10 +47,19 @@ class Renderer(Protocol):
 
 def make_renderer(model: mujoco.MjModel, cameras: Sequence[CameraCal], render: RenderCfg
                   ) -> Renderer:
-    """The renderer ``render.backend`` names (``opengl`` or ``warp``) for these cameras."""
+    """The renderer ``render.backend`` names (``opengl``, ``warp`` or ``auto``) for these cameras.
+
+    ``auto`` is OpenGL where a headless context starts, warp where none does (the GPU
+    machine has no OpenGL); the fallback is logged.
+    """
     if render.backend == "opengl":
         return OpenGLRenderer(model, cameras)
-    if render.backend == "warp":
+    if render.backend == "auto":
+        try:
+            return OpenGLRenderer(model, cameras)
+        except Exception as e:  # no libEGL, no display device, no PyOpenGL: all mean "none"
+            log.warning("OpenGL renderer unavailable (%s): rendering with warp", e)
+    if render.backend in ("warp", "auto"):
         from .render_warp import WarpRenderer  # imports warp only when asked for
 
         return WarpRenderer(model, cameras, device=render.device,
