@@ -82,6 +82,9 @@ ENTITIES = {
     "goal_spheres": "world/goals/{body}/spheres",
     "wrench_arrow": "world/wrench/{body}",
     "camera_3d": "world/cameras/{cam}",
+    # under the camera's Pinhole: the 3-D view draws it in the frustum (the real frame
+    # of a real camera, the render of a virtual one)
+    "camera_3d_image": "world/cameras/{cam}/image",
     "camera_real": "camera/{cam}/real",
     "camera_twin": "camera/{cam}/twin",
     "camera_overlay": "camera/{cam}/overlay",
@@ -328,7 +331,9 @@ class Dashboard:
                     colors=[[230, 60, 230, 255]]))
 
     def on_frame(self, cam: str, f: CameraFrame, twin: bool, t: float | None = None) -> None:
-        """A real camera frame or the twin's render; both present give the overlay blend."""
+        """A real camera frame or the twin's image of a camera (a virtual camera's render or
+        the twin's view of a real one); a real frame and a twin image of one camera give
+        the overlay blend, refreshed by whichever of the two arrives."""
         self._count("render" if twin else "camera")
         ts = self._at(t if t is not None else (f.sim_time if f.sim_time >= 0 else None), f.stamp)
         key = ("twin/" if twin else "real/") + cam
@@ -337,13 +342,17 @@ class Dashboard:
         self._last_image[key] = ts
         img = f.image()
         path = entity("camera_twin" if twin else "camera_real", cam=cam)
-        if f.encoding == "jpeg":
-            self._log(path, rr.EncodedImage(contents=f.data, media_type="image/jpeg"))
-        else:
-            self._log(path, rr.Image(img))
+        logged = (rr.EncodedImage(contents=f.data, media_type="image/jpeg")
+                  if f.encoding == "jpeg" else rr.Image(img))
+        self._log(path, logged)
+        cfg = self.cam_cfg.get(cam)
+        real_cam = cfg.real if cfg is not None else not twin
+        if cfg is not None and twin != real_cam and (cfg.width, cfg.height) == img.shape[1::-1]:
+            # what the camera itself shows, drawn in its frustum in the 3-D view
+            self._log(entity("camera_3d_image", cam=_chunk(cam)), logged)
         (self._twin if twin else self._real)[cam] = img
         other = self._real.get(cam) if twin else self._twin.get(cam)
-        if twin and other is not None and other.shape == img.shape:
+        if other is not None and other.shape == img.shape:
             blend = ((img.astype(np.uint16) + other.astype(np.uint16)) // 2).astype(np.uint8)
             self._log(entity("camera_overlay", cam=cam), rr.Image(blend))
 
@@ -408,7 +417,8 @@ class Dashboard:
             self.on_measured(RobotMeasured.decode(payload), t)
         elif topic == "events":
             self.on_event(Event.decode(payload), t)
-        elif parts[0] == "render" and len(parts) == 2:
+        elif parts[0] in ("render", "view") and len(parts) == 2:
+            # render/<cam>: a virtual camera; view/<cam>: the twin's image of a real one
             self.on_frame(parts[1], CameraFrame.decode(payload), True, t)
         elif parts[0] == "camera" and len(parts) == 3 and parts[2] == "rgb":
             self.on_frame(parts[1], CameraFrame.decode(payload), False, t)
@@ -468,7 +478,36 @@ def _map(payload: bytes) -> dict:
 
 
 # ---------------------------------------------------------------- front ends
-def replay(path: str | Path, dash: Dashboard) -> int:
+class Progress:
+    """How far a replay is through its file: a bar on a terminal, else a line now and then."""
+
+    def __init__(self, name: str, total_bytes: int, out: Any = None, every_s: float = 1.0):
+        self.name, self.total = name, max(1, int(total_bytes))
+        self.out = out if out is not None else sys.stderr
+        self.every_s = every_s
+        self.tty = bool(getattr(self.out, "isatty", lambda: False)())
+        self._last = -math.inf
+        self.lines = 0
+
+    def update(self, done_bytes: int, messages: int, final: bool = False) -> None:
+        """Report ``done_bytes`` of the file read and ``messages`` logged (rate-limited)."""
+        now = time.monotonic()
+        if not final and now - self._last < self.every_s:
+            return
+        self._last = now
+        frac = 1.0 if final else min(1.0, max(0.0, done_bytes / self.total))
+        width = 30
+        bar = "#" * round(frac * width) + "." * (width - round(frac * width))
+        text = f"realissim-viz: {self.name} [{bar}] {frac:4.0%} {messages} messages"
+        if self.tty:
+            self.out.write("\r" + text + ("\n" if final else ""))
+        else:
+            self.out.write(text + "\n")
+        self.out.flush()
+        self.lines += 1
+
+
+def replay(path: str | Path, dash: Dashboard, progress: Progress | None = None) -> int:
     """Log a recording in file order at its recorded sim times; returns the message count."""
     info = ScanInfo()
     n = 0
@@ -477,6 +516,10 @@ def replay(path: str | Path, dash: Dashboard) -> int:
         n += 1
         if m.topic in (TOPIC_SCENE, LEGACY_TOPIC_SCENE_STATIC):
             dash.rec.send_blueprint(dash.blueprint())
+        if progress is not None and m.chunk_offset >= 0:
+            progress.update(m.chunk_offset, n)
+    if progress is not None:
+        progress.update(info.file_bytes, n, final=True)
     if not info.complete:
         dash.note(f"recording is truncated ({info.error or 'no footer'}); showed what was intact",
                   "WARN")
@@ -512,7 +555,8 @@ def live(args: argparse.Namespace, dash: Dashboard, stop: threading.Event) -> in
             dropped[0] += 1
 
     subs = [session.declare_subscriber(k, on_sample) for k in (
-        keys.state, keys.sync, keys.render_all, keys.camera_rgb_all, keys.camera_info_all,
+        keys.state, keys.sync, keys.render_all, keys.view_all, keys.camera_rgb_all,
+        keys.camera_info_all,
         keys.robot_measured, keys.events, keys.cmd_trajectory)]
     print(f"realissim-viz: subscribed to {prefix}*", flush=True)
     have_scene, next_query, n = False, 0.0, 0
@@ -560,6 +604,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--state-hz", type=float, default=0.0,
                    help="most robot/body poses logged per sim second (0 = every state)")
     p.add_argument("--no-meshes", action="store_true", help="draw link frames without meshes")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="--from: no progress on stderr")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
     if args.state_hz < 0 or args.image_hz < 0:
@@ -592,7 +638,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         if args.source:
-            n = replay(args.source, dash)
+            prog = None if args.quiet else Progress(Path(args.source).name,
+                                                    Path(args.source).stat().st_size)
+            n = replay(args.source, dash, prog)
         else:
             n = live(args, dash, stop)
     except RecordingError as e:

@@ -50,6 +50,14 @@ class Keys:
     def render_all(self) -> str:
         return f"{self.root}/render/*"
 
+    def view(self, cam: str) -> str:
+        """The twin's image of real camera ``cam``'s view, for dashboards (low rate)."""
+        return f"{self.root}/view/{check_name(cam, 'camera')}"
+
+    @property
+    def view_all(self) -> str:
+        return f"{self.root}/view/*"
+
     # clients -> twin
     @property
     def cmd_trajectory(self) -> str:

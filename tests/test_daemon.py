@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -10,10 +11,11 @@ import pytest
 from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol import request
 from realissim.protocol.codec import encode
-from realissim.protocol.keys import SCHEMA_VERSION
+from realissim.protocol.keys import SCHEMA_VERSION, Keys
 from realissim.protocol.limits import Q_MAX
 from realissim.protocol.messages import (
     BodyPose,
+    CameraFrame,
     Event,
     ModeRequest,
     ResetRequest,
@@ -21,9 +23,13 @@ from realissim.protocol.messages import (
     Sync,
     Trajectory,
 )
+from realissim.protocol.session import open_session
+from realissim.twind.renders import CameraJob
 from realissim.twind.scene import load_scene, quat_from_yaw, yaw_from_quat
+from realissim.twind.server import TwinServer
+from realissim.twind.twin import Twin
 
-from .conftest import Collector
+from .conftest import Collector, free_port
 
 SCENE = load_scene("pusht")
 
@@ -241,3 +247,63 @@ def test_second_twind_with_the_same_name_refuses_to_start(daemon):
     assert second.proc.returncode == 3, second.output()[-2000:]
     assert "another twind already serves" in second.output()
     second.stop()
+
+
+# ---------------------------------------------------------------- renders off the tick
+class _StuckViews:
+    """A deliberately slow render hook: every render blocks until the test releases it."""
+
+    def __init__(self):
+        self.jobs = [CameraJob("top", "render", 10.0), CameraJob("front", "view", 2.0)]
+        self.entered, self.release = threading.Event(), threading.Event()
+        self.calls: list[str] = []
+
+    def render(self, name, link_pos, link_quat):
+        self.calls.append(name)
+        self.entered.set()
+        assert self.release.wait(120), "the test never released the render"
+        return np.full((4, 6, 3), len(self.calls), np.uint8)
+
+    def set_calibration(self, *a):
+        return None
+
+
+def test_slow_renders_never_hold_up_the_tick():
+    """Ticks go on while a render is stuck; the newest poses wait in one slot (no queue),
+    the slots missed meanwhile are skipped, and the renders come out on their keys."""
+    views = _StuckViews()
+    twin = Twin(SCENE)
+    keys = Keys("slowrender")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session("peer", listen=[endpoint])
+    client = open_session("client", connect=[endpoint])
+    top = Collector(client, keys.render("top"), CameraFrame.decode)
+    front = Collector(client, keys.view("front"), CameraFrame.decode)
+    try:
+        with TwinServer(twin, session, keys, 60.0, views=views) as srv:
+            w = srv.renders
+            assert w is not None and [j.name for j in w.jobs] == ["top", "front"]
+            srv.publish_initial()
+            srv.tick_once()  # "top" is due from sim time 0, "front" from 0.25 s
+            assert views.entered.wait(60)
+            n = 600  # ten seconds of sim time while that render is stuck
+            for _ in range(n):
+                srv.tick_once()
+                assert w.pending() <= 1  # one slot, however many ticks
+            assert twin.seq == n + 1 and w.busy and views.calls == ["top"]
+            assert w.stats.replaced >= n - 10  # newer poses replaced older ones
+            views.release.set()
+            # then the newest poses, each due camera once, the slots missed skipped
+            assert top.wait_for(lambda f: f.state_seq == n + 1, 60).width == 6
+            assert front.wait_for(lambda f: f.state_seq == n + 1, 60).height == 4
+            assert [f.state_seq for f in top.snapshot()] == [1, n + 1]
+            assert views.calls == ["top", "top", "front"]
+            # slots at 0.1 .. 10.0 s (top) and 0.25 .. 9.75 s (front) passed while stuck
+            assert w.stats.skipped == {"top": 99, "front": 19}
+            assert srv.info()["renders"]["rendered"] == {"top": 2, "front": 1}
+        assert w._thread is None  # the worker stopped with the server
+    finally:
+        top.close()
+        front.close()
+        client.close()
+        session.close()

@@ -85,10 +85,15 @@ def cmd_serve(args) -> int:
         except (StateFileError, OSError, IndexError) as e:
             print(f"twind: --start-from: {e}", file=sys.stderr)
             return 2
+    views = None
     if args.renders == "on" or (args.renders == "auto" and args.device == "cuda"):
-        from .renders import VirtualCameras
+        from .renders import SceneViews, private_device
 
-        twin.renders = VirtualCameras(scene, twin.model.mjm, twin.model.idx, args.device)
+        if not args.view_hz >= 0:
+            print(f"twind: --view-hz must be >= 0, got {args.view_hz}", file=sys.stderr)
+            return 2
+        views = SceneViews(scene, twin.model.mjm, twin.model.idx, private_device(args.device),
+                           view_hz=args.view_hz)
     lockstep = None
     if args.lockstep is not None:
         from .lockstep import Lockstep
@@ -100,7 +105,8 @@ def cmd_serve(args) -> int:
             return 2
     session, listen = _open_router(args)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
-                        record_dir=args.record or args.record_dir, lockstep=lockstep)
+                        record_dir=args.record or args.record_dir, lockstep=lockstep,
+                        views=views)
     try:
         server.open()
     except TwinConflict as e:
@@ -189,8 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-correction", action="store_true",
                    help="never apply visual forces, even in online mode")
     s.add_argument("--renders", choices=("auto", "on", "off"), default="auto",
-                   help="publish virtual cameras on render/<cam> at their scene rate (auto: on "
-                   "with --device cuda; on the CPU a 240x240 render costs ~80 ms)")
+                   help="render on a worker thread beside the tick: virtual cameras on "
+                   "render/<cam> at their scene rate, the twin's view of each real camera on "
+                   "view/<cam> (auto: on with --device cuda; on the CPU a 240x240 render "
+                   "costs ~80 ms)")
+    s.add_argument("--view-hz", type=float, default=2.0,
+                   help="rate of the twin's views of the real cameras, for dashboards "
+                   "(0 = none; default 2)")
     s.add_argument("--lockstep", type=float, nargs="?", const=0.05, default=None,
                    metavar="LAG_S",
                    help="advance in step with a simulated world (realissim-lab --lockstep): "

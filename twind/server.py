@@ -44,6 +44,7 @@ from .describe import describe_scene
 from .lockstep import FreeRun, Lockstep
 from .record_paths import RecordPathError, resolve_record_path
 from .recording import Recorder, RecordingError, new_recording_path
+from .renders import CameraJob, PoseSnapshot, RenderWorker, Views
 from .twin import CommandError, TickOutput, Twin
 
 log = logging.getLogger("twind")
@@ -71,7 +72,7 @@ class TwinServer:
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
                  backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
-                 lockstep: Lockstep | None = None):
+                 lockstep: Lockstep | None = None, views: Views | None = None):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -85,6 +86,9 @@ class TwinServer:
         self.recorder: Recorder | None = None
         # a lockstep twin's corrector judges frames by sim time (cli.py builds it with SimClock)
         self.pacing: Lockstep | FreeRun = lockstep or FreeRun()
+        # the render worker (virtual cameras, views of real ones) runs beside the tick
+        self.renders = (RenderWorker.for_views(views, self.publish_render, self.render_failed)
+                        if views is not None and views.jobs else None)
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
         self._last_state: bytes | None = None
@@ -132,7 +136,13 @@ class TwinServer:
         declare(s.declare_queryable(k.ctl_record, self._on_record))
         declare(s.liveliness().declare_token(k.alive("twind", self.ident)))
         declare(s.liveliness().declare_subscriber(k.alive_all, self._on_presence, history=True))
-        self._declare = declare
+        if self.renders is not None:
+            for j in self.renders.jobs:  # declared here: the worker thread only puts
+                key = k.render(j.name) if j.kind == "render" else k.view(j.name)
+                self._render_pubs[j.name] = declare(s.declare_publisher(
+                    key, congestion_control=cc.DROP))
+            self.renders.start()
+            scope.callback(self.renders.close)  # stopped before its publishers go
 
     def _other_twinds(self, timeout: float = 0.3) -> list[str]:
         try:
@@ -208,6 +218,10 @@ class TwinServer:
         def job() -> None:
             corrector = self.twin.corrector
             reason = corrector.set_calibration(cam, info) if corrector is not None else None
+            views = self.renders.views if self.renders is not None else None
+            if not reason and views is not None:  # the dashboard's view lines up with the frames
+                reason = views.set_calibration(cam, info.K, info.T_world_cam, info.width,
+                                               info.height)
             if reason:
                 self._reject(str(sample.key_expr), ProtocolError(reason))
 
@@ -341,6 +355,7 @@ class TwinServer:
                 "seq": self.twin.seq, "sim_time": self.twin.sim_time(),
                 "lockstep": self.pacing.lag, "uptime_s": time.time() - self.started,
                 "overruns": self.loop.overruns, "id": self.ident,
+                "renders": self.renders.stats.as_dict() if self.renders is not None else None,
                 "versions": {p: _version(p) for p in ("realissim", "eclipse-zenoh", "mujoco",
                                                        "mujoco-warp", "warp-lang", "numpy")}}
 
@@ -391,8 +406,9 @@ class TwinServer:
             self.recorder.write_sync(sync)
         for w in out.warnings:
             self.event("warning", w, "twind", "warning")
-        for cam, img in out.renders.items():
-            self._publish_render(cam, img, out)
+        if self.renders is not None and out.link_pos is not None:
+            # hands the poses over and returns: the worker renders at its own pace
+            self.renders.offer(out.state.seq, out.state.sim_time, out.link_pos, out.link_quat)
         self.events.flush()  # after a flood of bad input: how many events were suppressed
         self.last_timing = out.timing
 
@@ -413,15 +429,17 @@ class TwinServer:
         self.pub_sync.put(sync)
         return state, sync
 
-    def _publish_render(self, cam: str, img, out: TickOutput) -> None:
-        pub = self._render_pubs.get(cam)
-        if pub is None:
-            pub = self._declare(self.session.declare_publisher(
-                self.keys.render(cam), congestion_control=zenoh.CongestionControl.DROP))
-            self._render_pubs[cam] = pub
-        st = out.state
-        pub.put(CameraFrame.from_image(img, st.seq, time.time(), sim_time=st.sim_time,
-                                       state_seq=st.seq).encode())
+    def publish_render(self, job: CameraJob, img, snap: PoseSnapshot) -> None:
+        """Put one image of the render worker (called on its thread) on its key."""
+        pub = self._render_pubs.get(job.name)
+        if pub is None or self._scope is None:
+            return  # closing
+        pub.put(CameraFrame.from_image(img, snap.seq, time.time(), sim_time=snap.sim_time,
+                                       state_seq=snap.seq).encode())
+
+    def render_failed(self, reason: str) -> None:
+        """A render worker error as an event (rate-limited like every event)."""
+        self.event("error", reason, "twind/render", "error")
 
     def run(self, duration: float | None = None) -> None:
         """Tick at the fixed rate until stopped (signal, ``stop()``) or ``duration`` s."""

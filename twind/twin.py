@@ -12,7 +12,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
@@ -36,16 +35,6 @@ from .trajectory import TrajectoryPoint
 log = logging.getLogger(__name__)
 
 
-class Renders(Protocol):
-    """Virtual cameras rendered from the twin's link poses."""
-
-    def due(self, seq: int) -> list[str]:
-        """Cameras to render after tick ``seq``."""
-
-    def render(self, name: str, link_pos: np.ndarray, link_quat: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 image of camera ``name``."""
-
-
 class CommandError(ValueError):
     """A well-formed command that cannot be applied to this scene (unknown body...)."""
 
@@ -64,7 +53,9 @@ class TickOutput:
     cameras: dict[str, dict] = field(default_factory=dict)  # correction info per camera
     wrenches: dict[str, np.ndarray] = field(default_factory=dict)  # correction per body
     timing: dict[str, float] = field(default_factory=dict)  # ms per phase
-    renders: dict[str, np.ndarray] = field(default_factory=dict)  # virtual cameras due
+    # link poses of world 0 after the tick: the render worker draws the twin from them
+    link_pos: np.ndarray | None = None
+    link_quat: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)  # to publish as events
 
 
@@ -73,14 +64,12 @@ class Twin:
 
     def __init__(self, scene: Scene, backend: str = "mujoco", device: str = "cpu",
                  mode: str = "online", corrector: Corrector | None = None,
-                 clock: Callable[[], float] = time.time, renders: Renders | None = None,
-                 model: TwinModel | None = None):
+                 clock: Callable[[], float] = time.time, model: TwinModel | None = None):
         self.scene = scene
         self.model = model or build(scene, backend, device)
         self.state: TwinState = make_state(self.model, 1)
         self.mode = mode
         self.corrector = corrector
-        self.renders = renders
         self.clock = clock
         self.body_names = list(self.model.body_names)
         self.wrench = np.zeros((1, self.model.nbody, 6))  # last correction
@@ -262,16 +251,11 @@ class Twin:
         self._obs, self._obs_src = obs, self.physics.state()  # for the next correction
         state, rq = self._messages(obs, pts.world(0))
         t3 = time.perf_counter()
-        renders: dict[str, np.ndarray] = {}
-        if self.renders is not None:
-            for cam in self.renders.due(state.seq):
-                renders[cam] = self.renders.render(cam, obs.link_pos[0], obs.link_quat[0])
-        t4 = time.perf_counter()
         timing.update(correct=(t1 - t0) * 1e3, physics=(t2 - t1) * 1e3, state=(t3 - t2) * 1e3)
-        if renders:
-            timing["render"] = (t4 - t3) * 1e3
         wrenches = {n: self.wrench[0, i].copy() for i, n in enumerate(self.body_names)}
-        return TickOutput(state, rq, cams, wrenches, timing, renders, warnings)
+        # renders happen on the server's render worker, never in the tick
+        return TickOutput(state, rq, cams, wrenches, timing, warnings=warnings,
+                          link_pos=obs.link_pos[0], link_quat=obs.link_quat[0])
 
     def tick_preview(self) -> TickOutput:
         """The messages of the current state without advancing it (the state before tick 1)."""
