@@ -150,6 +150,10 @@ def test_replay_recording_to_rrd(tmp_path, scene):
     p = _run_viz("--from", str(mcap), "--save", str(rrd), "--image-hz", "0")
     assert p.returncode == 0, p.stderr[-3000:]
     assert "0 rejected" in p.stdout
+    # progress on stderr (not a terminal: whole lines), ending at the whole file
+    last = p.stderr.strip().splitlines()[-1]
+    logged = p.stdout.split("logged ")[1].split(" messages")[0]
+    assert "demo.mcap" in last and "100%" in last and f" {logged} messages" in last, last
     v = subprocess.run(["rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True,
                        timeout=120)
     assert v.returncode == 0, v.stdout + v.stderr
@@ -437,3 +441,56 @@ def test_live_dashboard_of_a_real_twin_draws_goal_and_base(tmp_path, daemon, sce
     body = rrd_column(rrd, entity("body", body="tblock"), "Transform3D:translation")
     assert len(body) > 20
     assert max(body) > 1e9 * 3  # sim time went on past 3 s: logging never stopped
+
+
+def test_live_dashboard_overlays_the_twin_on_a_real_camera(tmp_path):
+    """Issue 13 item 4: a real twind renders its view of a real camera on its render worker;
+    with a camera publishing that camera's frames, the live dashboard's .rrd holds the
+    twin image, the overlay and the frame in the camera's 3-D frustum."""
+    from tests.conftest import Daemon
+
+    w, h = 96, 54
+    d = Daemon("--renders", "on", "--real-camera-size", str(w), str(h), "--view-hz", "4",
+               "--no-correction")
+    session = d.client()
+    rrd = tmp_path / "overlay.rrd"
+    stop = threading.Event()
+    blue = np.zeros((h, w, 3), np.uint8)
+    blue[..., 2] = 255  # the "real" camera sees blue only: red in the twin image is the twin's
+
+    def camera() -> None:  # the camera publisher
+        i = 0
+        while not stop.is_set():
+            session.put(d.keys.camera_rgb("front"),
+                        CameraFrame.from_image(blue, i, time.time()).encode())
+            i += 1
+            stop.wait(0.1)
+
+    try:
+        d.wait_ready(session)
+        cam = threading.Thread(target=camera, daemon=True)
+        cam.start()
+        p = _run_viz("--connect", d.endpoint, "--twin", d.twin, "--save", str(rrd),
+                     "--duration", "10", "--image-hz", "0")
+    finally:
+        stop.set()
+        session.close()
+        rc = d.stop()
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert rc == 0, d.output()[-3000:]
+    have = rrd_entities(rrd)
+    for ent in (entity("camera_twin", cam="front"), entity("camera_overlay", cam="front"),
+                entity("camera_3d_image", cam="front"), entity("camera_twin", cam="top")):
+        assert ent in have, (ent, sorted(have))
+    twin = rrd_column(rrd, entity("camera_twin", cam="front"), "Image:buffer")
+    overlay = rrd_column(rrd, entity("camera_overlay", cam="front"), "Image:buffer")
+    assert len(twin) >= 3 and len(overlay) >= 3, (len(twin), len(overlay))
+    img = np.asarray(twin[max(twin)], np.uint8).reshape(h, w, 3)
+    red = (img[..., 0] > 140) & (img[..., 1] < 110) & (img[..., 2] < 110)
+    assert red.sum() >= 10, red.sum()  # the T-block, drawn by the twin from its state
+    t = max(overlay)
+    mix = np.asarray(overlay[t], np.uint8).reshape(h, w, 3).astype(int)
+    if t in twin:  # the blend of the twin image and the blue frame, half each
+        want = (np.asarray(twin[t], np.uint8).reshape(h, w, 3).astype(int) + blue) // 2
+        assert np.abs(mix - want).max() <= 1
+    assert mix[..., 2].min() >= 127  # every pixel half blue
