@@ -307,3 +307,38 @@ def test_slow_renders_never_hold_up_the_tick():
         front.close()
         client.close()
         session.close()
+
+
+def _has_cuda() -> bool:
+    import warp as wp
+
+    return wp.get_cuda_device_count() > 0
+
+
+@pytest.mark.skipif(not _has_cuda(), reason="needs a CUDA device")
+def test_the_render_workers_own_cuda_context_draws_what_the_shared_device_draws():
+    """On CUDA the worker renders on a second context (streams of its own, never the
+    tick's); its images equal those of the tick's device while the tick's device works."""
+    from realissim.twind.renders import SceneViews, private_device
+
+    twin = Twin(SCENE)
+    obs = twin.state.observe()
+    lp, lq = obs.link_pos[0], obs.link_quat[0]
+    dev = private_device("cuda:0")
+    assert dev != "cuda:0" and private_device("cuda:0") == dev  # one, made once
+    shared = SceneViews(SCENE, twin.model.mjm, twin.model.idx, "cuda:0")
+    own = SceneViews(SCENE, twin.model.mjm, twin.model.idx, dev)
+    out: dict[str, np.ndarray] = {}
+
+    def worker() -> None:
+        for j in own.jobs:
+            out[j.name] = own.render(j.name, lp, lq)
+
+    th = threading.Thread(target=worker)
+    th.start()
+    ref = {j.name: shared.render(j.name, lp, lq) for j in shared.jobs}  # meanwhile, here
+    th.join(300)
+    assert sorted(out) == sorted(ref) == sorted(c.name for c in SCENE.cameras)
+    for name, img in ref.items():
+        assert img.shape == out[name].shape and img.std() > 5, name  # a scene, not a fill
+        assert np.array_equal(img, out[name]), name

@@ -144,14 +144,18 @@ def private_device(device: str) -> str:
         return wp.get_device(alias).alias
     except (RuntimeError, ValueError, KeyError):
         pass
-    core = wp.context.runtime.core
-    prev = core.wp_cuda_context_get_current()
-    ctx = core.wp_cuda_context_create(d.ordinal)
-    core.wp_cuda_context_set_current(prev)  # the caller's thread keeps its context
-    if not ctx:
-        log.warning("no second CUDA context on %s: renders share the tick's stream", d)
-        return device
-    return wp.map_cuda_device(alias, ctx).alias
+    try:
+        core = wp.context.runtime.core
+        prev = core.wp_cuda_context_get_current()
+        ctx = core.wp_cuda_context_create(d.ordinal)
+        core.wp_cuda_context_set_current(prev)  # the caller's thread keeps its context
+        if ctx:
+            return wp.map_cuda_device(alias, ctx).alias
+        why = "the driver refused"
+    except Exception as e:  # warp internals moved: still render, on the shared device
+        why = f"{type(e).__name__}: {e}"
+    log.warning("no second CUDA context on %s (%s): renders share the tick's stream", d, why)
+    return device
 
 
 @dataclass(frozen=True)
