@@ -182,9 +182,24 @@ def main() -> None:
     rdev = private_device(args.device)
     views = SceneViews(scene, twin.model.mjm, twin.model.idx, rdev, view_hz=args.view_hz)
     frames = _frames(scene, views, twin)
+    same = None
+    if rdev != args.device:  # the worker's own CUDA context must draw what the tick's would
+        obs = twin.state.observe()
+        lp, lq = obs.link_pos[0], obs.link_quat[0]
+        shared = SceneViews(scene, twin.model.mjm, twin.model.idx, args.device,
+                            view_hz=args.view_hz)
+        mine: dict = {}
+        th = threading.Thread(target=lambda: mine.update(
+            {j.name: views.render(j.name, lp, lq) for j in views.jobs}))
+        th.start()
+        ref = {j.name: shared.render(j.name, lp, lq) for j in shared.jobs}
+        th.join()
+        same = {k: bool(np.array_equal(v, mine[k])) for k, v in ref.items()}
+        print(f"renders on {rdev} equal those on {args.device}: {same}", flush=True)
     res = {"host": platform.node(), "device": args.device, "render_device": rdev,
            "rate": args.rate, "size": [args.width, args.height], "fps": args.fps,
-           "correction": args.correction, "ingest_ms": ingest_cost(twin, frames), "cases": []}
+           "correction": args.correction, "context_renders_equal": same,
+           "ingest_ms": ingest_cost(twin, frames), "cases": []}
     print(f"ingest of one {args.width}x{args.height} frame: "
           + ", ".join(f"{k} {v:.3f} ms" for k, v in res["ingest_ms"].items()), flush=True)
     for case in args.cases.split(","):
