@@ -342,3 +342,72 @@ def test_the_render_workers_own_cuda_context_draws_what_the_shared_device_draws(
     for name, img in ref.items():
         assert img.shape == out[name].shape and img.std() > 5, name  # a scene, not a fill
         assert np.array_equal(img, out[name]), name
+
+
+def test_twin_views_of_real_cameras_follow_their_calibration():
+    """view/<cam> draws a real camera from the scene, then from the pose a grabber's
+    camera/<cam>/info gives it; an info of the wrong size is refused with an event."""
+    from pathlib import Path
+
+    from realissim.protocol.messages import CameraInfo
+    from realissim.twind.renders import SceneViews
+    from realissim.twind.scene import parse_scene, with_real_cameras
+    from realissim.twind.views import SceneRenderer
+
+    scene = parse_scene(with_real_cameras(SCENE.source, 48, 27), SCENE.path,
+                        Path(SCENE.path).parent)
+    twin = Twin(scene)
+    views = SceneViews(scene, twin.model.mjm, twin.model.idx, view_hz=30.0, virtual=False)
+    assert sorted(j.name for j in views.jobs) == ["front", "left", "right"]
+    assert all(j.kind == "view" for j in views.jobs)
+    front = scene.camera("front")
+    moved = front.T.copy()
+    moved[:3, 3] += [0.0, 0.15, 0.05]  # 15 cm to the side: the block moves in the image
+    obs = twin.state.observe()
+
+    def reference(T):
+        import dataclasses
+
+        cam = dataclasses.replace(front, T=T)
+        r = SceneRenderer(scene, twin.model.mjm, twin.model.idx, [cam], gaussians=views
+                          ._renderers["front"].g)
+        return r.render(obs.link_pos[0], obs.link_quat[0])[0]
+
+    before, after = reference(front.T), reference(moved)
+    assert np.abs(before.astype(int) - after).mean() > 1  # the move shows
+    keys = Keys("calibview")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session("peer", listen=[endpoint])
+    client = open_session("client", connect=[endpoint])
+    seen = Collector(client, keys.view("front"), CameraFrame.decode)
+    events = Collector(client, keys.events, Event.decode)
+    try:
+        with TwinServer(twin, session, keys, 60.0, views=views) as srv:
+            srv.publish_initial()
+
+            def tick_until(pred, what):
+                for _ in range(3000):
+                    srv.tick_once()
+                    if any(pred(f) for f in seen.snapshot()):
+                        return
+                    time.sleep(0.005)
+                raise AssertionError(what)
+
+            def near(img, ref):  # the robot may settle a little: near, not equal
+                return np.abs(img.astype(int) - ref).mean() < 0.2 * moved_by
+
+            moved_by = np.abs(before.astype(int) - after).mean()
+            tick_until(lambda f: True, "no view/front")
+            assert near(seen.snapshot()[0].image(), before)
+            pub = client.declare_publisher(keys.camera_info("front"))
+            pub.put(CameraInfo(96, 54, front.K, moved).encode())  # wrong size: refused
+            pub.put(CameraInfo(48, 27, front.K, moved).encode())
+            tick_until(lambda f: near(f.image(), after), "the view never moved")
+            pub.undeclare()
+            ev = events.wait_for(lambda e: e.kind == "rejected" and "96x54" in e.reason, 30)
+            assert "camera/info" in ev.reason
+    finally:
+        seen.close()
+        events.close()
+        client.close()
+        session.close()

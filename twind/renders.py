@@ -101,13 +101,17 @@ class SceneViews:
         g = build_scene_gaussians(scene, model, idx, density) if cams else None
         self._renderers = {c.name: SceneRenderer(scene, model, idx, [c], device, gaussians=g)
                            for c in cams}
-        self._lock = threading.Lock()  # a calibration swaps a camera between two renders
+        # calibrations from the tick thread wait here for the renderer's next frame: the
+        # tick never waits for a render in progress (one dict store is atomic)
+        self._pending: dict[str, CameraConfig] = {}
 
     def render(self, name: str, link_pos: np.ndarray, link_quat: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 image of camera ``name`` for the given link poses."""
-        with self._lock:
-            r = self._renderers[name]
-            return r.render(link_pos, link_quat)[0]
+        r = self._renderers[name]
+        new = self._pending.pop(name, None)
+        if new is not None:
+            r.cams = [new]
+        return r.render(link_pos, link_quat)[0]
 
     def set_calibration(self, name: str, K: np.ndarray, T_world_cam: np.ndarray,
                         width: int, height: int) -> str | None:
@@ -119,10 +123,8 @@ class SceneViews:
         if (width, height) != (c.width, c.height):
             return (f"camera/info: {name!r} is {width}x{height}; its twin view renders "
                     f"{c.width}x{c.height}")
-        new = dataclasses.replace(c, K=np.array(K, np.float64), T=np.array(T_world_cam,
-                                                                           np.float64))
-        with self._lock:
-            r.cams = [new]
+        self._pending[name] = dataclasses.replace(c, K=np.array(K, np.float64),
+                                                  T=np.array(T_world_cam, np.float64))
         return None
 
 
