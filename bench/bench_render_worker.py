@@ -11,8 +11,10 @@ what the render worker did:
   through the ingest path of a Zenoh callback (msgpack decode, JPEG decode, checks);
 - ``worker+jpeg``: both.
 
-It also times one frame's ingest on its own. With correction off (default) the tick is
-physics + publish only, the case most sensitive to interference.
+It also times one frame's ingest on its own, and probes whether ingest holds the GIL
+(how late a 1 ms sleep wakes beside it, against a pure-Python loop that does). With
+correction off (default) the tick is physics + publish only, the case most sensitive
+to interference.
 
     python bench/bench_render_worker.py --rate 60 --seconds 5 --width 96 --height 54
     python bench/bench_render_worker.py --device cuda --rate 240 --correction --out o.json
@@ -79,6 +81,49 @@ def ingest_cost(twin, frames: dict[str, dict[str, bytes]], n: int = 50) -> dict:
             twin.frames.accept(cam, CameraFrame.decode(payloads[enc]), time.time())
         res[enc] = (time.perf_counter() - t0) / n * 1e3
     return res
+
+
+def gil_probe(twin, frames: dict[str, dict[str, bytes]], rate: float, n: int = 1500) -> dict:
+    """Does ingest hold up other threads? Lateness (ms, p50/p99) of a 1 ms sleep on this
+    thread while another ingests one camera's frames at ``rate`` per second, against none
+    and against a pure-Python loop (which holds the GIL) as long as one JPEG ingest."""
+    from realissim.protocol.messages import CameraFrame
+
+    cam, payloads = next(iter(frames.items()))
+    jpeg_s = ingest_cost(twin, frames, 20)["jpeg"] / 1e3
+
+    def ingest(enc: str):
+        return lambda: twin.frames.accept(cam, CameraFrame.decode(payloads[enc]), time.time())
+
+    def hold() -> None:
+        t = time.perf_counter()
+        while time.perf_counter() - t < jpeg_s:
+            pass
+
+    out = {}
+    for name, fn in (("none", None), ("jpeg", ingest("jpeg")), ("rgb8", ingest("rgb8")),
+                     ("python", hold)):
+        stop = threading.Event()
+        th = None
+        if fn is not None:
+            def paced(fn=fn, stop=stop) -> None:
+                k, t0 = 0, time.perf_counter()
+                while not stop.is_set():
+                    fn()
+                    k += 1
+                    stop.wait(max(0.0, t0 + k / rate - time.perf_counter()))
+            th = threading.Thread(target=paced, daemon=True)
+            th.start()
+        late = []
+        for _ in range(n):
+            t = time.perf_counter()
+            time.sleep(0.001)
+            late.append((time.perf_counter() - t - 0.001) * 1e3)
+        stop.set()
+        if th is not None:
+            th.join()
+        out[name] = [float(np.percentile(late, 50)), float(np.percentile(late, 99))]
+    return out
 
 
 def _feeder(twin, frames, enc: str, fps: float, stop: threading.Event) -> threading.Thread:
@@ -202,6 +247,10 @@ def main() -> None:
            "ingest_ms": ingest_cost(twin, frames), "cases": []}
     print(f"ingest of one {args.width}x{args.height} frame: "
           + ", ".join(f"{k} {v:.3f} ms" for k, v in res["ingest_ms"].items()), flush=True)
+    res["gil_probe_ms"] = gil_probe(twin, frames, args.fps * len(frames))
+    print(f"1 ms sleep lateness p50/p99 beside {args.fps * len(frames):g} frames/s of ingest: "
+          + ", ".join(f"{k} {v[0]:.3f}/{v[1]:.2f} ms"
+                      for k, v in res["gil_probe_ms"].items()), flush=True)
     for case in args.cases.split(","):
         twin.frames.clear()
         r = run_case(case, args, scene, twin, views, frames)
