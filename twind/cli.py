@@ -92,8 +92,15 @@ def cmd_serve(args) -> int:
         if not args.view_hz >= 0:
             print(f"twind: --view-hz must be >= 0, got {args.view_hz}", file=sys.stderr)
             return 2
-        views = SceneViews(scene, twin.model.mjm, twin.model.idx, private_device(args.device),
-                           view_hz=args.view_hz)
+        rdev = private_device(args.device)
+        try:
+            views = SceneViews(scene, twin.model.mjm, twin.model.idx, rdev, view_hz=args.view_hz)
+        except Exception as e:  # the worker's own CUDA context failed: share the tick's device
+            if rdev == args.device:
+                raise
+            log.warning("renders on %s failed (%s); rendering on %s", rdev, e, args.device)
+            views = SceneViews(scene, twin.model.mjm, twin.model.idx, args.device,
+                               view_hz=args.view_hz)
     lockstep = None
     if args.lockstep is not None:
         from .lockstep import Lockstep
