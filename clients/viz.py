@@ -10,6 +10,13 @@ and the URL to open with ``rerun`` is printed. The scene comes as the protocol's
 :mod:`realissim.policy.kinematics`; the twin's package is never imported. Every
 input is guarded: a malformed or hostile message is noted in ``events`` and dropped.
 Time: ``sim_time`` (the twin's clock, as a duration) on every entity.
+
+Camera panes: a real camera shows its frames (``camera/<name>/rgb``), the twin's view of
+it (``view/<name>``, rendered by twind's render worker with ``--renders on``) and their
+blend; a virtual camera its ``render/<cam>``. What a camera itself shows is also drawn in
+its frustum in the 3-D view (an image under its Pinhole entity). The robot is posed from
+q with its link meshes: Rerun 0.41's URDF loader logs the Panda without resolving its
+``package://`` meshes and with joints that would have to be re-posed per frame anyway.
 """
 
 from __future__ import annotations
