@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -10,10 +11,11 @@ import pytest
 from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol import request
 from realissim.protocol.codec import encode
-from realissim.protocol.keys import SCHEMA_VERSION
+from realissim.protocol.keys import SCHEMA_VERSION, Keys
 from realissim.protocol.limits import Q_MAX
 from realissim.protocol.messages import (
     BodyPose,
+    CameraFrame,
     Event,
     ModeRequest,
     ResetRequest,
@@ -21,9 +23,13 @@ from realissim.protocol.messages import (
     Sync,
     Trajectory,
 )
+from realissim.protocol.session import open_session
+from realissim.twind.renders import CameraJob
 from realissim.twind.scene import load_scene, quat_from_yaw, yaw_from_quat
+from realissim.twind.server import TwinServer
+from realissim.twind.twin import Twin
 
-from .conftest import Collector
+from .conftest import Collector, free_port
 
 SCENE = load_scene("pusht")
 
@@ -241,3 +247,167 @@ def test_second_twind_with_the_same_name_refuses_to_start(daemon):
     assert second.proc.returncode == 3, second.output()[-2000:]
     assert "another twind already serves" in second.output()
     second.stop()
+
+
+# ---------------------------------------------------------------- renders off the tick
+class _StuckViews:
+    """A deliberately slow render hook: every render blocks until the test releases it."""
+
+    def __init__(self):
+        self.jobs = [CameraJob("top", "render", 10.0), CameraJob("front", "view", 2.0)]
+        self.entered, self.release = threading.Event(), threading.Event()
+        self.calls: list[str] = []
+
+    def render(self, name, link_pos, link_quat):
+        self.calls.append(name)
+        self.entered.set()
+        assert self.release.wait(120), "the test never released the render"
+        return np.full((4, 6, 3), len(self.calls), np.uint8)
+
+    def set_calibration(self, *a):
+        return None
+
+
+def test_slow_renders_never_hold_up_the_tick():
+    """Ticks go on while a render is stuck; the newest poses wait in one slot (no queue),
+    the slots missed meanwhile are skipped, and the renders come out on their keys."""
+    views = _StuckViews()
+    twin = Twin(SCENE)
+    keys = Keys("slowrender")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session("peer", listen=[endpoint])
+    client = open_session("client", connect=[endpoint])
+    top = Collector(client, keys.render("top"), CameraFrame.decode)
+    front = Collector(client, keys.view("front"), CameraFrame.decode)
+    try:
+        with TwinServer(twin, session, keys, 60.0, views=views) as srv:
+            w = srv.renders
+            assert w is not None and [j.name for j in w.jobs] == ["top", "front"]
+            srv.publish_initial()
+            srv.tick_once()  # "top" is due from sim time 0, "front" from 0.25 s
+            assert views.entered.wait(60)
+            n = 600  # ten seconds of sim time while that render is stuck
+            for _ in range(n):
+                srv.tick_once()
+                assert w.pending() <= 1  # one slot, however many ticks
+            assert twin.seq == n + 1 and w.busy and views.calls == ["top"]
+            assert w.stats.replaced >= n - 10  # newer poses replaced older ones
+            views.release.set()
+            # then the newest poses, each due camera once, the slots missed skipped
+            assert top.wait_for(lambda f: f.state_seq == n + 1, 60).width == 6
+            assert front.wait_for(lambda f: f.state_seq == n + 1, 60).height == 4
+            assert [f.state_seq for f in top.snapshot()] == [1, n + 1]
+            assert views.calls == ["top", "top", "front"]
+            # slots at 0.1 .. 10.0 s (top) and 0.25 .. 9.75 s (front) passed while stuck
+            assert w.stats.skipped == {"top": 99, "front": 19}
+            assert srv.info()["renders"]["rendered"] == {"top": 2, "front": 1}
+        assert w._thread is None  # the worker stopped with the server
+    finally:
+        top.close()
+        front.close()
+        client.close()
+        session.close()
+
+
+def _has_cuda() -> bool:
+    import warp as wp
+
+    return wp.get_cuda_device_count() > 0
+
+
+@pytest.mark.skipif(not _has_cuda(), reason="needs a CUDA device")
+def test_the_render_workers_own_cuda_context_draws_what_the_shared_device_draws():
+    """On CUDA the worker renders on a second context (streams of its own, never the
+    tick's); its images equal those of the tick's device while the tick's device works."""
+    from realissim.twind.renders import SceneViews, private_device
+
+    twin = Twin(SCENE)
+    obs = twin.state.observe()
+    lp, lq = obs.link_pos[0], obs.link_quat[0]
+    dev = private_device("cuda:0")
+    assert dev != "cuda:0" and private_device("cuda:0") == dev  # one, made once
+    shared = SceneViews(SCENE, twin.model.mjm, twin.model.idx, "cuda:0")
+    own = SceneViews(SCENE, twin.model.mjm, twin.model.idx, dev)
+    out: dict[str, np.ndarray] = {}
+
+    def worker() -> None:
+        for j in own.jobs:
+            out[j.name] = own.render(j.name, lp, lq)
+
+    th = threading.Thread(target=worker)
+    th.start()
+    ref = {j.name: shared.render(j.name, lp, lq) for j in shared.jobs}  # meanwhile, here
+    th.join(300)
+    assert sorted(out) == sorted(ref) == sorted(c.name for c in SCENE.cameras)
+    for name, img in ref.items():
+        assert img.shape == out[name].shape and img.std() > 5, name  # a scene, not a fill
+        assert np.array_equal(img, out[name]), name
+
+
+def test_twin_views_of_real_cameras_follow_their_calibration():
+    """view/<cam> draws a real camera from the scene, then from the pose a grabber's
+    camera/<cam>/info gives it; an info of the wrong size is refused with an event."""
+    from pathlib import Path
+
+    from realissim.protocol.messages import CameraInfo
+    from realissim.twind.renders import SceneViews
+    from realissim.twind.scene import parse_scene, with_real_cameras
+    from realissim.twind.views import SceneRenderer
+
+    scene = parse_scene(with_real_cameras(SCENE.source, 48, 27), SCENE.path,
+                        Path(SCENE.path).parent)
+    twin = Twin(scene)
+    views = SceneViews(scene, twin.model.mjm, twin.model.idx, view_hz=30.0, virtual=False)
+    assert sorted(j.name for j in views.jobs) == ["front", "left", "right"]
+    assert all(j.kind == "view" for j in views.jobs)
+    front = scene.camera("front")
+    moved = front.T.copy()
+    moved[:3, 3] += [0.0, 0.15, 0.05]  # 15 cm to the side: the block moves in the image
+    obs = twin.state.observe()
+
+    def reference(T):
+        import dataclasses
+
+        cam = dataclasses.replace(front, T=T)
+        r = SceneRenderer(scene, twin.model.mjm, twin.model.idx, [cam], gaussians=views
+                          ._renderers["front"].g)
+        return r.render(obs.link_pos[0], obs.link_quat[0])[0]
+
+    before, after = reference(front.T), reference(moved)
+    assert np.abs(before.astype(int) - after).mean() > 1  # the move shows
+    keys = Keys("calibview")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session("peer", listen=[endpoint])
+    client = open_session("client", connect=[endpoint])
+    seen = Collector(client, keys.view("front"), CameraFrame.decode)
+    events = Collector(client, keys.events, Event.decode)
+    try:
+        with TwinServer(twin, session, keys, 60.0, views=views) as srv:
+            srv.publish_initial()
+
+            def tick_until(pred, what):
+                for _ in range(3000):
+                    srv.tick_once()
+                    if any(pred(f) for f in seen.snapshot()):
+                        return
+                    time.sleep(0.005)
+                raise AssertionError(what)
+
+            def near(img, ref):  # the robot may settle a little: near, not equal
+                return np.abs(img.astype(int) - ref).mean() < 0.2 * moved_by
+
+            moved_by = np.abs(before.astype(int) - after).mean()
+            tick_until(lambda f: True, "no view/front")
+            assert near(seen.snapshot()[0].image(), before)
+            pub = client.declare_publisher(keys.camera_info("front"))
+            pub.put(CameraInfo(96, 54, front.K, moved).encode())  # wrong size: refused
+            pub.put(CameraInfo(48, 27, front.K, moved).encode())
+            tick_until(lambda f: near(f.image(), after), "the view never moved")
+            pub.undeclare()
+            ev = events.wait_for(lambda e: e.kind == "rejected" and "96x54" in e.reason, 30)
+            assert "camera/info" in ev.reason
+    finally:
+        seen.close()
+        events.close()
+        client.close()
+        session.close()
