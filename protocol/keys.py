@@ -91,6 +91,11 @@ class Keys:
     def lab_robot_state(self) -> str:
         return f"{self.root}/lab/robot/state"
 
+    @property
+    def lab_reset(self) -> str:
+        # the lab's block teleport (episode resets); a queryable of the lab, not of the twin
+        return f"{self.root}/lab/ctl/reset"
+
     # queryables served by twind
     @property
     def scene(self) -> str:

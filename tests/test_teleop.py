@@ -437,3 +437,47 @@ def test_cli_rejects_bad_arguments(capsys):
     assert teleop_main(["--scene", "missing.mcap"]) == 2
     assert "no such recording" in capsys.readouterr().err
     assert teleop_main(["--waypoints", "0"]) == 2
+
+
+def test_cli_expert_episodes_record_one_demo_each(tmp_path):
+    """--expert --episodes 2 --record DIR: two MCAP files in DIR, each starting at its seeded
+    random start (robot home), ending where the expert left the block, success as reported."""
+    import json
+
+    from realissim.clients.teleop.episodes import random_starts
+    from realissim.protocol.poses import yaw_from_quat
+    from realissim.protocol.recording import load_recording
+
+    from .conftest import Daemon
+
+    d = Daemon("--mode", "offline", "--record-dir", str(tmp_path))
+    out = tmp_path / "episodes.json"
+    try:
+        d.wait_ready(d.client())
+        rc = teleop_main(["--connect", d.endpoint, "--twin", d.twin, "--expert", "--episodes",
+                          "2", "--record", "demos", "--seed", "5", "--timeout", "40",
+                          "--json", str(out)])
+    finally:
+        d.stop()
+    rep = json.loads(out.read_text())
+    assert rep["episodes"] == 2 and rep["teleported"] and not rep["lab"]
+    assert rc == (0 if rep["successes"] == 2 else 1)
+    files = sorted((tmp_path / "demos").glob("*.mcap"))
+    assert [str(f) for f in files] == [r["recording"] for r in rep["runs"]]
+    goal = DESC.body("tblock").goal
+    starts = random_starts(2, 5, np.array([goal.pos[0], goal.pos[1], yaw_from_quat(goal.quat)]))
+    from realissim.twind.eval_cli import load_starts
+
+    shipped = np.array(load_starts("pusht"))
+    for f, run, start in zip(files, rep["runs"], starts):
+        rec = load_recording(f)
+        assert rec.success is run["success"]
+        # the demo starts at its start pose with the robot home, not where the last one ended
+        assert np.allclose(rec.body_pos[0, 0, :2], start[:2], atol=2e-3)
+        assert abs(yaw_from_quat(rec.body_quat[0, 0]) - start[2]) < 0.01
+        assert np.abs(rec.q[0] - SCENE.robot.q_init).max() < 0.02
+        assert abs(rec.t[-1] - rec.t[0] - run["seconds"]) < 0.2
+        # not one of the 20 evaluation starts
+        assert np.min(np.abs(shipped[:, :2] - start[:2]).sum(1)) > 1e-3
+    assert teleop_main(["--expert", "--episodes", "0"]) == 2
+    assert teleop_main(["--episodes", "2"]) == 2

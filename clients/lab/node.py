@@ -22,7 +22,15 @@ import zenoh
 
 from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import JointState, LabTruth, ProtocolError, State
+from realissim.protocol.messages import (
+    JointState,
+    LabTruth,
+    ProtocolError,
+    ResetRequest,
+    State,
+    reply,
+)
+from realissim.protocol.poses import yaw_from_quat
 
 from ..camera.publisher import CameraWire, encode_frame
 from .config import LabConfig
@@ -140,7 +148,8 @@ class LabNode:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.failure: BaseException | None = None  # what stopped the camera thread, if anything
         k = self.keys
-        self._handles = [session.declare_subscriber(k.lab_robot_cmd, self._on_cmd)]
+        self._handles = [session.declare_subscriber(k.lab_robot_cmd, self._on_cmd),
+                         session.declare_queryable(k.lab_reset, self._on_reset)]
         if lockstep:
             self._handles.append(session.declare_subscriber(k.state, self._on_state))
         self._token = session.liveliness().declare_token(k.alive("lab", ident))
@@ -172,6 +181,42 @@ class LabNode:
             self.event("rejected", f"lab/robot/cmd: {e}", "warning", key=self.keys.lab_robot_cmd)
             return
         self.stats.cmds += 1
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        """``lab/ctl/reset``: teleport the block to rest at a pose (episode resets).
+
+        Only the block: the robot is the follower's, and moves only by its commands.
+        """
+        try:
+            body = query.payload.to_bytes() if query.payload is not None else None
+            if body is None:
+                raise ProtocolError("lab/ctl/reset: query needs a msgpack payload")
+            req = ResetRequest.decode(body)
+            name = self.cfg.block.name
+            if req.q is not None or req.to_initial or req.start is not None:
+                raise ProtocolError("lab/ctl/reset: only body poses (the lab's robot moves by "
+                                    "lab/robot/cmd alone)")
+            if set(req.bodies) - {name}:
+                raise ProtocolError(f"lab/ctl/reset: unknown body {sorted(set(req.bodies))} "
+                                    f"(the lab has {name!r})")
+            t = self.cfg.table
+            for pose in req.bodies.values():
+                lo = np.asarray(t.center) - np.asarray(t.size) / 2
+                hi = np.asarray(t.center) + np.asarray(t.size) / 2
+                if not (np.all(pose.pos[:2] >= lo) and np.all(pose.pos[:2] <= hi)):
+                    raise ProtocolError(f"lab/ctl/reset: {name} at {pose.pos[:2].tolist()} is "
+                                        f"off the table ({lo.tolist()} .. {hi.tolist()})")
+                self.world.set_block_pose(pose.pos[:2], yaw_from_quat(pose.quat))
+            pos, quat = self.world.block_pose()
+            ans = reply(True, sim_time=self.world.time, body_pos=pos, body_quat=quat)
+            self.event("reset", f"{name} teleported to {np.round(pos[:2], 4).tolist()}")
+        except ProtocolError as e:
+            self.event("rejected", str(e), "warning", key=self.keys.lab_reset)
+            ans = reply(False, reason=str(e))
+        try:
+            query.reply(query.key_expr, ans)
+        except Exception as e:  # the asker went away
+            log.debug("lab/ctl/reset reply failed: %s", e)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         try:

@@ -2,6 +2,7 @@
 
     realissim-teleop --connect tcp/127.0.0.1:7457 --twin twin [--device keyboard]
     realissim-teleop --expert [--start 0.6,-0.1,30]      # scripted PushT expert over Zenoh
+    realissim-teleop --expert --episodes 30 --record demos [--seed 1]   # 30 recorded demos
 
 The scene (robot, tool, bodies, goal) comes from the twin's ``scene`` queryable, so
 teleop always agrees with the daemon; ``--scene demo.mcap`` takes it from a
@@ -60,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--timeout", type=float, default=60.0, help="expert: give up after this "
                    "many seconds of twin time")
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    g.add_argument("--episodes", type=int, default=None, metavar="N",
+                   help="with --expert: N episodes from random starts, each one recording")
+    g.add_argument("--record", default=None, metavar="DIR",
+                   help="with --episodes: the sub-folder of the twin's record folder that "
+                   "receives the recordings (twind --record-dir)")
     g.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -79,6 +85,26 @@ def _write_json(path: str | None, obj: dict) -> None:
     if path:
         with open(path, "w") as f:
             json.dump(obj, f, indent=2, default=float)
+
+
+def cmd_episodes(args, scene, link) -> int:
+    """N recorded expert episodes from seeded random starts."""
+    from realissim.policy.expert import ExpertConfig
+
+    from .episodes import EpisodeError, run_episodes
+
+    cfg = ExpertConfig() if args.height is None else ExpertConfig(push_height=args.height)
+    try:
+        rep = run_episodes(link, scene, args.episodes, args.record or args.record_dir,
+                           seed=args.seed, timeout=args.timeout, rate=args.rate,
+                           m=args.waypoints, config=cfg,
+                           out=lambda msg: print(msg, flush=True))
+    except EpisodeError as e:
+        print(f"realissim-teleop: {e}", file=sys.stderr)
+        return 2
+    print(f"expert: {rep.successes}/{len(rep.episodes)} episodes succeeded")
+    _write_json(args.json, rep.to_dict())
+    return 0 if rep.successes == len(rep.episodes) else 1
 
 
 def cmd_expert(args, scene, link) -> int:
@@ -160,6 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.waypoints < 1 or args.rate <= 0:
         print("realissim-teleop: --waypoints must be >= 1 and --rate > 0", file=sys.stderr)
         return 2
+    if args.episodes is not None and (not args.expert or args.episodes < 1 or args.start):
+        print("realissim-teleop: --episodes N (>= 1) needs --expert and excludes --start",
+              file=sys.stderr)
+        return 2
     scene = None
     if args.scene:
         try:
@@ -183,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
             except ProtocolError as e:
                 print(f"realissim-teleop: the twin's scene is unusable: {e}", file=sys.stderr)
                 return 2
+        if args.episodes is not None:
+            return cmd_episodes(args, scene, link)
         if args.expert:
             return cmd_expert(args, scene, link)
         return cmd_teleop(args, scene, link)

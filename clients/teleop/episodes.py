@@ -1,0 +1,204 @@
+"""Expert demonstrations over Zenoh: N episodes from seeded random starts, one recording each.
+
+Between episodes the twin (and the lab, when one is attached) is reset to the next
+start. With nothing physical attached (no lab, no follower) the robot is teleported
+home with the block; otherwise a teleport would make the real or lab robot jump, so
+the tip lifts clear of the table and the arm moves home along a slow joint-space
+trajectory first, and only the block is teleported, in the lab before the twin (the
+twin's visual correction would otherwise pull its block back to the lab's).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from realissim.policy.driver import TipDriver
+from realissim.policy.expert import TICK_DT, ExpertConfig, PushTExpert
+from realissim.policy.pushing import pose_cost
+from realissim.protocol import BodyPose, ResetRequest, SceneDescription, Trajectory
+from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
+
+from .client import TwinLink, run_expert
+
+# where random starts are drawn (the range of the shipped evaluation starts)
+START_X, START_Y = (0.42, 0.68), (-0.22, 0.22)
+LIFT_HEIGHT = 0.10  # m above the table: clear of the block (0.025 m) on the way home
+HOME_SPEED = 0.6  # rad/s of the fastest joint on the way home (Franka allows >= 2.1)
+
+
+class EpisodeError(RuntimeError):
+    """An episode could not be set up (a refused reset or recording): the run stops."""
+
+
+def random_starts(n: int, seed: int, goal: np.ndarray, x: tuple = START_X, y: tuple = START_Y,
+                  min_cost: float = 0.04, rho: float = ExpertConfig.rho) -> np.ndarray:
+    """(n, 3) block poses (x, y, yaw rad) drawn from ``seed``, none trivially near ``goal``."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros((n, 3))
+    for i in range(n):
+        for _ in range(1000):
+            p = np.array([rng.uniform(*x), rng.uniform(*y), rng.uniform(-math.pi, math.pi)])
+            if float(pose_cost(p, goal, rho)) > min_cost:
+                out[i] = p
+                break
+        else:
+            raise RuntimeError("no start pose far enough from the goal")
+    return out
+
+
+def attached(link: TwinLink, role: str, timeout: float = 1.0) -> bool:
+    """Whether a client of ``role`` (lab, follower) holds a liveliness token on this twin."""
+    key = f"{link.keys.root}/alive/{role}/*"
+    return any(r.ok is not None for r in link.session.liveliness().get(key, timeout=timeout))
+
+
+def _home_waypoints(q_from: np.ndarray, q_home: np.ndarray, n: int = 60
+                    ) -> tuple[np.ndarray, float]:
+    """A smooth (smoothstep) joint-space move and its duration at HOME_SPEED."""
+    d = float(np.max(np.abs(q_home - q_from)))
+    horizon = max(0.5, 1.5 * d / HOME_SPEED)  # smoothstep peaks at 1.5 x the mean speed
+    s = np.linspace(1.0 / n, 1.0, n)
+    s = s * s * (3 - 2 * s)
+    w = np.column_stack([q_from + s[:, None] * (q_home - q_from), np.linspace(1.0 / n, 1, n)])
+    return w, horizon
+
+
+def move_home(link: TwinLink, driver: TipDriver, q_home: np.ndarray, ground_z: float,
+              timeout: float = 60.0) -> int:
+    """Lift the tip straight up, then move the arm to ``q_home``; returns the seq reached."""
+    st = link.wait_state()
+    tip = driver.ik.tip(st.q_des)
+    z_to = ground_z + LIFT_HEIGHT
+    if tip[2] < z_to - 1e-3:
+        n = max(2, int(math.ceil((z_to - tip[2]) / 0.05 / TICK_DT)))  # 5 cm/s up
+        tips = np.column_stack([np.tile(tip[:2], (n, 1)), np.linspace(tip[2], z_to, n + 1)[1:]])
+        st = _follow(link, driver.trajectory(st.q_des, tips, st.seq, "home-lift"), timeout)
+    w, horizon = _home_waypoints(np.asarray(st.q_des, np.float64), np.asarray(q_home))
+    st = _follow(link, Trajectory(w, horizon, state_seq=st.seq, id=f"home-{st.seq}"), timeout)
+    return st.seq
+
+
+def _follow(link: TwinLink, traj: Trajectory, timeout: float):
+    """Send ``traj`` and wait (sim time) until the twin has run through it."""
+    st0 = link.wait_state()
+    link.send(traj)
+    end = time.monotonic() + timeout
+    st = st0
+    while st.sim_time < st0.sim_time + traj.horizon + 0.2:
+        if time.monotonic() > end:
+            raise EpisodeError(f"the twin did not run trajectory {traj.id} within {timeout} s")
+        st = link.wait_state(timeout=timeout, after_seq=st.seq)
+    return st
+
+
+def reset_to(link: TwinLink, body: str, start: np.ndarray, q_home: np.ndarray,
+             teleport_robot: bool, lab: bool, z: float = 0.0) -> int:
+    """Put ``body`` at ``start`` (lab first, then twin); returns the last seq before it."""
+    pose = BodyPose(np.array([start[0], start[1], z]), quat_from_yaw(float(start[2])))
+    if lab:
+        ans = link.query(link.keys.lab_reset, ResetRequest(bodies={body: pose})).result(
+            link.query_timeout + 1)
+        if not ans.get("ok"):
+            raise EpisodeError(f"the lab refused the reset: {ans.get('reason')}")
+    req = ResetRequest(bodies={body: pose}, q=np.asarray(q_home) if teleport_robot else None)
+    ans = link.query(link.keys.ctl_reset, req).result(link.query_timeout + 1)
+    if not ans.get("ok"):
+        raise EpisodeError(f"the twin refused the reset: {ans.get('reason')}")
+    return int(ans.get("seq", -1))
+
+
+@dataclass
+class EpisodeOutcome:
+    """One recorded expert episode."""
+
+    index: int
+    start: tuple[float, float, float]  # x, y (m), yaw (deg)
+    success: bool
+    seconds: float  # twin sim time
+    pos_err: float  # m, the twin's block at the end
+    yaw_err_deg: float
+    pushes: int
+    recording: str  # the file on the twin's machine ("" if unknown)
+    wall_s: float
+
+
+@dataclass
+class EpisodesReport:
+    """What ``run_episodes`` did."""
+
+    seed: int
+    lab: bool
+    teleported: bool
+    episodes: list[EpisodeOutcome] = field(default_factory=list)
+
+    @property
+    def successes(self) -> int:
+        return sum(e.success for e in self.episodes)
+
+    def to_dict(self) -> dict:
+        """Plain types (the ``--json`` file)."""
+        return {"seed": self.seed, "lab": self.lab, "teleported": self.teleported,
+                "episodes": len(self.episodes), "successes": self.successes,
+                "runs": [asdict(e) for e in self.episodes]}
+
+
+def run_episodes(link: TwinLink, scene: SceneDescription, n: int, record_dir: str,
+                 seed: int = 0, timeout: float = 60.0, rate: float = 30.0, m: int = 4,
+                 config: ExpertConfig | None = None, lab: bool | None = None,
+                 teleport_robot: bool | None = None,
+                 out: Callable[[str], None] = print) -> EpisodesReport:
+    """``n`` expert episodes from seeded random starts, each recorded as its own MCAP file.
+
+    ``lab`` / ``teleport_robot`` default to what is attached (a lab; no lab and no
+    follower). A failed episode's recording is kept, marked failed (the trainer skips it).
+    """
+    if n < 1:
+        raise ValueError(f"episodes must be >= 1, got {n}")
+    body = "tblock"
+    b = scene.body(body)
+    if b.goal is None:
+        raise ValueError(f"the scene's {body} has no goal pose")
+    goal = np.array([b.goal.pos[0], b.goal.pos[1], yaw_from_quat(b.goal.quat)])
+    cfg = config or ExpertConfig()
+    lab = attached(link, "lab") if lab is None else lab
+    if teleport_robot is None:
+        teleport_robot = not lab and not attached(link, "follower")
+    q_home = np.asarray(scene.robot.q_init, np.float64)
+    z = float(b.init.pos[2])
+    report = EpisodesReport(seed, lab, teleport_robot)
+    starts = random_starts(n, seed, goal, rho=cfg.rho)
+    out(f"{n} expert episodes, seed {seed}, {'with' if lab else 'no'} lab, robot "
+        f"{'teleported' if teleport_robot else 'driven'} home between episodes")
+    expert0 = PushTExpert(scene, body, config=cfg, seed=seed)
+    for i, start in enumerate(starts):
+        t_wall = time.monotonic()
+        if not teleport_robot:
+            move_home(link, TipDriver(expert0.ik), q_home, scene.ground.z)
+        after = reset_to(link, body, start, q_home, teleport_robot, lab, z)
+        link.wait_state(after_seq=after)
+        ans = link.record("start", note=f"expert episode {i} seed {seed}",
+                          path=record_dir).result(link.query_timeout + 1)
+        if not ans.get("ok"):
+            raise EpisodeError(f"ctl/record start refused: {ans.get('reason')}")
+        # the recording begins at the twin's next tick: the episode starts after it
+        expert = PushTExpert(scene, body, config=cfg, seed=seed * 1000 + i)
+        st = link.wait_state(after_seq=link.wait_state().seq)
+        r = run_expert(link, expert, TipDriver(expert.ik), rate, m, timeout, after_seq=st.seq - 1)
+        ans = link.record("stop", success=r.success,
+                          note="" if r.success else "expert failed").result(
+            link.query_timeout + 1)
+        path = str(ans.get("path", "")) if ans.get("ok") else ""
+        e = EpisodeOutcome(i, (float(start[0]), float(start[1]), math.degrees(start[2])),
+                           r.success, r.seconds, r.pos_err, r.yaw_err_deg, r.pushes, path,
+                           time.monotonic() - t_wall)
+        report.episodes.append(e)
+        out(f"episode {i + 1}/{n}: start ({e.start[0]:.3f}, {e.start[1]:+.3f}, "
+            f"{e.start[2]:+6.1f} deg) {'success' if e.success else 'FAILED '} after "
+            f"{e.seconds:5.1f} s sim, {e.wall_s:5.1f} s wall, error {1e3 * e.pos_err:.1f} mm / "
+            f"{e.yaw_err_deg:.1f} deg  ({report.successes}/{i + 1} so far)")
+    return report
