@@ -476,7 +476,8 @@ def test_cli_expert_episodes_record_one_demo_each(tmp_path):
         assert np.allclose(rec.body_pos[0, 0, :2], start[:2], atol=2e-3)
         assert abs(yaw_from_quat(rec.body_quat[0, 0]) - start[2]) < 0.01
         assert np.abs(rec.q[0] - SCENE.robot.q_init).max() < 0.02
-        assert abs(rec.t[-1] - rec.t[0] - run["seconds"]) < 0.2
+        # the whole episode, plus the ticks while the stop query travels
+        assert run["seconds"] - 0.05 < rec.t[-1] - rec.t[0] < run["seconds"] + 1.0
         # not one of the 20 evaluation starts
         assert np.min(np.abs(shipped[:, :2] - start[:2]).sum(1)) > 1e-3
     assert teleop_main(["--expert", "--episodes", "0"]) == 2

@@ -1,0 +1,343 @@
+"""Issue 10's target: expert demos -> a state policy -> success against the lab.
+
+    python bench/bench_policy_lab.py                       # everything, the issue's sizes
+    python bench/bench_policy_lab.py --demos 4 --steps 300 --starts 2 --repeats 1   # smoke
+    python bench/bench_policy_lab.py --demos-dir D --checkpoint C   # deploy only
+
+1. demos: ``realissim-teleop --expert --episodes N --record`` through a real ``twind``
+   (``--demo-mode offline``: ``twind serve --mode offline``, the default on a CPU;
+   ``lab``: twind online in lockstep with ``realissim-lab`` and ``realissim-follower --lab``).
+2. train: ``realissim-train --repr state`` on the successful demos.
+3. deploy: twind online (visual correction) in lockstep with ``realissim-lab`` and
+   ``realissim-follower --lab``; for each of the shipped starts (``twind/scenes/pusht.starts``)
+   x repeats the arm drives home, the block is teleported in the lab and then in the twin,
+   and the policy runner of ``realissim-policy`` (the same ``PolicyRunner``, in this process)
+   acts until its progress passes 0.9 or ``--max-s``. Success is the LAB's ground truth:
+   block within 1 cm / 5 deg of the goal 0.3 s after the runner stopped on progress > 0.9.
+   ``--deploy offline`` instead runs ``twind eval --checkpoint`` (no Zenoh, the twin's own
+   physics, ground-truth success): the quick check of the policy itself.
+
+Writes OUT/report.json and prints a table (per start: successes / repeats).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from realissim.protocol import Keys
+from realissim.protocol.messages import LabTruth, ProtocolError
+from realissim.protocol.poses import yaw_from_quat
+from realissim.protocol.session import SessionError, open_session
+
+PY = sys.executable
+POS_TOL, YAW_TOL_DEG = 0.01, 5.0
+
+
+class Stack:
+    """twind (and the lab and follower) as processes on one loopback port; logs in ``logs``."""
+
+    def __init__(self, logs: Path, port: int, twin: str, online: bool, record_dir: Path | None,
+                 width: int, height: int, lab_args: list[str]):
+        self.logs, self.port, self.twin = logs, port, twin
+        self.ep = f"tcp/127.0.0.1:{port}"
+        logs.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.setdefault("MUJOCO_GL", "egl")
+        common = ["--connect", self.ep, "--twin", twin]
+        cmds = {"twind": [PY, "-m", "realissim.twind.cli", "serve", "--scene", "pusht.yaml",
+                          "--listen", self.ep, "--twin", twin,
+                          *(["--record-dir", str(record_dir)] if record_dir else []),
+                          *(["--lockstep", "--real-camera-size", str(width), str(height)]
+                            if online else ["--mode", "offline"])]}
+        if online:
+            cmds["lab"] = [PY, "-m", "realissim.clients.lab.main", *common, "--lockstep",
+                           "--width", str(width), "--height", str(height), "--fps", "30",
+                           "--no-shadows", *lab_args]
+            cmds["follower"] = [PY, "-m", "realissim.clients.follower.main", "--lab", *common,
+                                "--stale-ms", "5000", "--lab-wait-s", "120"]
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._files = []
+        for name, cmd in cmds.items():
+            f = open(logs / f"{name}.log", "w")
+            self._files.append(f)
+            self.procs[name] = subprocess.Popen(["nice", *cmd], stdout=f,
+                                                stderr=subprocess.STDOUT, env=env)
+        self.session = None
+        end = time.monotonic() + 120
+        while self.session is None:
+            self.check()
+            if time.monotonic() > end:
+                raise RuntimeError(f"twind did not come up; see {logs / 'twind.log'}")
+            try:
+                self.session = open_session("client", connect=[self.ep], wait=1.0)
+            except SessionError:
+                pass
+
+    def check(self) -> None:
+        """Raise if a process of the stack died."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise RuntimeError(f"{name} exited ({p.returncode}); see "
+                                   f"{self.logs / (name + '.log')}")
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+        for p in reversed(list(self.procs.values())):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for f in self._files:
+            f.close()
+
+
+def stage_demos(args, out: Path) -> Path:
+    """N expert demos through a real twind; returns the folder of MCAP files."""
+    rec_root = out / "recordings"
+    t0 = time.monotonic()
+    online = args.demo_mode == "lab"
+    st = Stack(out / "logs-demos", args.port, "benchdemo", online, rec_root, args.width,
+               args.height, [])
+    try:
+        cmd = [PY, "-m", "realissim.clients.teleop.main", "--connect", st.ep, "--twin",
+               st.twin, "--expert", "--episodes", str(args.demos), "--record", "demos",
+               "--seed", str(args.demo_seed), "--timeout", "60", "--wait", "120",
+               "--json", str(out / "demos.json")]
+        print("demos:", " ".join(cmd[2:]), flush=True)
+        rc = subprocess.call(["nice", *cmd])
+        if rc not in (0, 1):
+            raise RuntimeError(f"realissim-teleop exited {rc}")
+    finally:
+        st.close()
+    rep = json.loads((out / "demos.json").read_text())
+    print(f"demos: {rep['successes']}/{rep['episodes']} expert successes in "
+          f"{time.monotonic() - t0:.0f} s wall ({args.demo_mode})", flush=True)
+    return rec_root / "demos"
+
+
+def stage_train(args, demos: Path, out: Path) -> Path:
+    """``realissim-train --repr state``; returns the last checkpoint."""
+    run = out / "run"
+    t0 = time.monotonic()
+    cmd = [PY, "-m", "realissim.clients.train", "--demos", str(demos), "--repr", "state",
+           "--out", str(run), "--steps", str(args.steps), "--ckpt-every",
+           str(max(1, args.steps // 5)), "--device", args.device, *args.train_args]
+    print("train:", " ".join(cmd[2:]), flush=True)
+    rc = subprocess.call(["nice", *cmd])
+    if rc != 0:
+        raise RuntimeError(f"realissim-train exited {rc}")
+    ckpts = sorted(run.glob("ckpt-*.pt"))
+    print(f"train: {args.steps} steps in {time.monotonic() - t0:.0f} s wall", flush=True)
+    return ckpts[-1]
+
+
+class TruthTracker:
+    """The newest lab ground truth of the block."""
+
+    def __init__(self, session, keys: Keys):
+        self.lock = threading.Lock()
+        self.newest: LabTruth | None = None
+        self.sub = session.declare_subscriber(keys.lab_truth, self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            tr = LabTruth.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self.lock:
+            if self.newest is None or tr.sim_time >= self.newest.sim_time:
+                self.newest = tr
+
+    def pose(self) -> tuple[float, np.ndarray]:
+        with self.lock:
+            tr = self.newest
+        if tr is None:
+            raise RuntimeError("no lab/truth received")
+        b = tr.bodies
+        return tr.sim_time, np.array([b.pos[0, 0], b.pos[0, 1], yaw_from_quat(b.quat[0])])
+
+
+def errors(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
+    """(m, deg) from the goal."""
+    dy = (pose[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi
+    return float(np.linalg.norm(pose[:2] - goal[:2])), abs(math.degrees(dy))
+
+
+def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
+    """The policy against the lab from the shipped starts; success by the lab's truth."""
+    from realissim.clients.policy_runner import PolicyRunner, RunnerConfig
+    from realissim.clients.teleop.client import TwinLink
+    from realissim.clients.teleop.episodes import move_home, reset_to
+    from realissim.policy.cfm import Policy
+    from realissim.policy.driver import TipDriver
+    from realissim.policy.ik import PlanarIK
+    from realissim.twind.eval_cli import load_starts
+
+    starts = load_starts("pusht")[:args.starts]
+    policy = Policy.from_checkpoint(ckpt, args.device)
+    st = Stack(out / "logs-deploy", args.port + 1, "benchlab", True, None, args.width,
+               args.height, args.lab_args)
+    runs = []
+    t_all = time.monotonic()
+    try:
+        keys = Keys(st.twin)
+        link = TwinLink(st.session, keys, query_timeout=10.0)
+        truth = TruthTracker(st.session, keys)
+        scene = link.scene(wait=120)
+        g = scene.body("tblock").goal
+        goal = np.array([g.pos[0], g.pos[1], yaw_from_quat(g.quat)])
+        driver = TipDriver(PlanarIK.from_scene(scene))
+        q_home = np.asarray(scene.robot.q_init)
+        link.wait_state(timeout=180)
+        k = 0
+        for rep in range(args.repeats):
+            for i, start in enumerate(starts):
+                t_wall = time.monotonic()
+                st.check()
+                move_home(link, driver, q_home, scene.ground.z, timeout=600)
+                after = reset_to(link, "tblock", np.asarray(start), q_home, False, True)
+                s0 = link.wait_state(timeout=60, after_seq=after)
+                while link.wait_state(timeout=60).sim_time < s0.sim_time + 0.3:
+                    time.sleep(0.01)  # the correction settles on the new frames
+                runner = PolicyRunner(st.session, keys, policy,
+                                      RunnerConfig(period_s=args.period, max_s=args.max_s,
+                                                   twin_timeout_s=30.0, seed=1000 * rep + i,
+                                                   flow_steps=args.flow_steps))
+                res = runner.run()
+                s1 = link.wait_state(timeout=60)
+                while link.wait_state(timeout=60).sim_time < s1.sim_time + 0.3:
+                    time.sleep(0.01)  # the block comes to rest
+                t_truth, lab_pose = truth.pose()
+                st_twin = link.latest()
+                twin_pose = np.array([st_twin.bodies.pos[0, 0], st_twin.bodies.pos[0, 1],
+                                      yaw_from_quat(st_twin.bodies.quat[0])])
+                dp, dy = errors(lab_pose, goal)
+                tp, ty = errors(twin_pose, goal)
+                ok = res.reason == "progress" and dp < POS_TOL and dy < YAW_TOL_DEG
+                runs.append({"start": i, "repeat": rep, "pose": [start[0], start[1],
+                                                                   math.degrees(start[2])],
+                             "success": ok, "reason": res.reason, "progress": res.progress,
+                             "chunks": res.chunks, "sim_s": st_twin.sim_time - s0.sim_time,
+                             "lab_err_mm": 1e3 * dp, "lab_err_deg": dy,
+                             "twin_err_mm": 1e3 * tp, "twin_err_deg": ty,
+                             "latency_ms_median": float(np.median(res.latencies_ms))
+                             if res.latencies_ms else None,
+                             "wall_s": time.monotonic() - t_wall})
+                k += 1
+                n_ok = sum(r["success"] for r in runs)
+                print(f"deploy {k}/{len(starts) * args.repeats}: start {i} rep {rep} "
+                      f"{'ok  ' if ok else 'FAIL'} {res.reason:8s} progress {res.progress:.2f} "
+                      f"lab {1e3 * dp:5.1f} mm {dy:5.1f} deg, twin {1e3 * tp:5.1f} mm "
+                      f"{ty:5.1f} deg, {runs[-1]['sim_s']:.1f} s sim, "
+                      f"{runs[-1]['wall_s']:.0f} s wall  ({n_ok}/{k})", flush=True)
+        link.close()
+    finally:
+        st.close()
+    return {"mode": "lab", "runs": runs, "wall_s": time.monotonic() - t_all}
+
+
+def stage_deploy_offline(args, ckpt: Path, out: Path) -> dict:
+    """``twind eval --checkpoint`` on the shipped starts (the twin's physics, no Zenoh)."""
+    ev = out / "eval-offline"
+    cmd = [PY, "-m", "realissim.twind.cli", "eval", "--checkpoint", str(ckpt), "--starts",
+           "pusht", "--repeats", str(args.repeats), "--envs", "20", "--max-sim-s",
+           str(args.max_s), "--out", str(ev), "--no-progress"]
+    t0 = time.monotonic()
+    print("deploy offline:", " ".join(cmd[2:]), flush=True)
+    if subprocess.call(["nice", *cmd]) != 0:
+        raise RuntimeError("twind eval failed")
+    rep = json.loads((ev / "report.json").read_text())
+    return {"mode": "offline", "report": rep, "wall_s": time.monotonic() - t0}
+
+
+def table(runs: list[dict], starts: int) -> str:
+    """Per start: successes / episodes, then the total."""
+    lines = ["| start | pose (x, y, yaw) | success | lab error (median mm / deg) |",
+             "|---|---|---|---|"]
+    for i in range(starts):
+        rs = [r for r in runs if r["start"] == i]
+        if not rs:
+            continue
+        p = rs[0]["pose"]
+        lines.append(f"| {i} | ({p[0]:.3f}, {p[1]:+.3f}, {p[2]:+.0f}) | "
+                     f"{sum(r['success'] for r in rs)}/{len(rs)} | "
+                     f"{np.median([r['lab_err_mm'] for r in rs]):.1f} / "
+                     f"{np.median([r['lab_err_deg'] for r in rs]):.1f} |")
+    n, k = len(runs), sum(r["success"] for r in runs)
+    lines.append(f"| all | | **{k}/{n} = {100 * k / max(n, 1):.0f} %** | |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="bench/data/policy_lab", help="output folder")
+    p.add_argument("--demos", type=int, default=30)
+    p.add_argument("--demo-seed", type=int, default=1000, help="seed of the demos' starts")
+    p.add_argument("--demo-mode", choices=("offline", "lab"), default="offline")
+    p.add_argument("--demos-dir", default=None, help="use these demos (skip stage 1)")
+    p.add_argument("--steps", type=int, default=20000, help="training steps")
+    p.add_argument("--train-args", nargs=argparse.REMAINDER, default=[],
+                   help="further realissim-train arguments (last on the line)")
+    p.add_argument("--checkpoint", default=None, help="use this checkpoint (skip stages 1-2)")
+    p.add_argument("--deploy", choices=("lab", "offline", "both"), default="lab")
+    p.add_argument("--starts", type=int, default=20, help="the first K shipped starts")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--max-s", type=float, default=40.0, help="sim s per deploy episode")
+    p.add_argument("--period", type=float, default=0.5, help="replanning period (sim s)")
+    p.add_argument("--flow-steps", type=int, default=None)
+    p.add_argument("--device", default="cpu", help="training and inference device")
+    p.add_argument("--width", type=int, default=192, help="lab camera width")
+    p.add_argument("--height", type=int, default=108, help="lab camera height")
+    p.add_argument("--lab-args", nargs="*", default=[],
+                   help="sim-to-real gap of the lab, e.g. --lab-args=--friction-scale=1.2")
+    p.add_argument("--port", type=int, default=7731)
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict = {"args": {k: v for k, v in vars(args).items()}, "timings_s": {}}
+    t0 = time.monotonic()
+    ckpt = Path(args.checkpoint) if args.checkpoint else None
+    if ckpt is None:
+        demos = Path(args.demos_dir) if args.demos_dir else stage_demos(args, out)
+        report["timings_s"]["demos"] = time.monotonic() - t0
+        if (out / "demos.json").exists():
+            report["demos"] = json.loads((out / "demos.json").read_text())
+        t1 = time.monotonic()
+        ckpt = stage_train(args, demos, out)
+        report["timings_s"]["train"] = time.monotonic() - t1
+    report["checkpoint"] = str(ckpt)
+    if args.deploy in ("offline", "both"):
+        r = stage_deploy_offline(args, ckpt, out)
+        report["offline"] = r
+        report["timings_s"]["deploy_offline"] = r["wall_s"]
+        print(json.dumps(r["report"].get("summary", r["report"]), indent=1, default=str)[:2000])
+    if args.deploy in ("lab", "both"):
+        r = stage_deploy_lab(args, ckpt, out)
+        report["lab"] = r
+        report["timings_s"]["deploy_lab"] = r["wall_s"]
+        n, k = len(r["runs"]), sum(x["success"] for x in r["runs"])
+        report["success_rate"] = k / max(n, 1)
+        print(table(r["runs"], args.starts))
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    print(f"report: {out / 'report.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
