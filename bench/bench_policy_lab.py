@@ -18,6 +18,10 @@
    physics, ground-truth success): the quick check of the policy itself.
 
 Writes OUT/report.json and prints a table (per start: successes / repeats).
+
+Training on another machine (only torch there): ``--export-dataset D.npz`` writes the
+chunk dataset of ``--demos-dir``; ``--train-npz D.npz --out RUN`` trains on it
+(``realissim-train``'s loop and checkpoints); ``--checkpoint RUN/ckpt-*.pt`` deploys it here.
 """
 
 from __future__ import annotations
@@ -38,7 +42,6 @@ import numpy as np
 from realissim.protocol import Keys
 from realissim.protocol.messages import LabTruth, ProtocolError
 from realissim.protocol.poses import yaw_from_quat
-from realissim.protocol.session import SessionError, open_session
 
 PY = sys.executable
 POS_TOL, YAW_TOL_DEG = 0.01, 5.0
@@ -73,6 +76,8 @@ class Stack:
             self._files.append(f)
             self.procs[name] = subprocess.Popen(["nice", *cmd], stdout=f,
                                                 stderr=subprocess.STDOUT, env=env)
+        from realissim.protocol.session import SessionError, open_session
+
         self.session = None
         end = time.monotonic() + 120
         while self.session is None:
@@ -129,6 +134,37 @@ def stage_demos(args, out: Path) -> Path:
     print(f"demos: {rep['successes']}/{rep['episodes']} expert successes in "
           f"{time.monotonic() - t0:.0f} s wall ({args.demo_mode})", flush=True)
     return rec_root / "demos"
+
+
+def policy_config(args):
+    """The policy trained here: realissim-train's defaults, ``--train-args`` style overrides."""
+    from realissim.policy.cfm import PolicyConfig
+
+    return PolicyConfig(**json.loads(args.config_json or "{}"))
+
+
+def export_dataset(args, demos: Path, path: Path) -> None:
+    """The chunk dataset of the demos as .npz (obs, actions, demo, scene_hash)."""
+    from realissim.clients.train import load_demos
+    from realissim.policy.cfm import build_dataset
+
+    ds = build_dataset(load_demos(demos), policy_config(args))
+    np.savez_compressed(path, obs=ds.obs, actions=ds.actions, demo=ds.demo,
+                        scene_hash=np.array(ds.scene_hash))
+    print(f"dataset: {len(ds)} chunks of {int(ds.demo.max()) + 1} demos -> {path}")
+
+
+def train_npz(args, path: Path, out: Path) -> None:
+    """Train on an exported dataset (the machine needs torch and numpy only)."""
+    from realissim.policy.cfm import ChunkDataset, train
+
+    z = np.load(path)
+    ds = ChunkDataset(z["obs"], z["actions"], z["demo"], str(z["scene_hash"]))
+    t0 = time.monotonic()
+    res = train(policy_config(args), ds, out, args.steps, max(1, args.steps // 4), args.device,
+                progress=sys.stderr)
+    print(json.dumps({"step": res.step, "loss": res.losses[-1] if res.losses else None,
+                      "wall_s": time.monotonic() - t0, "device": args.device}))
 
 
 def stage_train(args, demos: Path, out: Path) -> Path:
@@ -307,9 +343,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lab-args", nargs="*", default=[],
                    help="sim-to-real gap of the lab, e.g. --lab-args=--friction-scale=1.2")
     p.add_argument("--port", type=int, default=7731)
+    p.add_argument("--config-json", default=None,
+                   help='PolicyConfig fields for --export-dataset/--train-npz, e.g. {"lr": 3e-4}')
+    p.add_argument("--export-dataset", default=None, metavar="NPZ")
+    p.add_argument("--train-npz", default=None, metavar="NPZ")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.export_dataset:
+        export_dataset(args, Path(args.demos_dir), Path(args.export_dataset))
+        return 0
+    if args.train_npz:
+        train_npz(args, Path(args.train_npz), out)
+        return 0
     report: dict = {"args": {k: v for k, v in vars(args).items()}, "timings_s": {}}
     t0 = time.monotonic()
     ckpt = Path(args.checkpoint) if args.checkpoint else None

@@ -482,3 +482,41 @@ def test_cli_expert_episodes_record_one_demo_each(tmp_path):
         assert np.min(np.abs(shipped[:, :2] - start[:2]).sum(1)) > 1e-3
     assert teleop_main(["--expert", "--episodes", "0"]) == 2
     assert teleop_main(["--episodes", "2"]) == 2
+
+
+def test_lab_block_reset_over_zenoh():
+    """lab/ctl/reset teleports the lab's block (episode resets) and refuses what it cannot do:
+    robot q (the follower's), unknown bodies, poses off the table."""
+    from realissim.clients.lab.config import load_config
+    from realissim.clients.lab.node import LabNode
+    from realissim.protocol.session import open_session
+
+    from .conftest import free_port
+
+    port = free_port()
+    router = open_session("router", listen=[f"tcp/127.0.0.1:{port}"])
+    client = open_session("client", connect=[f"tcp/127.0.0.1:{port}"], wait=10.0)
+    node = LabNode(router, load_config(), twin="labreset")
+    keys = node.keys
+    try:
+        time.sleep(0.3)  # the queryable reaches the client
+        pose = BodyPose(np.array([0.61, -0.12, 0.0]), np.array([np.cos(0.4), 0, 0, np.sin(0.4)]))
+        ans = request(client, keys.lab_reset, ResetRequest(bodies={"tblock": pose}))
+        assert ans["ok"], ans
+        pos, quat = node.world.block_pose()
+        assert np.allclose(pos, [0.61, -0.12, 0.0], atol=1e-9)
+        assert np.allclose(quat, pose.quat, atol=1e-9)
+        node.world.step(200)  # it rests there: teleported, not thrown
+        pos2, _ = node.world.block_pose()
+        assert np.linalg.norm(pos2[:2] - pos[:2]) < 1e-3
+        far = BodyPose(np.array([3.0, 0, 0]), pose.quat)
+        for bad, needle in [(ResetRequest(q=SCENE.robot.q_init.copy()), "only body poses"),
+                            (ResetRequest(bodies={"cube": pose}), "unknown body"),
+                            (ResetRequest(bodies={"tblock": far}), "off the table")]:
+            ans = request(client, keys.lab_reset, bad)
+            assert not ans["ok"] and needle in ans["reason"], ans
+        assert np.allclose(node.world.block_pose()[0][:2], pos2[:2])  # refused: nothing moved
+    finally:
+        node.close()
+        client.close()
+        router.close()
