@@ -68,18 +68,29 @@ class Stack:
                            "--width", str(width), "--height", str(height), "--fps", "30",
                            "--no-shadows", *lab_args]
             cmds["follower"] = [PY, "-m", "realissim.clients.follower.main", "--lab", *common,
-                                "--stale-ms", "5000", "--lab-wait-s", "120"]
+                                "--stale-ms", "5000", "--lab-wait-s", "120", "--lab-stale-s", "5"]
         self.procs: dict[str, subprocess.Popen] = {}
         self._files = []
-        for name, cmd in cmds.items():
-            f = open(logs / f"{name}.log", "w")
-            self._files.append(f)
-            self.procs[name] = subprocess.Popen(["nice", *cmd], stdout=f,
-                                                stderr=subprocess.STDOUT, env=env)
+        self.session = None
+        try:
+            self._start("twind", cmds.pop("twind"), env)
+            self._connect(logs)
+            for name, cmd in cmds.items():  # the clients, once the twin's router is up
+                self._start(name, [*cmd, "--wait", "120"], env)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, name: str, cmd: list[str], env: dict) -> None:
+        f = open(self.logs / f"{name}.log", "w")
+        self._files.append(f)
+        self.procs[name] = subprocess.Popen(["nice", *cmd], stdout=f, stderr=subprocess.STDOUT,
+                                            env=env)
+
+    def _connect(self, logs: Path) -> None:
         from realissim.protocol.session import SessionError, open_session
 
-        self.session = None
-        end = time.monotonic() + 120
+        end = time.monotonic() + 180
         while self.session is None:
             self.check()
             if time.monotonic() > end:

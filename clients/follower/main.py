@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fake: lost cycles in a row before communication_constraints_violation")
     p.add_argument("--lab-wait-s", type=float, default=10.0,
                    help="lab: how long to wait for the lab robot's first state")
+    p.add_argument("--lab-stale-s", type=float, default=0.5,
+                   help="lab: stop when the lab robot's newest state is older (slow machines)")
     p.add_argument("--no-realtime", action="store_true",
                    help="franka: run without a realtime kernel (RealtimeConfig.kIgnore)")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -168,7 +170,7 @@ def make_backend(args: argparse.Namespace, session: zenoh.Session, keys: Keys,
     if args.lab:
         from .lab import LabBackend
 
-        return LabBackend(session, keys, wait_s=args.lab_wait_s)
+        return LabBackend(session, keys, wait_s=args.lab_wait_s, stale_s=args.lab_stale_s)
     from .franka import FrankaBackend
 
     return FrankaBackend(args.franka, realtime=not args.no_realtime)
