@@ -186,7 +186,9 @@ def stage_train(args, demos: Path, out: Path) -> Path:
            "--out", str(run), "--steps", str(args.steps), "--ckpt-every",
            str(max(1, args.steps // 5)), "--device", args.device, *args.train_args]
     print("train:", " ".join(cmd[2:]), flush=True)
-    rc = subprocess.call(["nice", *cmd])
+    # one torch thread on a CPU: on a busy 2-core machine two threads ran 10x slower
+    env = dict(os.environ, **({"OMP_NUM_THREADS": "1"} if args.device == "cpu" else {}))
+    rc = subprocess.call(["nice", *cmd], env=env)
     if rc != 0:
         raise RuntimeError(f"realissim-train exited {rc}")
     ckpts = sorted(run.glob("ckpt-*.pt"))
@@ -228,6 +230,8 @@ def errors(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
 
 def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
     """The policy against the lab from the shipped starts; success by the lab's truth."""
+    import torch
+
     from realissim.clients.policy_runner import PolicyRunner, RunnerConfig
     from realissim.clients.teleop.client import TwinLink
     from realissim.clients.teleop.episodes import move_home, reset_to
@@ -236,6 +240,7 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
     from realissim.policy.ik import PlanarIK
     from realissim.twind.eval_cli import load_starts
 
+    torch.set_num_threads(1)  # as realissim-policy: a batch of one gains nothing from more
     starts = load_starts("pusht")[:args.starts]
     policy = Policy.from_checkpoint(ckpt, args.device)
     st = Stack(out / "logs-deploy", args.port + 1, "benchlab", True, None, args.width,
@@ -307,7 +312,8 @@ def stage_deploy_offline(args, ckpt: Path, out: Path) -> dict:
            str(args.max_s), "--out", str(ev), "--no-progress"]
     t0 = time.monotonic()
     print("deploy offline:", " ".join(cmd[2:]), flush=True)
-    if subprocess.call(["nice", *cmd]) != 0:
+    env = dict(os.environ, **({"OMP_NUM_THREADS": "1"} if args.device == "cpu" else {}))
+    if subprocess.call(["nice", *cmd], env=env) != 0:
         raise RuntimeError("twind eval failed")
     rep = json.loads((ev / "report.json").read_text())
     return {"mode": "offline", "report": rep, "wall_s": time.monotonic() - t0}
