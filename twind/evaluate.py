@@ -15,7 +15,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -150,108 +150,203 @@ def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nwor
              config: EvalConfig | None = None, progress: bool = False,
              on_batch: Callable[[int, int], None] | None = None) -> EvalResult:
     """Run ``episodes`` in batches of ``nworld`` worlds with ``policy``; see the module doc."""
+    return evaluate_sweep(model, [policy], episodes, nworld, config, progress, on_batch)[0]
+
+
+def evaluate_sweep(model: TwinModel, policies: Sequence[Policy], episodes: Sequence[Episode],
+                   nworld: int = 8, config: EvalConfig | None = None, progress: bool = False,
+                   on_batch: Callable[[int, int], None] | None = None) -> list[EvalResult]:
+    """Every policy on the same ``episodes``, all (policy, episode) pairs sharing the worlds.
+
+    Batches of ``nworld`` worlds hold the pairs in order, so one batch may hold several
+    policies (each asked only for its own worlds). A world's episode does not depend on
+    its neighbours, so results equal one ``evaluate`` per policy. The run's wall time is
+    shared out to the policies by their world-ticks.
+    """
     cfg = config or EvalConfig()
+    if nworld < 1:
+        raise ValueError(f"nworld must be >= 1, got {nworld}")
     b = model.body_index(cfg.body)
     body = model.scene.bodies[b]
     if body.goal is None:
         raise ValueError(f"body {cfg.body!r} has no goal_pose in the scene")
     goal = np.array([*body.goal.pos[:2], yaw_from_quat(body.goal.quat)])
+    jobs = [(p, ep) for p in range(len(policies)) for ep in episodes]
+    outs: list[list[Outcome]] = [[] for _ in policies]
+    fails: list[list[np.ndarray]] = [[] for _ in policies]
+    finfo: list[list[dict]] = [[] for _ in policies]
+    ticks = np.zeros(len(policies), np.int64)
+    sims = np.zeros(len(policies))
+    bar = _Progress(len(jobs), progress)
+    t_wall = time.perf_counter()
+    init = _Init(model, b, body.init.pos[2])
+    st = None
+    for j0 in range(0, len(jobs), nworld):
+        batch = jobs[j0:j0 + nworld]
+        if st is None or st.nworld != len(batch):
+            st = make_state(model, len(batch))  # one per batch size: reused, reset exactly
+        init.reset(st, [ep.pose for _, ep in batch])
+        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar)
+        for w, (p, _) in enumerate(batch):
+            outs[p].append(r.outcomes[w])
+            ticks[p] += r.ticks[w]
+            sims[p] += r.outcomes[w].sim_time
+        for w, row, info in r.failures:
+            fails[batch[w][0]].append(row)
+            finfo[batch[w][0]].append(info)
+        if on_batch is not None:
+            on_batch(j0 + len(batch), len(jobs))
+    wall = time.perf_counter() - t_wall
+    share = ticks / max(int(ticks.sum()), 1)
+    return [EvalResult(outs[p], wall * float(share[p]), float(sims[p]), int(ticks[p]),
+                       fails[p], finfo[p]) for p in range(len(policies))]
+
+
+class _Init:
+    """Start states of episodes as exact state rows: one vectorised write per batch."""
+
+    def __init__(self, model: TwinModel, body: int, z: float):
+        fresh = make_state(model, 1)
+        self.row = fresh.physics.get_exact()[0]
+        m = model.mjm
+        self.q0 = model.scene.robot.q_init
+        self.qpos = 1 + np.asarray(model.idx.body_qpos[body])  # time comes first in the row
+        self.qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
+        self.act = slice(1 + m.nq + m.nv, 1 + m.nq + m.nv + m.na)
+        self.warm = slice(1 + m.nq + m.nv + m.na, 1 + m.nq + 2 * m.nv + m.na)
+        self.ctrl = slice(1 + m.nq + 2 * m.nv + m.na, 1 + m.nq + 2 * m.nv + m.na + m.nu)
+        self.z = float(z)
+
+    def reset(self, st: TwinState, poses: Sequence[tuple[float, float, float]]) -> None:
+        """Every world of ``st`` at rest at the scene's initial state, the block at its pose."""
+        rows = np.tile(self.row, (len(poses), 1))
+        rows[:, 0] = 0.0
+        rows[:, self.qvel] = rows[:, self.act] = rows[:, self.warm] = 0.0
+        rows[:, self.ctrl] = self.q0
+        for w, (x, y, yaw) in enumerate(poses):
+            rows[w, self.qpos:self.qpos + 3] = (x, y, self.z)
+            q = quat_from_yaw(yaw)
+            rows[w, self.qpos + 3:self.qpos + 7] = q / np.linalg.norm(q)  # as set_state
+        st.physics.set_exact(np.arange(len(poses)), rows)
+        for w in range(len(poses)):
+            st.traj.hold(w, self.q0)
+        st.traj.ids = [""] * len(poses)
+        st.seq[:] = 0
+
+
+@dataclass
+class _BatchResult:
+    outcomes: list[Outcome]
+    ticks: np.ndarray  # world-ticks per world
+    failures: list[tuple[int, np.ndarray, dict]]
+
+
+def _groups(batch) -> list[tuple[int, slice]]:
+    """Contiguous runs of one policy in a batch: (policy index, world slice)."""
+    out, a = [], 0
+    for w in range(1, len(batch) + 1):
+        if w == len(batch) or batch[w][0] != batch[a][0]:
+            out.append((batch[a][0], slice(a, w)))
+            a = w
+    return out
+
+
+def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batch,
+               cfg: EvalConfig, b: int, goal: np.ndarray, bar: _Progress) -> _BatchResult:
+    """Step one batch of worlds until every episode has ended."""
+    n = len(batch)
+    eps = [ep for _, ep in batch]
     rho = 0.115  # m per rad: the pose cost weighs 1 rad like 11.5 cm (PushT's block size)
     ticks_max = int(math.ceil(cfg.max_sim_s / model.dt))
     settle = int(math.ceil(cfg.settle_s / model.dt))
     stuck_ticks = int(math.ceil(cfg.stuck_s / model.dt))
-    outcomes: list[Outcome] = []
-    failures, failure_info = [], []
-    bar = _Progress(len(episodes), progress)
-    t_wall = time.perf_counter()
-    world_ticks = 0
-    sim_s = 0.0
-    for b0 in range(0, len(episodes), nworld):
-        batch = list(episodes[b0:b0 + nworld])
-        n = len(batch)
-        st = make_state(model, n)
-        q0 = model.scene.robot.q_init
-        for w, ep in enumerate(batch):
-            pos = np.array([b_.init.pos for b_ in model.scene.bodies])
-            quat = np.array([b_.init.quat for b_ in model.scene.bodies])
-            pos[b] = [ep.pose[0], ep.pose[1], body.init.pos[2]]
-            quat[b] = quat_from_yaw(ep.pose[2])
-            st.reset_world(w, q=q0, body_pos=pos, body_quat=quat)
-        policy.reset(n, [ep.seed for ep in batch])
-        active = np.ones(n, bool)
-        held = np.zeros(n, np.int64)
-        best = np.full(n, np.inf)
-        best_tick = np.zeros(n, np.int64)
-        max_prog = np.zeros(n)
-        stuck = np.zeros(n, bool)
-        ended = [None] * n
-        pts = st.traj.at(st.times())  # the q' in force before the first tick
-        obs = st.observe()
-        for tick in range(ticks_max + 1):
-            bq = obs.body_quat[:, b]
-            yaw = np.arctan2(2 * (bq[:, 0] * bq[:, 3] + bq[:, 1] * bq[:, 2]),
-                             1 - 2 * (bq[:, 2] ** 2 + bq[:, 3] ** 2))
-            dp = np.linalg.norm(obs.body_pos[:, b, :2] - goal[:2], axis=1)
-            dy = np.abs((yaw - goal[2] + np.pi) % (2 * np.pi) - np.pi)
-            within = (dp < cfg.pos_tol) & (dy < math.radians(cfg.yaw_tol_deg))
-            held = np.where(within, held + 1, 0)
-            cost = dp + rho * dy
-            better = cost < best - 1e-3
-            best = np.where(better, cost, best)
-            best_tick = np.where(better, tick, best_tick)
-            max_prog = np.maximum(max_prog, np.where(pts.index >= 0, pts.progress, 0.0))
-            newly = active & ~stuck & (tick - best_tick >= stuck_ticks) & (cost > cfg.stuck_far)
-            if newly.any():
-                exact = st.physics.get_exact()
-                for w in np.nonzero(newly)[0]:
-                    stuck[w] = True
-                    failures.append(exact[w].copy())
-                    failure_info.append({"start": batch[w].start, "repeat": batch[w].repeat,
-                                         "seed": batch[w].seed, "sim_time": float(obs.time[w]),
-                                         "pose": [*obs.body_pos[w, b, :2].tolist(),
-                                                  float(yaw[w])],
-                                         "cost": float(cost[w])})
-            done = active & ((held > settle) | (max_prog > cfg.stop_progress)
-                             | (tick >= ticks_max))
+    groups = _groups(batch)
+    for p, sl in groups:
+        policies[p].reset(sl.stop - sl.start, [ep.seed for ep in eps[sl]])
+    periods = [max(1, int(policies[p].period)) for p, _ in groups]
+    yaw_tol = math.radians(cfg.yaw_tol_deg)
+    active = np.ones(n, bool)
+    held = np.zeros(n, np.int64)
+    best = np.full(n, np.inf)
+    best_tick = np.zeros(n, np.int64)
+    max_prog = np.zeros(n)
+    stuck = np.zeros(n, bool)
+    wticks = np.zeros(n, np.int64)
+    ended: list[Outcome | None] = [None] * n
+    failures = []
+    pts = st.traj.at(st.times())  # the q' in force before the first tick
+    for tick in range(ticks_max + 1):
+        ps = st.physics.state()  # the full observation only when a policy asks
+        bq = ps.body_quat[:, b]
+        yaw = np.arctan2(2 * (bq[:, 0] * bq[:, 3] + bq[:, 1] * bq[:, 2]),
+                         1 - 2 * (bq[:, 2] ** 2 + bq[:, 3] ** 2))
+        dp = np.linalg.norm(ps.body_pos[:, b, :2] - goal[:2], axis=1)
+        dy = np.abs((yaw - goal[2] + np.pi) % (2 * np.pi) - np.pi)
+        within = (dp < cfg.pos_tol) & (dy < yaw_tol)
+        held = np.where(within, held + 1, 0)
+        cost = dp + rho * dy
+        better = cost < best - 1e-3
+        best = np.where(better, cost, best)
+        best_tick = np.where(better, tick, best_tick)
+        max_prog = np.maximum(max_prog, np.where(pts.index >= 0, pts.progress, 0.0))
+        newly = active & ~stuck & (tick - best_tick >= stuck_ticks) & (cost > cfg.stuck_far)
+        if newly.any():
+            exact = st.physics.get_exact()
+            for w in np.nonzero(newly)[0]:
+                stuck[w] = True
+                e = eps[w]
+                failures.append((int(w), exact[w].copy(),
+                                 {"start": e.start, "repeat": e.repeat, "seed": e.seed,
+                                  "sim_time": float(ps.time[w]),
+                                  "pose": [*ps.body_pos[w, b, :2].tolist(), float(yaw[w])],
+                                  "cost": float(cost[w])}))
+        done = active & ((held > settle) | (max_prog > cfg.stop_progress) | (tick >= ticks_max))
+        if done.any():
             for w in np.nonzero(done)[0]:
                 active[w] = False
-                ended[w] = Outcome(batch[w].start, batch[w].repeat, batch[w].seed,
-                                   bool(held[w] > settle or within[w]),
-                                   bool(max_prog[w] > cfg.stop_progress),
-                                   float(obs.time[w]), float(dp[w]), float(math.degrees(dy[w])),
+                e = eps[w]
+                ended[w] = Outcome(e.start, e.repeat, e.seed, bool(held[w] > settle or within[w]),
+                                   bool(max_prog[w] > cfg.stop_progress), float(ps.time[w]),
+                                   float(dp[w]), float(math.degrees(dy[w])),
                                    float(max_prog[w]), bool(stuck[w]))
-                sim_s += float(obs.time[w])
-            if done.any():
-                bar.update(int(done.sum()))
+            bar.update(int(done.sum()))
             if not active.any():
                 break
-            if tick % max(1, policy.period) == 0:
-                _ask(model, policy, st, obs, pts, active)
-            pts = step(model, st, Control())
+        due = [k for k, per in enumerate(periods) if tick % per == 0]
+        if due:
             obs = st.observe()
-            world_ticks += n
-        outcomes += ended
-        if on_batch is not None:
-            on_batch(b0 + n, len(episodes))
-    return EvalResult(outcomes, time.perf_counter() - t_wall, sim_s, world_ticks,
-                      failures, failure_info)
+            for k in due:
+                p, sl = groups[k]
+                if active[sl].any():
+                    _ask(model, policies[p], st, obs, pts, active, sl)
+        pts = step(model, st, Control())
+        wticks += active
+    return _BatchResult(ended, wticks, failures)
 
 
-def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray) -> None:
-    """One policy call for every active world; its chunks start now."""
+def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray,
+         sl: slice) -> None:
+    """One policy call for the active worlds of slice ``sl``; its chunks start now."""
     batched = getattr(policy, "act_batch", None)
     if batched is not None:
         # array policies (e.g. a network over all worlds) skip the per-world messages
-        worlds, waypoints, horizon = batched(obs, pts, active)
+        worlds, waypoints, horizon = batched(_slice(obs, sl), _slice(pts, sl), active[sl])
         if len(worlds):
-            st.traj.start_many(np.asarray(worlds), np.asarray(waypoints), float(horizon),
-                               st.times()[np.asarray(worlds)], "policy")
+            worlds = np.asarray(worlds) + sl.start
+            st.traj.start_many(worlds, np.asarray(waypoints), float(horizon),
+                               st.times()[worlds], "policy")
         return
     states = [world_state(model, st, obs, pts, w) if active[w] else None
-              for w in range(st.nworld)]
-    for w, c in enumerate(policy.act(states)):
+              for w in range(sl.start, sl.stop)]
+    for k, c in enumerate(policy.act(states)):
+        w = sl.start + k
         if c is not None and active[w]:
             st.start_trajectory(w, c.waypoints, c.horizon, c.ident)
+
+
+def _slice(arrays, sl: slice):
+    """A dataclass of per-world arrays cut to worlds ``sl`` (views, no copies)."""
+    return type(arrays)(**{f.name: getattr(arrays, f.name)[sl] for f in fields(arrays)})
 
 
 class HoldStill:

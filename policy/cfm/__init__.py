@@ -1,5 +1,6 @@
 """Conditional flow matching over action chunks: a policy trained on twin recordings."""
 
+from .batched import BatchedPolicy, load_checkpoint_policy
 from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
 from .config import REPRESENTATIONS, PolicyConfig
 from .dataset import ChunkDataset, DemoArrays, build_dataset, observation
@@ -7,7 +8,7 @@ from .policy import Policy
 from .train import TrainResult, train
 
 __all__ = [
-    "REPRESENTATIONS", "ChunkDataset", "CheckpointMismatch", "DemoArrays", "Policy",
-    "PolicyConfig", "TrainResult", "build_dataset", "load_checkpoint", "observation",
-    "save_checkpoint", "train",
+    "REPRESENTATIONS", "BatchedPolicy", "ChunkDataset", "CheckpointMismatch", "DemoArrays",
+    "Policy", "PolicyConfig", "TrainResult", "build_dataset", "load_checkpoint",
+    "load_checkpoint_policy", "observation", "save_checkpoint", "train",
 ]

@@ -21,12 +21,14 @@ def cfm_loss(net: nn.Module, x1: torch.Tensor, obs: torch.Tensor,
 
 @torch.no_grad()
 def sample(net: nn.Module, obs: torch.Tensor, shape: tuple[int, int], steps: int,
-           generator: torch.Generator | None = None) -> torch.Tensor:
-    """Chunks (B, *shape) for observations (B, O) after ``steps`` Euler steps from noise."""
+           generator: torch.Generator | None = None, x0: torch.Tensor | None = None
+           ) -> torch.Tensor:
+    """Chunks (B, *shape) for observations (B, O) after ``steps`` Euler steps from noise
+    (``x0`` (B, *shape) if given, else drawn from ``generator``)."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    x = torch.randn((obs.shape[0], *shape), generator=generator, device=obs.device,
-                    dtype=obs.dtype)
+    x = x0 if x0 is not None else torch.randn((obs.shape[0], *shape), generator=generator,
+                                              device=obs.device, dtype=obs.dtype)
     dt = 1.0 / steps
     for k in range(steps):
         t = torch.full((obs.shape[0],), k * dt, device=obs.device, dtype=obs.dtype)
