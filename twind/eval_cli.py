@@ -61,7 +61,8 @@ def make_policy(spec: str, model, device: str):
         raise FileNotFoundError(f"policy {spec!r}: not 'hold', 'expert' or a checkpoint file")
     from realissim.policy.cfm import load_checkpoint_policy
 
-    pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash)
+    pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash,
+                                 body_names=model.body_names, tick_dt=model.dt)
     step = getattr(pol, "step", None)
     if step is None:
         m = re.search(r"(\d+)", path.stem)
@@ -90,6 +91,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="write the states where episodes got stuck (start states for "
                    "`twind serve --start-from`)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.add_argument("--ray", action="store_true",
+                   help="spread the policies over a Ray cluster, one worker per GPU (pip "
+                   "install ray); without --ray-address a local cluster on 127.0.0.1")
+    e.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="address of a running Ray cluster (e.g. 10.0.0.5:6379 or auto)")
     e.set_defaults(fn=cmd_eval)
     return e
 
@@ -97,7 +103,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def cmd_eval(args) -> int:
     """Run the evaluation described by ``args``."""
     from .core import build
-    from .evaluate import EvalConfig, episodes_for, evaluate, save_failures
+    from .evaluate import EvalConfig, episodes_for, evaluate_sweep, save_failures
     from .report import Entry, table, write_report
     from .scene import SceneError, load_scene
 
@@ -110,24 +116,41 @@ def cmd_eval(args) -> int:
     except (SceneError, FileNotFoundError, ValueError) as e:
         print(f"twind eval: {e}", file=sys.stderr)
         return 2
-    model = build(scene, args.backend, args.device)
     episodes = episodes_for(starts, args.repeats, args.seed)
     cfg = EvalConfig(max_sim_s=args.max_sim_s)
-    entries = []
-    failures = None
-    for spec in args.policies or ["hold"]:
+    specs = args.policies or ["hold"]
+    if args.ray or args.ray_address:
+        from .eval_ray import INSTALL_HINT, available, evaluate_on_ray
+
+        if not available():
+            print(f"twind eval: {INSTALL_HINT}", file=sys.stderr)
+            return 2
         try:
-            policy, step = make_policy(spec, model, args.device)
+            done = evaluate_on_ray(args.scene, args.backend, args.device, specs, episodes,
+                                   args.envs, cfg, args.ray_address,
+                                   log=lambda m: print(m, file=sys.stderr))
         except (FileNotFoundError, ValueError, ImportError) as e:
             print(f"twind eval: {e}", file=sys.stderr)
             return 2
-        print(f"evaluating {spec}: {len(episodes)} episodes on {args.envs} worlds "
-              f"({args.backend})", file=sys.stderr)
-        res = evaluate(model, policy, episodes, args.envs, cfg,
-                       progress=not args.no_progress and sys.stderr.isatty())
-        entries.append(Entry(spec, step, res))
-        failures = res if failures is None or len(res.failures) > len(failures.failures) \
-            else failures
+        entries = [Entry(spec, step, res) for spec, step, res in done]
+        model = build(scene, "mujoco") if args.save_failures else None
+    else:
+        model = build(scene, args.backend, args.device)
+        pols, steps = [], []
+        for spec in specs:
+            try:
+                policy, step = make_policy(spec, model, args.device)
+            except (FileNotFoundError, ValueError, ImportError) as e:
+                print(f"twind eval: {e}", file=sys.stderr)
+                return 2
+            pols.append(policy)
+            steps.append(step)
+        print(f"evaluating {len(specs)} policies x {len(episodes)} episodes on {args.envs} "
+              f"worlds ({args.backend})", file=sys.stderr)
+        results = evaluate_sweep(model, pols, episodes, args.envs, cfg,
+                                 progress=not args.no_progress and sys.stderr.isatty())
+        entries = [Entry(spec, step, res) for spec, step, res in zip(specs, steps, results)]
+    failures = max((e.result for e in entries), key=lambda r: len(r.failures), default=None)
     print(table(entries))
     paths = write_report(entries, args.out)
     print(f"wrote {paths['json']} and {paths['png']}")

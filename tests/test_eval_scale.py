@@ -1,0 +1,166 @@
+"""Evaluation at scale: sweeps sharing worlds equal one run per policy, checkpoints as
+batched policies are batch-invariant, and a Ray cluster gives the local run's outcomes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from realissim.policy.cfm import PolicyConfig, load_checkpoint_policy, save_checkpoint
+from realissim.policy.cfm.batched import keyed_normal
+from realissim.policy.cfm.normalize import Normalizer
+from realissim.policy.cfm.policy import make_net
+from realissim.policy.kinematics import PandaKinematics
+from realissim.twind.core import build
+from realissim.twind.eval_cli import load_starts
+from realissim.twind.evaluate import EvalConfig, HoldStill, episodes_for, evaluate, evaluate_sweep
+from realissim.twind.scene import load_scene
+
+from .test_evaluate import STARTS, Pusher
+
+SCENE = load_scene("pusht")
+SMALL = {"channels": (16, 32), "cond_dim": 32, "flow_steps": 3}
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build(SCENE)
+
+
+def make_checkpoint(path, seed: int, step: int):
+    """A small untrained checkpoint: its chunks are arbitrary but a pure function of the
+    weights, the observation and the noise (what batching and Ray must not change)."""
+    cfg = PolicyConfig(**SMALL, seed=seed)
+    torch.manual_seed(seed)
+    net = make_net(cfg)
+    obs = Normalizer(np.zeros(cfg.obs_dim), np.ones(cfg.obs_dim))
+    # small offsets around the q' in force so the arm moves but stays near the table
+    act = Normalizer(np.zeros((cfg.chunk, cfg.action_dim)),
+                     np.full((cfg.chunk, cfg.action_dim), 0.05))
+    sd = net.state_dict()
+    return save_checkpoint(path, config=cfg, model=sd, ema={"model": sd}, optimizer=None,
+                           normalizer={"obs": obs.to_dict(), "act": act.to_dict()},
+                           step=step, loss=0.0, scene_hash=SCENE.hash)
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    return [make_checkpoint(d / f"ckpt-{s:07d}.pt", seed=s, step=s) for s in (100, 200)]
+
+
+CFG = EvalConfig(max_sim_s=2.0, stuck_s=1.0)
+
+
+def test_keyed_noise_depends_only_on_seed_and_call():
+    a = keyed_normal(np.array([3, 4, 5]), np.array([0, 0, 1]), 256)
+    b = keyed_normal(np.array([5]), np.array([1]), 256)
+    assert np.array_equal(a[2], b[0]) and not np.array_equal(a[0], a[1])
+    z = keyed_normal(np.arange(200), np.zeros(200), 256).ravel()
+    assert abs(z.mean()) < 0.02 and abs(z.std() - 1) < 0.02
+
+
+def test_a_sweep_sharing_worlds_equals_one_run_per_policy(model):
+    kin = PandaKinematics.from_scene(SCENE)
+    eps = episodes_for(STARTS, 1, seed=3)
+    cfg = EvalConfig(max_sim_s=4.5, stuck_s=2.0)
+    # 3 + 3 pairs on 4 worlds: the first batch holds both policies
+    shared = evaluate_sweep(model, [Pusher(kin), HoldStill()], eps, nworld=4, config=cfg)
+    alone = [evaluate(model, Pusher(kin), eps, nworld=3, config=cfg),
+             evaluate(model, HoldStill(), eps, nworld=1, config=cfg)]
+    for s, a in zip(shared, alone):
+        assert [o.__dict__ for o in s.outcomes] == [o.__dict__ for o in a.outcomes]
+        assert s.world_ticks == a.world_ticks
+        assert all(np.array_equal(x, y) for x, y in zip(s.failures, a.failures))
+    # the pushes moved the blocks, holding did not: the two policies really differed
+    assert [o.pos_err for o in shared[0].outcomes] != [o.pos_err for o in shared[1].outcomes]
+
+
+def test_checkpoint_policy_outcomes_do_not_depend_on_batching(model, ckpts):
+    torch.set_num_threads(1)
+    eps = episodes_for(STARTS, 2, seed=11)
+    pols = [load_checkpoint_policy(c, scene_hash=SCENE.hash, body_names=model.body_names,
+                                   tick_dt=model.dt) for c in ckpts]
+    assert [p.step for p in pols] == [100, 200] and pols[0].period == 30
+    one = evaluate(model, pols[0], eps, nworld=1, config=CFG)
+    many = evaluate_sweep(model, pols, eps, nworld=8, config=CFG)
+    # the noise and the physics are batch-invariant; torch's float32 kernels are not quite
+    # (other batch shapes, other summation orders: ~1e-8), so continuous results agree to
+    # well below the tolerances and every discrete outcome exactly
+    discrete = ("start", "repeat", "seed", "success", "progress_success", "sim_time", "stuck")
+    for a, b in zip(one.outcomes, many[0].outcomes):
+        assert all(getattr(a, k) == getattr(b, k) for k in discrete), (a, b)
+        assert a.pos_err == pytest.approx(b.pos_err, abs=1e-6)
+        assert a.max_progress == pytest.approx(b.max_progress, abs=1e-5)
+    assert max(o.max_progress for o in one.outcomes) > 0  # the network's chunks were followed
+    moved = [abs(o.pos_err - np.linalg.norm(np.array(STARTS[o.start][:2]) - [0.55, 0.10]))
+             for o in one.outcomes]
+    assert max(moved) < 0.5  # sane episodes (nothing exploded)
+
+
+def test_a_checkpoint_of_another_scene_is_refused(model, ckpts):
+    with pytest.raises(ValueError, match="scene"):
+        load_checkpoint_policy(ckpts[0], scene_hash="not-this-scene")
+
+
+def test_eval_ray_without_ray_says_how_to_install(tmp_path):
+    code = ("import runpy, sys; sys.modules['ray'] = None; sys.argv[0] = 'twind'; "
+            "runpy.run_module('realissim.twind.cli', run_name='__main__')")
+    r = subprocess.run([sys.executable, "-c", code, "eval", "--ray", "--policy", "hold",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "pip install ray" in r.stderr, r.stderr
+
+
+def test_ray_cluster_gives_the_local_outcomes(model, ckpts, tmp_path):
+    """`twind eval --ray` on a local 2-CPU cluster (loopback only) reproduces a local run
+    episode for episode, and its report has the local one's form."""
+    pytest.importorskip("ray")
+    starts = tmp_path / "three.starts"
+    starts.write_text("starts:\n" + "".join(f"  - [{x}, {y}, {float(np.degrees(a))!r}]\n"
+                                              for x, y, a in STARTS))
+    eps = episodes_for(load_starts(str(starts)), 1, seed=0)
+    pols = [load_checkpoint_policy(c, scene_hash=SCENE.hash, body_names=model.body_names,
+                                   tick_dt=model.dt) for c in ckpts]
+    # Ray runs a num_cpus=1 task with one intra-op thread; torch's float32 sums depend on
+    # the thread count, so the local run uses one too
+    torch.set_num_threads(1)
+    local = evaluate_sweep(model, pols, eps, nworld=3, config=EvalConfig(max_sim_s=2.0))
+    code = ("import ray, runpy, sys; ray.init(num_cpus=2, include_dashboard=False, "
+            "log_to_driver=False); sys.argv[0] = 'twind'; "
+            "print('ray nodes', [n['NodeManagerAddress'] for n in ray.nodes()], "
+            "file=sys.stderr); runpy.run_module('realissim.twind.cli', run_name='__main__')")
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}  # loopback only
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", code, "eval", "--ray", "--policy", str(ckpts[0]),
+                        "--policy", str(ckpts[1]), "--starts", str(starts), "--repeats", "1",
+                        "--envs", "3", "--max-sim-s", "2.0", "--out",
+                        str(tmp_path / "out"), "--no-progress"],
+                       capture_output=True, text=True, timeout=600, env=env)
+    wall = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "ray nodes ['127.0.0.1']" in r.stderr and "ray: 2 workers (CPU)" in r.stderr
+    doc = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [p["step"] for p in doc["policies"]] == [100, 200]
+    assert (tmp_path / "out" / "report.png").stat().st_size > 1000
+    for p, lo in zip(doc["policies"], local):
+        got = [{k: v for k, v in o.items()} for o in p["outcomes"]]
+        assert got == [o.__dict__ for o in lo.outcomes]
+    print(f"twind eval --ray (2 checkpoints x 3 episodes): {wall:.1f} s wall", file=sys.stderr)
+
+
+def test_cli_sweep_report_holds_one_point_per_checkpoint(ckpts, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--policy",
+                        str(ckpts[0]), "--policy", str(ckpts[1]), "--repeats", "1",
+                        "--envs", "8", "--max-sim-s", "0.5", "--out", str(tmp_path),
+                        "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert [p["step"] for p in doc["policies"]] == [100, 200]
+    assert all(p["summary"]["episodes"] == 20 for p in doc["policies"])
