@@ -1,6 +1,7 @@
 """``realissim-train``: train a flow-matching policy on recorded twin demonstrations.
 
     realissim-train --demos DIR --repr state --out RUN/ [--steps 20000] [--ckpt-every 1000]
+                    [--virtual-demos VDIR [--virtual-weight W]]
 
 Reads every ``*.mcap`` in DIR, builds chunks of the next second of q' (32 waypoints),
 trains with a progress bar and writes RUN/ckpt-NNNNNNN.pt every K steps and
@@ -20,7 +21,7 @@ from realissim.policy.cfm import (
     CheckpointMismatch,
     DemoArrays,
     PolicyConfig,
-    build_dataset,
+    build_mixed_dataset,
     train,
 )
 from realissim.policy.cfm.config import REPRESENTATIONS
@@ -54,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     d = PolicyConfig()
     p.add_argument("--demos", required=True, help="folder of MCAP recordings")
+    p.add_argument("--virtual-demos", default=None, metavar="DIR",
+                   help="folder of virtual demos (recorded on an offline twin started at "
+                   "mined failure states: twind serve --start-from) mixed with --demos")
+    p.add_argument("--virtual-weight", type=float, default=None, metavar="W",
+                   help="chance that a training pair is virtual, in [0, 1] (default: in "
+                   "proportion to the pairs)")
     p.add_argument("--repr", choices=REPRESENTATIONS, default="state",
                    help="observation representation")
     p.add_argument("--out", required=True, help="run folder (checkpoints, loss log)")
@@ -93,11 +100,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"realissim-train: {out} already holds checkpoints (--no-resume)", file=sys.stderr)
         return 2
     try:
+        if args.virtual_weight is not None and args.virtual_demos is None:
+            raise ValueError("--virtual-weight needs --virtual-demos")
         demos = load_demos(args.demos, args.include_failed)
         if not demos:
             raise ValueError(f"{args.demos}: no usable demonstrations")
-        data = build_dataset(demos, cfg)
-        log.info("%d demos, %d chunks, scene %s", len(demos), len(data), data.scene_hash)
+        virtual = []
+        if args.virtual_demos is not None:
+            virtual = load_demos(args.virtual_demos, args.include_failed)
+            if not virtual:
+                raise ValueError(f"{args.virtual_demos}: no usable virtual demonstrations")
+        data = build_mixed_dataset(demos, virtual, cfg, args.virtual_weight)
+        log.info("%d demos (%d virtual), %d chunks, scene %s", len(demos) + len(virtual),
+                 len(virtual), len(data), data.scene_hash)
         res = train(cfg, data, out, args.steps, args.ckpt_every, args.device,
                     progress=None if args.quiet else sys.stderr)
     except CheckpointMismatch as e:

@@ -130,15 +130,16 @@ class TrajectoryBatch:
             k = np.where(fin, m - 1, np.maximum(0, np.floor(s)).astype(np.int64))
             k = np.minimum(k, m - 1)
             frac = np.clip(s - k, 0.0, 1.0)[:, None]
-            wp = self.waypoints[act]
-            rows = np.arange(len(act))
-            target = wp[rows, k, :DOF]
-            before = wp[rows, np.maximum(k - 1, 0), :DOF]
+            # only the two waypoints in use per world: copying every world's whole chunk
+            # cost more than the rest of the tick's host work at thousands of worlds
+            here = self.waypoints[act, k]
+            target = here[:, :DOF]
+            before = self.waypoints[act, np.maximum(k - 1, 0), :DOF]
             prev = np.where((k == 0)[:, None], self.q_hold[act], before)
             moving = prev + frac * (target - prev)
             q[act] = np.where(fin[:, None], target, moving)
             index[act] = k
-            progress[act] = wp[rows, k, DOF]
+            progress[act] = here[:, DOF]
             done[act] = fin
             ended = act[fin]
             self.q_hold[ended] = q[ended]

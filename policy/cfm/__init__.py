@@ -3,12 +3,13 @@
 from .batched import BatchedPolicy, load_checkpoint_policy
 from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
 from .config import REPRESENTATIONS, PolicyConfig
-from .dataset import ChunkDataset, DemoArrays, build_dataset, observation
+from .dataset import ChunkDataset, DemoArrays, build_dataset, build_mixed_dataset, observation
 from .policy import Policy
 from .train import TrainResult, train
 
 __all__ = [
     "REPRESENTATIONS", "BatchedPolicy", "ChunkDataset", "CheckpointMismatch", "DemoArrays",
-    "Policy", "PolicyConfig", "TrainResult", "build_dataset", "load_checkpoint",
+    "Policy", "PolicyConfig", "TrainResult", "build_dataset", "build_mixed_dataset",
+    "load_checkpoint",
     "load_checkpoint_policy", "observation", "save_checkpoint", "train",
 ]

@@ -67,6 +67,7 @@ class ChunkDataset:
     actions: np.ndarray  # (N, chunk, 8): q' offsets from the q' in force, progress
     demo: np.ndarray  # (N,) index of the source demo
     scene_hash: str
+    weights: np.ndarray | None = None  # (N,) sampling probabilities; None: uniform
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -117,3 +118,36 @@ def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig) -> ChunkDatase
         src.append(np.full(len(o), k))
     return ChunkDataset(np.concatenate(obs), np.concatenate(act), np.concatenate(src),
                         hashes.pop())
+
+
+def build_mixed_dataset(real: Sequence[DemoArrays], virtual: Sequence[DemoArrays],
+                        cfg: PolicyConfig, virtual_weight: float | None = None) -> ChunkDataset:
+    """Real and virtual demos (recorded on an offline twin from mined failure states) in one
+    set; a training batch draws a virtual pair with probability ``virtual_weight`` (None:
+    in proportion to the pairs, as one plain set). Demo indices: real first, then virtual."""
+    if virtual_weight is not None and not 0.0 <= virtual_weight <= 1.0:
+        raise ValueError(f"virtual weight {virtual_weight} must lie in [0, 1]")
+    if not real and not virtual:
+        raise ValueError("no demonstrations")
+    if virtual_weight is not None and ((virtual_weight > 0 and not virtual)
+                                       or (virtual_weight < 1 and not real)):
+        raise ValueError(f"virtual weight {virtual_weight} needs both real and virtual demos")
+    data = build_dataset(list(real) + list(virtual), cfg)
+    if virtual_weight is None:
+        return data
+    is_virtual = data.demo >= len(real)
+    nv = int(is_virtual.sum())
+    nr = len(data) - nv
+    w = np.where(is_virtual, virtual_weight / max(nv, 1), (1.0 - virtual_weight) / max(nr, 1))
+    return ChunkDataset(data.obs, data.actions, data.demo, data.scene_hash, w / w.sum())
+
+
+def batch_indices(data: ChunkDataset, batch: int, generator):
+    """A training batch's row indices (torch, CPU): uniform, or by ``data.weights``."""
+    import torch
+
+    n = min(batch, len(data))
+    if data.weights is None:
+        return torch.randint(len(data), (n,), generator=generator)
+    w = torch.as_tensor(data.weights, dtype=torch.float64)
+    return torch.multinomial(w, n, replacement=True, generator=generator)

@@ -14,7 +14,7 @@ import torch
 
 from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
 from .config import PolicyConfig
-from .dataset import ChunkDataset
+from .dataset import ChunkDataset, batch_indices
 from .ema import EMA
 from .flow import cfm_loss
 from .normalize import Normalizer
@@ -108,7 +108,7 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     net.train()
     try:
         while step < steps:
-            idx = torch.randint(len(obs), (min(cfg.batch, len(obs)),), generator=gen)
+            idx = batch_indices(data, cfg.batch, gen)
             loss = cfm_loss(net, act[idx.to(dev)], obs[idx.to(dev)],
                             generator=gen if dev.type == "cpu" else None)
             opt.zero_grad(set_to_none=True)
