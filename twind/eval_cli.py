@@ -81,7 +81,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    metavar="SPEC", help="'hold', 'expert' or a checkpoint; repeat for a sweep")
     e.add_argument("--starts", default="pusht", help="starts file (default: shipped pusht)")
     e.add_argument("--repeats", type=int, default=3, help="episodes per start (default 3)")
-    e.add_argument("--envs", type=int, default=20, help="worlds stepped together (default 20)")
+    e.add_argument("--envs", type=int, default=20,
+                   help="worlds stepped together; a sweep's policies share them (default 20)")
     e.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     e.add_argument("--max-sim-s", type=float, default=30.0, help="episode length (sim s)")
     e.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default="mujoco")
