@@ -206,8 +206,9 @@ class _Init:
     """Start states of episodes as exact state rows: one vectorised write per batch."""
 
     def __init__(self, model: TwinModel, body: int, z: float):
-        fresh = make_state(model, 1)
-        self.row = fresh.physics.get_exact()[0]
+        # the C engine's fresh world gives the row on every backend (same layout; a GPU
+        # backend casts it to float32 as its own initial state is)
+        self.row = make_state(model, 1, backend="mujoco").physics.get_exact()[0]
         m = model.mjm
         self.q0 = model.scene.robot.q_init
         self.qpos = 1 + np.asarray(model.idx.body_qpos[body])  # time comes first in the row
