@@ -114,8 +114,8 @@ def evaluate_on_ray(scene: str, backend: str, device: str, specs: list[str],
                 f"policies")
         task = ray.remote(num_gpus=1)(run_job) if gpu else ray.remote(num_cpus=1)(run_job)
         dev = device
-        if gpu and backend == "mujoco-warp" and device == "cpu":
-            dev = "cuda"  # each task sees its one GPU as cuda:0
+        if gpu and (backend == "mujoco-warp" or device.startswith("cuda")):
+            dev = "cuda"  # each task sees its one GPU as cuda:0, whatever its index here
         refs = [task.remote(Job(scene, backend, dev, tuple(p), tuple(_blob(s) for s in p),
                                 tuple(episodes), nworld, config)) for p in parts]
         out = []
