@@ -164,3 +164,14 @@ def test_cli_sweep_report_holds_one_point_per_checkpoint(ckpts, tmp_path):
     doc = json.loads((tmp_path / "report.json").read_text())
     assert [p["step"] for p in doc["policies"]] == [100, 200]
     assert all(p["summary"]["episodes"] == 20 for p in doc["policies"])
+
+
+def test_ray_work_is_split_one_part_per_gpu_in_order():
+    from realissim.twind.eval_ray import split, workers
+
+    specs = [f"c{i}" for i in range(5)]
+    assert split(specs, 2) == [["c0", "c1", "c2"], ["c3", "c4"]]
+    assert split(specs, 8) == [[s] for s in specs]  # never an empty part
+    assert sum(split(specs * 4, 8), []) == specs * 4
+    assert workers({"GPU": 4.0, "CPU": 64.0}) == (4, True)
+    assert workers({"CPU": 2.0}) == (2, False)
