@@ -14,7 +14,6 @@ import pytest
 import torch
 
 from realissim.policy.cfm import PolicyConfig, load_checkpoint_policy, save_checkpoint
-from realissim.policy.cfm.batched import keyed_normal
 from realissim.policy.cfm.normalize import Normalizer
 from realissim.policy.cfm.policy import make_net
 from realissim.policy.kinematics import PandaKinematics
@@ -59,14 +58,6 @@ def ckpts(tmp_path_factory):
 CFG = EvalConfig(max_sim_s=2.0, stuck_s=1.0)
 
 
-def test_keyed_noise_depends_only_on_seed_and_call():
-    a = keyed_normal(np.array([3, 4, 5]), np.array([0, 0, 1]), 256)
-    b = keyed_normal(np.array([5]), np.array([1]), 256)
-    assert np.array_equal(a[2], b[0]) and not np.array_equal(a[0], a[1])
-    z = keyed_normal(np.arange(200), np.zeros(200), 256).ravel()
-    assert abs(z.mean()) < 0.02 and abs(z.std() - 1) < 0.02
-
-
 def test_a_sweep_sharing_worlds_equals_one_run_per_policy(model):
     kin = PandaKinematics.from_scene(SCENE)
     eps = episodes_for(STARTS, 1, seed=3)
@@ -91,8 +82,8 @@ def test_checkpoint_policy_outcomes_do_not_depend_on_batching(model, ckpts):
     assert [p.step for p in pols] == [100, 200] and pols[0].period == 30
     one = evaluate(model, pols[0], eps, nworld=1, config=CFG)
     many = evaluate_sweep(model, pols, eps, nworld=8, config=CFG)
-    # the noise and the physics are batch-invariant; torch's float32 kernels are not quite
-    # (other batch shapes, other summation orders: ~1e-8), so continuous results agree to
+    # each world's noise and the physics are batch-invariant; torch's float32 kernels are not
+    # quite (other batch shapes, other summation orders: ~1e-8), so continuous results agree to
     # well below the tolerances and every discrete outcome exactly
     discrete = ("start", "repeat", "seed", "success", "progress_success", "sim_time", "stuck")
     for a, b in zip(one.outcomes, many[0].outcomes):

@@ -7,6 +7,12 @@ policy's own progress passes ``stop_progress``, or at ``max_sim_s``. Outcomes ar
 scored two ways (the paper's): the policy's progress and the ground truth (block
 within ``pos_tol``/``yaw_tol`` of its goal). States where an episode got stuck are
 kept as exact world states, to be saved as start states of later runs.
+
+Image policies (a ``camera`` attribute, e.g. ``CFMBatchPolicy`` of a wrist or static
+checkpoint) get that camera's view of every world from one multi-world rasterizer call
+per decision (``batch_views.BatchCameraRenderer``: the daemon's Gaussians and
+rasterizer); all worlds of the batch are rendered, active or not, so the call keeps
+one shape, and policies of one camera in a batch share the render.
 """
 
 from __future__ import annotations
@@ -180,13 +186,14 @@ def evaluate_sweep(model: TwinModel, policies: Sequence[Policy], episodes: Seque
     bar = _Progress(len(jobs), progress)
     t_wall = time.perf_counter()
     init = _Init(model, b, body.init.pos[2])
+    renderers: dict[tuple[str, int], object] = {}  # image policies: per camera and batch size
     st = None
     for j0 in range(0, len(jobs), nworld):
         batch = jobs[j0:j0 + nworld]
         if st is None or st.nworld != len(batch):
             st = make_state(model, len(batch))  # one per batch size: reused, reset exactly
         init.reset(st, [ep.pose for _, ep in batch])
-        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar)
+        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar, renderers)
         for w, (p, _) in enumerate(batch):
             outs[p].append(r.outcomes[w])
             ticks[p] += r.ticks[w]
@@ -253,7 +260,8 @@ def _groups(batch) -> list[tuple[int, slice]]:
 
 
 def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batch,
-               cfg: EvalConfig, b: int, goal: np.ndarray, bar: _Progress) -> _BatchResult:
+               cfg: EvalConfig, b: int, goal: np.ndarray, bar: _Progress,
+               renderers: dict) -> _BatchResult:
     """Step one batch of worlds until every episode has ended."""
     n = len(batch)
     eps = [ep for _, ep in batch]
@@ -316,22 +324,46 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
         due = [k for k, per in enumerate(periods) if tick % per == 0]
         if due:
             obs = st.observe()
+            views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
             for k in due:
                 p, sl = groups[k]
                 if active[sl].any():
-                    _ask(model, policies[p], st, obs, pts, active, sl)
+                    images = _images(model, policies[p], obs, n, renderers, views)
+                    _ask(model, policies[p], st, obs, pts, active, sl,
+                         None if images is None else images[sl])
         pts = step(model, st, Control())
         wticks += active
     return _BatchResult(ended, wticks, failures)
 
 
+def _images(model: TwinModel, policy: Policy, obs, n: int, renderers: dict,
+            views: dict) -> np.ndarray | None:
+    """An image policy's camera view of all ``n`` worlds now (None: the policy takes none)."""
+    cam = getattr(policy, "camera", None)
+    if not cam:
+        return None
+    if cam not in views:
+        if (cam, n) not in renderers:
+            from .batch_views import BatchCameraRenderer, find_camera
+
+            renderers[(cam, n)] = BatchCameraRenderer(model.scene, model.mjm, model.idx,
+                                                      find_camera(model.scene, cam), n,
+                                                      model.device)
+        views[cam] = renderers[(cam, n)].render(obs.link_pos, obs.link_quat)
+    return views[cam]
+
+
 def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray,
-         sl: slice) -> None:
+         sl: slice, images: np.ndarray | None = None) -> None:
     """One policy call for the active worlds of slice ``sl``; its chunks start now."""
     batched = getattr(policy, "act_batch", None)
     if batched is not None:
         # array policies (e.g. a network over all worlds) skip the per-world messages
-        worlds, waypoints, horizon = batched(_slice(obs, sl), _slice(pts, sl), active[sl])
+        if images is not None:
+            worlds, waypoints, horizon = batched(_slice(obs, sl), _slice(pts, sl), active[sl],
+                                                 images=images)
+        else:
+            worlds, waypoints, horizon = batched(_slice(obs, sl), _slice(pts, sl), active[sl])
         if len(worlds):
             worlds = np.asarray(worlds) + sl.start
             st.traj.start_many(worlds, np.asarray(waypoints), float(horizon),
