@@ -14,7 +14,7 @@ import torch
 
 from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
 from .config import PolicyConfig
-from .dataset import ChunkDataset
+from .dataset import ChunkDataset, batch_indices
 from .ema import EMA
 from .flow import cfm_loss
 from .normalize import Normalizer
@@ -117,7 +117,7 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     net.train()
     try:
         while step < steps:
-            idx = torch.randint(len(obs), (min(cfg.batch, len(obs)),), generator=gen).to(dev)
+            idx = batch_indices(data, cfg.batch, gen).to(dev)
             img = None
             if images is not None:
                 img = random_shift(images[image_index[idx]], cfg.aug_shift, gen)
