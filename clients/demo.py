@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys
 from realissim.protocol.messages import LabTruth, ProtocolError, State
 from realissim.protocol.poses import yaw_from_quat
@@ -81,9 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR", default=None, help="record the session")
     p.add_argument("--viz", metavar="OUT", default=None,
                    help="also run the dashboard: a .rrd path to save, or 'serve'")
-    return p
+    return add_common(p)
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``realissim-demo``."""
     p = build_parser()

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from realissim.policy.cfm import CheckpointMismatch, Policy
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.codec import decode
 from realissim.protocol.keys import Keys
 from realissim.protocol.messages import Event, ProtocolError, State, Trajectory
@@ -230,9 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: a batch of one gains nothing from more, "
                    "and they would compete with a twin on the same machine)")
-    return p
+    return add_common(p)
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns 0 when progress passed the threshold or on SIGINT."""
     args = build_parser().parse_args(argv)

@@ -24,6 +24,7 @@ from realissim.policy.cfm import (
     train,
 )
 from realissim.policy.cfm.config import REPRESENTATIONS
+from realissim.protocol.cli import add_common, entry
 
 log = logging.getLogger("realissim.train")
 
@@ -74,9 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true",
                    help="refuse to run into a folder that already has checkpoints")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p
+    return add_common(p)
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     args = build_parser().parse_args(argv)

@@ -43,6 +43,7 @@ from realissim.protocol import (
     Trajectory,
     request,
 )
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.codec import decode
 from realissim.protocol.poses import matrix_to_quat, quat_to_matrix
 from realissim.protocol.recording import (
@@ -561,7 +562,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="most robot/body poses logged per sim second (0 = every state)")
     p.add_argument("--no-meshes", action="store_true", help="draw link frames without meshes")
     p.add_argument("-v", "--verbose", action="store_true")
-    args = p.parse_args(argv)
+    args = add_common(p).parse_args(argv)
     if args.state_hz < 0 or args.image_hz < 0:
         p.error("--state-hz and --image-hz must be >= 0")
     if not 0 < args.port < 65536:
@@ -571,6 +572,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``realissim-viz``."""
     args = parse_args(argv)

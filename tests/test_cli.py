@@ -106,3 +106,113 @@ def test_the_demo_is_a_client_and_twind_only_runs_it():
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "demo", "--width", "2"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "realissim-demo: error: --width/--height" in r.stderr
+
+
+ENTRY_POINTS = {  # console script -> the module whose main() it runs (pyproject.toml)
+    "twind": "realissim.twind.cli", "realissim-lab": "realissim.clients.lab.main",
+    "realissim-teleop": "realissim.clients.teleop.main",
+    "realissim-follower": "realissim.clients.follower.main",
+    "realissim-viz": "realissim.clients.viz", "realissim-camera": "realissim.clients.camera.main",
+    "realissim-ros2": "realissim.clients.ros2.main", "realissim-demo": "realissim.clients.demo",
+    "realissim-train": "realissim.clients.train",
+    "realissim-policy": "realissim.clients.policy_runner",
+}
+
+
+def test_every_console_script_is_covered_here():
+    from .test_packaging import _project
+
+    scripts = _project()["scripts"]
+    assert {k: v.split(":")[0] for k, v in scripts.items()} == ENTRY_POINTS
+
+
+def _run_main(module: str, argv: list[str], capsys) -> tuple[int, str, str]:
+    import importlib
+
+    main = importlib.import_module(module).main
+    try:
+        rc = main(argv)
+    except SystemExit as e:
+        rc = e.code
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_version_on_every_entry_point(capsys):
+    from realissim.protocol.cli import version
+
+    assert version() != "unknown"
+    for prog, module in ENTRY_POINTS.items():
+        rc, out, _ = _run_main(module, ["--version"], capsys)
+        assert rc == 0 and out.strip() == f"{prog} {version()}", (prog, rc, out)
+
+
+def _parsers(parser, path=()):
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, (*path, name))
+
+
+def _builders():
+    import importlib
+
+    for prog, module in ENTRY_POINTS.items():
+        m = importlib.import_module(module)
+        if hasattr(m, "build_parser"):
+            yield prog, m.build_parser()
+
+
+def test_every_help_has_a_description_and_shows_each_default():
+    for prog, top in _builders():
+        for path, p in _parsers(top):
+            where = " ".join((prog, *path))
+            if not p.add_help:  # twind demo: forwards everything to realissim-demo
+                continue
+            assert p.description and p.description.strip(), f"{where}: no description"
+            fmt = p._get_formatter()
+            for action in p._actions:
+                d = action.default
+                if not action.option_strings or action.nargs == 0 or d is None or d == []:
+                    continue
+                line = fmt._format_action(action)
+                assert "default" in line, f"{where} {action.option_strings[0]}: {line!r}"
+
+
+def test_viz_help_shows_its_defaults(capsys):  # viz builds its parser inside parse_args
+    rc, out, _ = _run_main("realissim.clients.viz", ["--help"], capsys)
+    assert rc == 0 and "(default: 9876)" in out and "Rerun" in out.split("options:")[0]
+
+
+def test_verbose_is_accepted_after_the_subcommand():
+    from realissim.twind.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["serve", "-v"]).verbose is True
+    assert p.parse_args(["-v", "serve"]).verbose is True  # the top level's -v survives
+    assert p.parse_args(["serve"]).verbose is False
+    assert p.parse_args(["check-scene", "x.yaml", "--verbose"]).verbose is True
+    assert p.parse_args(["eval", "-v"]).verbose is True
+    from realissim.clients.camera.main import build_parser as camera
+
+    assert camera().parse_args(["replay", "--recording", "r.mcap", "-v"]).verbose is True
+
+
+def test_usage_errors_exit_2_on_every_entry_point(capsys):
+    for prog, module in ENTRY_POINTS.items():
+        rc, _, err = _run_main(module, ["--no-such-option"], capsys)
+        assert rc == 2 and f"{prog}: error: " in err, (prog, rc, err)
+
+
+def test_ctrl_c_outside_a_commands_own_handling_exits_130(capsys):
+    from realissim.protocol.cli import EXIT_INTERRUPTED, entry
+
+    @entry
+    def main(argv=None):
+        raise KeyboardInterrupt
+
+    assert main() == EXIT_INTERRUPTED == 130
+    assert capsys.readouterr().err.strip().endswith(": interrupted")

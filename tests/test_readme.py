@@ -30,3 +30,15 @@ def test_python_example_talks_to_a_real_twin(daemon):
     assert p.returncode == 0, p.stderr[-3000:]
     assert "pusht goal of the T: BodyPose(" in p.stdout, p.stdout[-2000:]
     assert "'ok': True" in p.stdout and "'seq':" in p.stdout, p.stdout[-2000:]
+
+
+def test_exit_codes_table_matches_the_shared_cli_module():
+    from realissim.protocol import cli
+
+    text = README.read_text()
+    table = text[text.index("Exit codes,"):]
+    table = table[:table.index("\n\n", table.index("| code |"))]
+    codes = {int(m) for m in re.findall(r"^\| (\d+) \|", table, re.M)}
+    assert codes == {cli.EXIT_OK, cli.EXIT_FAILURE, cli.EXIT_USAGE, cli.EXIT_REFUSED,
+                     cli.EXIT_INTERRUPTED}
+    assert "`twind serve -v`" in text and "`--version`" in text

@@ -9,6 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys
 from realissim.protocol.session import (
     DEFAULT_ENDPOINT,
@@ -243,9 +244,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     ev.set_defaults(fn=lambda a: __import__("realissim.twind.expert_eval",
                                             fromlist=["cmd_eval_expert"]).cmd_eval_expert(a))
-    return p
+    return add_common(p)
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``twind`` console script."""
     p = build_parser()

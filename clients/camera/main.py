@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys, check_name
 from realissim.protocol.messages import ENCODINGS
 from realissim.protocol.session import add_session_args, session_from_args
@@ -93,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cut longer pauses between recorded frames to this (default 2 s)")
     y.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S s for a subscriber of every camera before starting")
-    return p
+    return add_common(p)
 
 
 def calibration_from_args(args: argparse.Namespace) -> Calibration:
@@ -250,6 +251,7 @@ def run_replay_cli(args: argparse.Namespace, stop: threading.Event) -> int:
         session.close()
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of realissim-camera."""
     p = build_parser()

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import Keys, check_name
 from realissim.protocol.limits import DOF
@@ -83,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="franka: run without a realtime kernel (RealtimeConfig.kIgnore)")
     p.add_argument("-v", "--verbose", action="store_true")
     add_session_args(p)
-    return p
+    return add_common(p)
 
 
 def config_from_args(args: argparse.Namespace) -> FollowerConfig:
@@ -189,6 +190,7 @@ def confirm_slow_move(distance: float, joint: int, slow_scale: float) -> bool:
     return ans.strip().lower() in ("y", "yes")
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of realissim-follower."""
     args = build_parser().parse_args(argv)

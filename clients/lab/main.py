@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import check_name
 from realissim.protocol.session import add_session_args, session_from_args
 
@@ -50,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="multiply every light's intensity")
     g.add_argument("--seed", type=int, default=None, help="noise seed")
     p.add_argument("-v", "--verbose", action="store_true")
-    return p
+    return add_common(p)
 
 
 def config_from_args(args: argparse.Namespace):
@@ -71,6 +72,7 @@ def config_from_args(args: argparse.Namespace):
         raise LabConfigError(str(e.args[0])) from None
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``realissim-lab``."""
     parser = build_parser()

@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys
 from realissim.protocol.session import add_session_args, session_from_args
 
@@ -51,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tf-topic", default=d.tf_topic, help="(default %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log every declared topic")
     add_session_args(p)
-    return p
+    return add_common(p)
 
 
 def domain_from(value: int | None) -> int:
@@ -76,6 +77,7 @@ def config_from_args(args: argparse.Namespace) -> BridgeConfig:
                         joint_states_topic=args.joint_states_topic, tf_topic=args.tf_topic)
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``realissim-ros2``."""
     args = build_parser().parse_args(argv)

@@ -19,6 +19,7 @@ import sys
 import numpy as np
 
 from realissim.protocol import Keys, ProtocolError, SceneDescription
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .inputs import DEVICES, KEYMAPS, InputError
@@ -62,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     g.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     p.add_argument("-v", "--verbose", action="store_true")
-    return p
+    return add_common(p)
 
 
 def _parse_start(text: str) -> np.ndarray:
@@ -152,6 +153,7 @@ def scene_from_recording(path: str) -> SceneDescription:
     return load_recording(path).scene
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``realissim-teleop`` console script."""
     args = build_parser().parse_args(argv)
