@@ -225,3 +225,12 @@ class Fields:
         if extra:
             known = sorted(map(str, self.used))
             self.fail(sorted(map(str, extra))[0], f"unknown field (known: {known})")
+
+
+def yaml_error(where: str, e: Exception) -> str:
+    """One line for a YAML syntax error: ``FILE:LINE:COL: not valid YAML: the problem``."""
+    mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+    at = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark is not None else where
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    context = getattr(e, "context", None)
+    return f"{at}: not valid YAML: {problem}" + (f" ({context})" if context else "")

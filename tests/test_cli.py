@@ -216,3 +216,49 @@ def test_ctrl_c_outside_a_commands_own_handling_exits_130(capsys):
 
     assert main() == EXIT_INTERRUPTED == 130
     assert capsys.readouterr().err.strip().endswith(": interrupted")
+
+
+def test_yaml_errors_name_the_file_and_line(tmp_path):
+    from realissim.clients.lab.config import LabConfigError, load_config
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nphysics:\n  rate: [60\nbodies: []\n")
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "check-scene", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip() == (f"invalid: {bad}:4:7: not valid YAML: expected ',' or ']', "
+                                "but got ':' (while parsing a flow sequence)"), r.stderr
+    try:
+        load_config(bad)
+    except LabConfigError as e:
+        assert str(e).startswith(f"{bad}:4:7: not valid YAML: expected ','"), e
+    else:
+        raise AssertionError("a broken lab YAML loaded")
+
+
+def test_twind_logs_each_event_once_and_a_client_leaving_is_no_warning():
+    import time
+
+    d = Daemon()  # online, with the visual corrector: warp is initialised on the CPU
+    s = d.client()
+    try:
+        d.wait_ready(s)
+        token = s.liveliness().declare_token(d.keys.alive("follower", "pkgtest"))
+        end = time.monotonic() + 20
+        while "follower/pkgtest joined" not in d.output() and time.monotonic() < end:
+            time.sleep(0.05)
+        token.undeclare()
+        while "follower/pkgtest left" not in d.output() and time.monotonic() < end:
+            time.sleep(0.05)
+    finally:
+        s.close()
+        assert d.stop() == 0
+    out = d.output()
+    assert "follower/pkgtest left" in out, out[-3000:]
+    lines = out.splitlines()
+    assert not [ln for ln in lines if " WARNING " in ln], out[-3000:]  # a normal run, a normal exit
+    assert "Warp" not in out and "CUDA" not in out, out[:2000]  # no banner on a CPU run
+    assert "OpenGL" not in out, out[:2000]
+    assert sum("twind started" in ln for ln in lines) == 1, out[:3000]
+    assert [ln.split("presence: ", 1)[1] for ln in lines if "presence: " in ln] == [
+        "[follower/pkgtest] follower/pkgtest joined", "[follower/pkgtest] follower/pkgtest left"]

@@ -27,6 +27,35 @@ log = logging.getLogger("twind")
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    # PyOpenGL (loaded by MuJoCo's EGL backend) announces a missing optional module at INFO
+    logging.getLogger("OpenGL").setLevel(logging.DEBUG if verbose else logging.WARNING)
+
+
+def _init_warp(device: str, verbose: bool) -> None:
+    """Initialise warp before first use: no banner, and on a CPU run no CUDA-driver warning."""
+    import importlib.util
+
+    if importlib.util.find_spec("warp") is None:  # a command that will not need it
+        return
+    import warp as wp
+
+    if verbose:
+        wp.init()
+        return
+    wp.config.log_level = wp.LOG_WARNING  # the banner and "module load" lines are INFO
+    if device.startswith("cuda"):
+        wp.init()
+        return
+    # the missing-driver warning is printed by warp's native library, whatever its log level
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
 
 
 def _install_signals(stop) -> None:
@@ -112,9 +141,10 @@ def cmd_serve(args) -> int:
     try:
         if args.record:
             server.start_recording()
-        log.info("twind serving scene %s (%s) as rs/%s at %g Hz on %s, backend %s, device %s%s",
-                 scene.name, scene.path, args.twin, rate, listen or "config", backend,
-                 args.device, f", lockstep (lag {args.lockstep:g} s)" if lockstep else "")
+        # the server's "twind started" event names scene, rate and backend: only the rest here
+        log.info("rs/%s on %s, scene file %s, device %s%s", args.twin, listen or "config",
+                 scene.path, args.device,
+                 f", lockstep (lag {args.lockstep:g} s)" if lockstep else "")
         server.run(args.duration)
     finally:
         server.close()
@@ -257,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     elif extra:
         p.error(f"unrecognized arguments: {' '.join(extra)}")
     _setup_logging(args.verbose)
+    if args.cmd in ("serve", "eval", "eval-expert"):
+        _init_warp(getattr(args, "device", None) or "cpu", args.verbose)
     return args.fn(args)
 
 

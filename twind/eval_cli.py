@@ -10,6 +10,8 @@ from pathlib import Path
 
 import yaml
 
+from realissim.protocol.strict import yaml_error
+
 STARTS_SUFFIX = ".starts"
 
 
@@ -30,7 +32,7 @@ def load_starts(spec: str) -> list[tuple[float, float, float]]:
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise ValueError(f"{where}: not valid YAML: {e}") from None
+        raise ValueError(yaml_error(where, e)) from None
     rows = doc.get("starts") if isinstance(doc, dict) else None
     if not isinstance(rows, list) or not rows:
         raise ValueError(f"{where}: needs a non-empty 'starts' list of [x, y, yaw_deg]")

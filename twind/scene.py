@@ -24,7 +24,7 @@ from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
 from realissim.protocol.poses import quat_from_yaw as quat_from_yaw
 from realissim.protocol.poses import quat_normalize
 from realissim.protocol.poses import yaw_from_quat as yaw_from_quat
-from realissim.protocol.strict import Fields
+from realissim.protocol.strict import Fields, yaml_error
 
 
 class SceneError(ValueError):
@@ -376,7 +376,7 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise SceneError(f"{path or 'scene'}: not valid YAML: {e}") from None
+        raise SceneError(yaml_error(path or "scene", e)) from None
     r = _fields(data, "")
     base_dir = base_dir or Path(".")
     phys = PhysicsConfig()

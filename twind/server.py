@@ -219,8 +219,10 @@ class TwinServer:
         if self.presence.get(key) != alive:
             self.presence[key] = alive
             who = key.split("/alive/", 1)[-1]
-            self.event("presence", f"{who} {'joined' if alive else 'left'}", who,
-                       "info" if alive else "warning", alive=alive)
+            if who != f"twind/{self.ident}":  # its own token: "twind started" said it
+                # a client leaving is its normal exit; what went wrong it reports itself
+                self.event("presence", f"{who} {'joined' if alive else 'left'}", who,
+                           alive=alive)
 
     # ------------------------------------------------------------ queryables
     def _answer(self, query: zenoh.Query, payload: bytes) -> None:

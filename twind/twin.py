@@ -318,5 +318,4 @@ class Twin:
         self.physics.unstable()  # the recovery itself is not a new instability
         if self.corrector is not None:
             self.corrector.reset()
-        log.warning("physics diverged at tick %d; world restored to %s", self.seq, where)
         return f"physics diverged at tick {self.seq}; the world was restored to {where}"

@@ -20,6 +20,7 @@ import yaml
 
 from realissim.protocol import Keys, ProtocolError, SceneDescription, request
 from realissim.protocol.messages import CameraInfo
+from realissim.protocol.strict import yaml_error
 
 from .base import CameraConfigError
 
@@ -95,7 +96,7 @@ def load_calibration(path: str | Path, camera: str) -> Calibration:
     except OSError as e:
         raise CameraConfigError(f"--calib {path}: cannot read it ({e.strerror})") from None
     except yaml.YAMLError as e:
-        raise CameraConfigError(f"--calib {path}: not valid YAML ({e})") from None
+        raise CameraConfigError(yaml_error(f"--calib {path}", e)) from None
     if not isinstance(d, dict):
         raise CameraConfigError(f"--calib {path}: expected a YAML map with K and T_world_cam")
     if "cameras" in d:

@@ -17,7 +17,7 @@ import numpy as np
 import yaml
 
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
-from realissim.protocol.strict import Fields
+from realissim.protocol.strict import Fields, yaml_error
 
 from .optics import scale_intrinsics
 
@@ -277,7 +277,7 @@ def parse_config(text: str, source: str = "lab config") -> LabConfig:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise LabConfigError(f"{source}: not valid YAML: {e}") from None
+        raise LabConfigError(yaml_error(source, e)) from None
     top = _fields(data, "")
     name = top.str("name", "lab")
 
