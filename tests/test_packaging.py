@@ -119,9 +119,9 @@ def test_follower_extra_installs_without_the_heavy_stack_and_follows_a_real_twin
             while time.monotonic() < end:
                 line = p.stdout.readline()
                 out.append(line)
-                if "following twin" in line or not line:
+                if "-> following" in line or not line:  # engaged: it tracks the twin's q
                     break
-            assert "following twin" in out[-1], "".join(out)
+            assert "-> following" in out[-1], "".join(out)
             p.send_signal(signal.SIGINT)
             rest, _ = p.communicate(timeout=30)
         finally:
@@ -131,6 +131,9 @@ def test_follower_extra_installs_without_the_heavy_stack_and_follows_a_real_twin
         log = "".join(out) + rest
         assert p.returncode == 0, log
         assert "stopped after" in log, log
+        # Ctrl-C is its normal way to stop: no WARNING for the shutdown itself
+        assert "following -> stopping:shutdown" in log, log
+        assert not [ln for ln in log.splitlines() if " WARNING " in ln and "shutdown" in ln], log
     finally:
         s.close()
         assert d.stop() == 0, d.output()[-3000:]

@@ -268,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         def on_cycle(now: float, q: np.ndarray, dq: np.ndarray, c: Follower) -> None:
             last[0], last[1] = q, dq
             for ch in c.pop_events():
-                lvl = "warning" if ch.status.startswith(("stopping", "stopped")) else "info"
+                lvl = "warning" if ch.status.startswith(("stopping", "stopped")) \
+                    and not ch.status.endswith(":shutdown") else "info"  # asked to stop: normal
                 wire.event("follower", f"{ch.previous} -> {ch.status}: {ch.reason}", lvl,
                            status=ch.status, previous=ch.previous)
             count[0] += 1
