@@ -41,6 +41,7 @@ from realissim.policy.cfm.images import (
     parse_size,
     resize,
 )
+from realissim.protocol.cli import add_common, entry
 
 log = logging.getLogger("realissim.train")
 
@@ -148,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true",
                    help="refuse to run into a folder that already has checkpoints")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p
+    return add_common(p)
 
 
 def _demos(folder: str, args, cfg: PolicyConfig) -> list[DemoArrays]:
@@ -163,6 +164,7 @@ def _demos(folder: str, args, cfg: PolicyConfig) -> list[DemoArrays]:
     return demos
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     args = build_parser().parse_args(argv)

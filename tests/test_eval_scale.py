@@ -112,7 +112,7 @@ def test_eval_ray_without_ray_says_how_to_install(tmp_path):
 def test_ray_cluster_gives_the_local_outcomes(model, ckpts, tmp_path):
     """`twind eval --ray` on a local 2-CPU cluster (loopback only) reproduces a local run
     episode for episode, and its report has the local one's form."""
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (CI installs the [ray] extra: a missing Ray fails here)
     starts = tmp_path / "three.starts"
     starts.write_text("starts:\n" + "".join(f"  - [{x}, {y}, {float(np.degrees(a))!r}]\n"
                                               for x, y, a in STARTS))

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.events import EventPublisher
 from realissim.protocol.keys import Keys, check_name
 from realissim.protocol.limits import DOF
@@ -85,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="franka: run without a realtime kernel (RealtimeConfig.kIgnore)")
     p.add_argument("-v", "--verbose", action="store_true")
     add_session_args(p)
-    return p
+    return add_common(p)
 
 
 def config_from_args(args: argparse.Namespace) -> FollowerConfig:
@@ -191,6 +192,7 @@ def confirm_slow_move(distance: float, joint: int, slow_scale: float) -> bool:
     return ans.strip().lower() in ("y", "yes")
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of realissim-follower."""
     args = build_parser().parse_args(argv)
@@ -268,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
         def on_cycle(now: float, q: np.ndarray, dq: np.ndarray, c: Follower) -> None:
             last[0], last[1] = q, dq
             for ch in c.pop_events():
-                lvl = "warning" if ch.status.startswith(("stopping", "stopped")) else "info"
+                lvl = "warning" if ch.status.startswith(("stopping", "stopped")) \
+                    and not ch.status.endswith(":shutdown") else "info"  # asked to stop: normal
                 wire.event("follower", f"{ch.previous} -> {ch.status}: {ch.reason}", lvl,
                            status=ch.status, previous=ch.previous)
             count[0] += 1

@@ -20,6 +20,7 @@ import sys
 import numpy as np
 
 from realissim.protocol import Keys, ProtocolError, SceneDescription
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.session import add_session_args, session_from_args
 
 from .inputs import DEVICES, KEYMAPS, InputError
@@ -68,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "receives the recordings (twind --record-dir)")
     g.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     p.add_argument("-v", "--verbose", action="store_true")
-    return p
+    return add_common(p)
 
 
 def _parse_start(text: str) -> np.ndarray:
@@ -178,6 +179,7 @@ def scene_from_recording(path: str) -> SceneDescription:
     return load_recording(path).scene
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``realissim-teleop`` console script."""
     args = build_parser().parse_args(argv)
