@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from realissim.protocol.cli import add_common, entry
 from realissim.protocol.limits import DOF, JOINT_NAMES
 from realissim.protocol.recording import Recording, RecordingError, load_folder
 
@@ -239,9 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repo-id", default=None, help="dataset id (default realissim/<OUT name>)")
     p.add_argument("--include-failed", action="store_true",
                    help="also export demos whose recording says they failed")
-    return p
+    return add_common(p)
 
 
+@entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``realissim-export``."""
     args = build_parser().parse_args(argv)

@@ -116,6 +116,7 @@ ENTRY_POINTS = {  # console script -> the module whose main() it runs (pyproject
     "realissim-ros2": "realissim.clients.ros2.main", "realissim-demo": "realissim.clients.demo",
     "realissim-train": "realissim.clients.train",
     "realissim-policy": "realissim.clients.policy_runner",
+    "realissim-export": "realissim.clients.export",
 }
 
 
