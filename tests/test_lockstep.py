@@ -130,3 +130,48 @@ def test_lockstep_twin_holds_without_frames_and_reset_answers(tmp_path):
     finally:
         s.close()
         assert d.stop() == 0
+
+
+def test_lab_joining_a_waiting_twin_sends_its_first_frame_at_the_twin_time(tmp_path):
+    """The start handshake: a lab that joins while the twin holds at a sim time off the lab's
+    frame grid (here 1/60 s vs 25 fps) captures at that time at once, so the twin's next tick
+    needs no lockstep timeout. The lab used to wait for the next grid point, a frame period
+    ahead, while the twin waited 5 s for a frame it would never get."""
+    import os
+    import subprocess
+    import sys
+
+    from realissim.protocol.messages import Event
+
+    d = Daemon("--scene", _scene_file(tmp_path), "--lockstep", "--no-correction")
+    s = d.client()
+    lab = None
+    try:
+        states = Collector(s, d.keys.state, State.decode)
+        events = Collector(s, d.keys.events, Event.decode)
+        # no world yet: the twin times out once and holds at 1/60 s, off a 25 fps grid
+        states.wait_for(lambda m: m.seq >= 1, timeout=60)
+        cam = next(c.name for c in load_scene(_scene_file(tmp_path)).cameras if c.real)
+        frames = Collector(s, d.keys.camera_rgb(cam), CameraFrame.decode)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        lab = subprocess.Popen(
+            [sys.executable, "-m", "realissim.clients.lab.main", "--connect", d.endpoint,
+             "--twin", d.twin, "--lockstep", "--width", str(W), "--height", str(H),
+             "--no-shadows", "--fps", "25"],
+            stdout=open(tmp_path / "lab.log", "w"), stderr=subprocess.STDOUT, env=env)
+        first = frames.wait_for(lambda m: True, timeout=90)
+        held = [m.sim_time for m in states.snapshot() if m.seq >= 1]
+        assert first.sim_time in held, (first.sim_time, sorted(set(held)))
+        anchor = first.sim_time
+        states.wait_for(lambda m: m.sim_time >= anchor + 10 / 60 - 1e-9, timeout=60)
+        late = [e.reason for e in events.snapshot() if e.kind == "warning"
+                and "lockstep" in e.reason and f"{anchor:.3f}" in e.reason]
+        assert not late, late
+        for c in (states, events, frames):
+            c.close()
+    finally:
+        if lab is not None:
+            lab.terminate()
+            lab.wait(20)
+        s.close()
+        d.stop()

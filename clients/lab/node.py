@@ -338,7 +338,10 @@ class LabNode:
                         self.event("warning", f"twin time went back to {target:.3f} s: "
                                    "lockstep clock re-anchored", "warning")
                     self._offset = target - w.time
-                    next_frame = math.ceil((target - 1e-9) / frame_period) * frame_period
+                    # capture at the anchor itself: the twin waits for a frame no older than
+                    # its lag, and the next point of a grid fixed at 0 can lie a whole frame
+                    # period ahead of the time it is holding at (one lockstep timeout each)
+                    next_frame = target
                 last_target = target
                 goal = math.floor((target - self._offset) / dt + 1e-6)
                 while True:
