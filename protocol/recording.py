@@ -3,19 +3,24 @@
 A recording is part of the contract: ``twind``'s recorder writes it, training code,
 the dashboard and the replay grabber read it, none of them needs the daemon.
 
-File layout (every message is a msgpack map with ``v``; ``message_encoding="msgpack"``):
+File layout (format 2, since issue 13; every channel protobuf with its schema in the
+file, see :mod:`realissim.protocol.mcap_proto`):
 
 * at the start: ``meta/start`` (scene hash, twind version, the caller's metadata),
   ``scene/description`` (a :class:`~realissim.protocol.scene.SceneDescription`) and
   ``scene/gaussians`` when given; recordings made before the description existed hold
   ``scene/source`` (the YAML) and ``scene/static`` instead, and still load;
-* ``state`` every tick (the ``State`` wire payload), ``sync``, ``cmd/trajectory``,
-  optionally ``camera/<name>/rgb`` and ``render/<name>``, and other protocol topics;
+* ``state`` every tick (``realissim.State``; its poses again as ``foxglove.FrameTransforms``
+  on ``tf``), ``sync``, ``cmd/trajectory``, ``events``, ``robot/measured``, optionally
+  ``camera/<name>/rgb`` and ``render/<name>`` (``foxglove.RawImage`` or
+  ``CompressedImage``, each after its ``<topic>/meta``) and ``camera/<name>/info``
+  (``foxglove.CameraCalibration``);
 * at the end: ``meta/end`` (success, note, counts) and an MCAP metadata record
   ``realissim`` holding the start and end fields as strings.
 
-``log_time`` is the twin's sim time in ns; ``publish_time`` the wall clock when the
-message was handed to the recorder.
+``log_time`` and ``publish_time`` are the wall clock; the twin's sim time is the
+``sim_time`` field of each record. Format 1 files (msgpack channels, ``log_time`` =
+sim time) still load: the reader goes by each channel's ``message_encoding``.
 
 Files are read linearly with mcap's ``StreamReader`` (``emit_chunks=True`` so each
 chunk is checked on its own, ``record_size_limit`` so a garbled length cannot ask
@@ -29,16 +34,19 @@ read stopped early.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, Chunk, Footer, Message, Metadata
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from . import mcap_proto
 from .codec import DecodeError, decode
 from .keys import check_name
 from .limits import DOF
@@ -59,22 +67,9 @@ TOPIC_EVENTS = "events"
 LEGACY_TOPIC_SCENE_SOURCE = "scene/source"
 LEGACY_TOPIC_SCENE_STATIC = "scene/static"
 METADATA_NAME = "realissim"
-MESSAGE_ENCODING = "msgpack"
+MESSAGE_ENCODING = mcap_proto.ENCODING
+LEGACY_MESSAGE_ENCODING = "msgpack"  # format 1: the wire payload as it is
 PROFILE = "realissim"
-
-# Named schemas (encoding "" = no machine-readable schema; the fields are in
-# protocol/README.md) so a reader can tell what a channel carries.
-_SCHEMA_OF = {
-    TOPIC_META_START: "realissim.MetaStart",
-    TOPIC_META_END: "realissim.MetaEnd",
-    TOPIC_SCENE: "realissim.SceneDescription",
-    TOPIC_SCENE_GAUSSIANS: "realissim.Gaussians",
-    TOPIC_STATE: "realissim.State",
-    TOPIC_SYNC: "realissim.Sync",
-    TOPIC_COMMAND: "realissim.Trajectory",
-    TOPIC_MEASURED: "realissim.RobotMeasured",
-    TOPIC_EVENTS: "realissim.Event",
-}
 
 
 class RecordingError(ValueError):
@@ -86,18 +81,27 @@ def camera_topic(cam: str) -> str:
     return f"camera/{check_name(cam, 'camera')}/rgb"
 
 
+def camera_info_topic(cam: str) -> str:
+    """MCAP topic of a camera's calibration (``camera/<cam>/info``)."""
+    return f"camera/{check_name(cam, 'camera')}/info"
+
+
 def render_topic(cam: str) -> str:
     """MCAP topic of the twin's render of a camera."""
     return f"render/{check_name(cam, 'camera')}"
 
 
 def schema_name(topic: str) -> str:
-    """Schema name recorded for ``topic``."""
-    if topic in _SCHEMA_OF:
-        return _SCHEMA_OF[topic]
-    if topic.startswith("camera/") or topic.startswith("render/"):
-        return "realissim.CameraFrame"
-    return "realissim.Message"
+    """Schema of ``topic``'s main records (images: ``foxglove.RawImage`` for rgb8 frames)."""
+    if _is_frame_topic(topic):
+        return "foxglove.RawImage"
+    if topic.startswith("camera/") and topic.endswith("/info"):
+        return "foxglove.CameraCalibration"
+    if topic == "tf":
+        return "foxglove.FrameTransforms"
+    if topic.endswith("/meta") and _is_frame_topic(topic[:-5]):
+        return "realissim.FrameMeta"
+    return mcap_proto.realissim_schema(topic)
 
 
 log = logging.getLogger("realissim.recording")
@@ -120,20 +124,61 @@ class ScanInfo:
 
 @dataclass(frozen=True)
 class RawMessage:
-    """One MCAP message with its topic; ``log_time`` is sim time in ns."""
+    """One MCAP message with its topic; ``data`` is the project's wire payload.
+
+    For a protobuf ``realissim.*`` record ``data`` is its ``wire`` field, for a
+    ``foxglove.*`` one the record itself, for a format 1 (msgpack) file the record.
+    ``log_time`` is what the file holds: wall clock ns (format 2) or sim time ns (1).
+    """
 
     topic: str
     log_time: int
     publish_time: int
     sequence: int
-    data: bytes
+    record: bytes
     chunk_offset: int  # file offset of the chunk record holding it, -1 if not in a chunk
     index: int  # position of the record inside its chunk
+    schema: str = ""
+    encoding: str = LEGACY_MESSAGE_ENCODING
+    companion: RawMessage | None = None  # format 2 images, infos: the realissim record before
+
+    @cached_property
+    def _proto(self) -> Any:
+        try:
+            return mcap_proto.parse(self.schema, self.record)
+        except mcap_proto.ProtoError as e:
+            raise ProtocolError(f"{self.topic}: {e}") from None
+
+    @property
+    def protobuf(self) -> bool:
+        """Whether the record is protobuf (format 2) rather than msgpack (format 1)."""
+        return self.encoding == mcap_proto.ENCODING
+
+    @cached_property
+    def data(self) -> bytes:
+        """The wire payload (msgpack) the protocol's ``decode`` reads."""
+        if not self.protobuf:
+            return self.record
+        if self.schema.startswith("realissim."):
+            return self._proto.wire
+        c = self.companion
+        if c is not None and c.schema == "realissim.FrameMeta":
+            try:
+                return _frame_from_proto(c._proto, self.record).encode()
+            except mcap_proto.ProtoError as e:
+                raise ProtocolError(f"{self.topic}: {e}") from None
+        if c is not None:
+            return c.data
+        return self.record  # a foxglove record without its companion: as it is
 
     @property
     def t(self) -> float:
-        """Log time in seconds."""
-        return self.log_time * 1e-9
+        """Sim time in seconds (the record's ``sim_time``, or a format 1 log time)."""
+        if not self.protobuf:
+            return self.log_time * 1e-9
+        if self.schema.startswith("realissim."):
+            return float(self._proto.sim_time)
+        return self.companion.t if self.companion is not None else math.nan
 
 
 def _records(f: Any, info: ScanInfo) -> Iterator[tuple[int, int, Any]]:
@@ -170,11 +215,14 @@ def _records(f: Any, info: ScanInfo) -> Iterator[tuple[int, int, Any]]:
 
 
 def iter_messages(path: str | Path, topics: Callable[[str], bool] | Sequence[str] | None = None,
-                  info: ScanInfo | None = None) -> Iterator[RawMessage]:
+                  info: ScanInfo | None = None, derived: bool = False) -> Iterator[RawMessage]:
     """Every message of a recording in file order, also from a truncated file.
 
     ``topics`` filters by a list of topic names or a predicate; pass a
-    :class:`ScanInfo` to learn whether the file was complete.
+    :class:`ScanInfo` to learn whether the file was complete. In a format 2 file an
+    image or calibration comes with its companion record attached (so ``data`` is
+    the wire message), and the records other tools want (``tf``, the companions
+    themselves) are left out unless ``derived``.
     """
     path = Path(path)
     info = info if info is not None else ScanInfo()
@@ -191,20 +239,45 @@ def iter_messages(path: str | Path, topics: Callable[[str], bool] | Sequence[str
     else:
         names = set(topics)
         want = names.__contains__
-    channels: dict[int, str] = {}
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str, str]] = {}
+    pending: dict[str, RawMessage] = {}  # image/info topic -> its companion, until it comes
     n = 0
     with open(path, "rb") as f:
         for offset, index, rec in _records(f, info):
-            if isinstance(rec, Channel):
-                channels[rec.id] = rec.topic
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                if rec.message_encoding not in (mcap_proto.ENCODING, LEGACY_MESSAGE_ENCODING):
+                    raise RecordingError(
+                        f"{path}: channel {rec.topic!r} has message encoding "
+                        f"{rec.message_encoding!r}; a realissim recording has "
+                        f"{mcap_proto.ENCODING!r} (format {mcap_proto.FORMAT_VERSION}) or "
+                        f"{LEGACY_MESSAGE_ENCODING!r} (format 1)")
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""),
+                                    rec.message_encoding)
             elif isinstance(rec, Message):
-                topic = channels.get(rec.channel_id)
-                if topic is None:
+                ch = channels.get(rec.channel_id)
+                if ch is None:
                     continue  # a message before its channel: not something we write
                 n += 1
+                topic, schema, encoding = ch
+                companion = None
+                if encoding == mcap_proto.ENCODING:
+                    base = topic[:-5] if topic.endswith("/meta") else ""
+                    if base and mcap_proto.has_companion(base):
+                        pending[base] = RawMessage(topic, rec.log_time, rec.publish_time,
+                                                   rec.sequence, rec.data, offset, index,
+                                                   schema, encoding)
+                        if not (derived and want(topic)):
+                            continue
+                    elif mcap_proto.has_companion(topic):
+                        companion = pending.pop(topic, None)
+                    elif topic == mcap_proto.TF_TOPIC and not derived:
+                        continue
                 if want(topic):
                     yield RawMessage(topic, rec.log_time, rec.publish_time, rec.sequence,
-                                     rec.data, offset, index)
+                                     rec.data, offset, index, schema, encoding, companion)
     if info.error and info.valid_bytes <= _MAGIC_SIZE and n == 0:
         raise RecordingError(f"{path}: not a readable MCAP file ({info.error})")
 
@@ -224,9 +297,11 @@ def read_message(path: str | Path, chunk_offset: int, index: int) -> bytes:
 class FrameSeq(Sequence[CameraFrame]):
     """One camera's frames in a recording, read from the file only when indexed."""
 
-    def __init__(self, path: Path, topic: str, t: np.ndarray, locs: list[tuple[int, int]]):
+    def __init__(self, path: Path, topic: str, t: np.ndarray, locs: list[tuple[int, int]],
+                 metas: list | None = None):
         self.path, self.topic, self.t = path, topic, t
         self._locs = locs
+        self._metas = metas  # format 2: the realissim.FrameMeta of each image, in order
         self._cache: tuple[int, list] | None = None
 
     def __len__(self) -> int:
@@ -241,9 +316,12 @@ class FrameSeq(Sequence[CameraFrame]):
                 f.seek(off + _RECORD_HEADER)
                 self._cache = (off, breakup_chunk(Chunk.read(ReadDataStream(f)),
                                                   validate_crc=True))
+        data = self._cache[1][idx].data
         try:
-            return CameraFrame.decode(self._cache[1][idx].data)
-        except ProtocolError as e:
+            if self._metas is None:
+                return CameraFrame.decode(data)
+            return _frame_from_proto(self._metas[int(i)], data)
+        except (ProtocolError, mcap_proto.ProtoError) as e:
             raise RecordingError(f"{self.path}: {self.topic} frame {i}: {e}") from None
 
     def image(self, i: int) -> np.ndarray:
@@ -408,6 +486,16 @@ def _is_frame_topic(topic: str) -> bool:
         len(parts) == 2 and parts[0] == "render")
 
 
+def _frame_from_proto(meta: Any, data: bytes) -> CameraFrame:
+    """A CameraFrame from a foxglove image record and the FrameMeta written before it."""
+    schema = "foxglove.RawImage" if meta.encoding == "rgb8" else "foxglove.CompressedImage"
+    img = mcap_proto.parse(schema, data)
+    return CameraFrame.parse({
+        "seq": int(meta.seq), "stamp": float(meta.stamp), "width": int(meta.width),
+        "height": int(meta.height), "encoding": meta.encoding, "data": bytes(img.data),
+        "sim_time": float(meta.frame_sim_time), "state_seq": int(meta.state_seq)})
+
+
 def _decode_map(m: RawMessage, path: Path) -> dict:
     try:
         d = decode(m.data)
@@ -436,6 +524,7 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
     commands: list[Command] = []
     syncs: list[tuple[float, Sync]] = []
     frame_locs: dict[str, tuple[list[float], list[tuple[int, int]]]] = {}
+    frame_metas: dict[str, list[Any]] = {}  # format 2: image topic -> its FrameMeta records
     description: SceneDescription | None = None
     legacy_static: dict | None = None
     source: dict = {}
@@ -457,6 +546,10 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
                 commands.append(Command(m.t, Trajectory.decode(m.data)))
             elif _is_frame_topic(topic):
                 ts, locs = frame_locs.setdefault(topic, ([], []))
+                if m.protobuf:
+                    if m.companion is None or m.companion.schema != "realissim.FrameMeta":
+                        raise ProtocolError("an image without its FrameMeta record")
+                    frame_metas.setdefault(topic, []).append(m.companion._proto)
                 ts.append(m.t)
                 locs.append((m.chunk_offset, m.index))
             elif topic == TOPIC_SCENE:
@@ -497,7 +590,7 @@ def load_recording(path: str | Path, tol: float = 0.25) -> Recording:
     seq = _stack([s.seq for s in states], (), np.int64)
     frames, renders = {}, {}
     for topic, (ts, locs) in sorted(frame_locs.items()):
-        fs = FrameSeq(path, topic, np.array(ts), locs)
+        fs = FrameSeq(path, topic, np.array(ts), locs, frame_metas.get(topic))
         parts = topic.split("/")
         (frames if parts[0] == "camera" else renders)[parts[1]] = fs
     return Recording(

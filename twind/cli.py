@@ -100,7 +100,8 @@ def cmd_serve(args) -> int:
             return 2
     session, listen = _open_router(args)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
-                        record_dir=args.record or args.record_dir, lockstep=lockstep)
+                        record_dir=args.record or args.record_dir, lockstep=lockstep,
+                        record_frames=args.record_frames)
     try:
         server.open()
     except TwinConflict as e:
@@ -110,7 +111,7 @@ def cmd_serve(args) -> int:
     _install_signals(server.stop)
     try:
         if args.record:
-            server.start_recording()
+            server.start_recording(with_frames=args.record_frames)
         log.info("twind serving scene %s (%s) as rs/%s at %g Hz on %s, backend %s, device %s%s",
                  scene.name, scene.path, args.twin, rate, listen or "config", backend,
                  args.device, f", lockstep (lag {args.lockstep:g} s)" if lockstep else "")
@@ -199,6 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", metavar="DIR", default=None,
                    help="record from the start into DIR (one MCAP file per recording; "
                    "ctl/record starts new ones there)")
+    s.add_argument("--record-frames", action="store_true",
+                   help="every recording (--record, ctl/record) also holds the real cameras' "
+                   "frames and infos (realissim-camera replay needs them; files grow ~60 MB/min "
+                   "for 3 cameras of 480x270 at 30 Hz)")
     s.add_argument("--record-dir", metavar="DIR", default="recordings",
                    help="the only folder ctl/record may write into (default ./recordings; "
                    "--record sets it too)")

@@ -1,12 +1,18 @@
 """MCAP recording of the twin: one file per demonstration, written off the tick thread.
 
-The file layout, topic names and the reader are the protocol's
-(:mod:`realissim.protocol.recording`); this is the writer. The scene is stored as
-its ``SceneDescription`` (``scene/description``), flushed at once.
+The file layout, topic names, schemas and the reader are the protocol's
+(:mod:`realissim.protocol.recording`, :mod:`realissim.protocol.mcap_proto`); this is
+the writer. The scene is stored as its ``SceneDescription`` (``scene/description``),
+flushed at once.
 
-Times: ``log_time`` is the twin's **sim time** in ns (``sim_time * 1e9``);
-``publish_time`` is the wall clock (``time.time_ns()``) when the message was handed
-to the recorder.
+Channels are protobuf with their schemas in the file (``foxglove.*`` for images,
+calibrations and transforms), so Foxglove and Rerun open a recording as it is. The
+tick thread only queues the msgpack payload it already has; the writer thread turns
+it into protobuf records.
+
+Times: ``log_time`` and ``publish_time`` are the wall clock (``time.time_ns()``) when
+the message was handed to the recorder; the twin's **sim time** is a field of every
+record (``sim_time``; for images in their ``<topic>/meta`` record).
 
 Crash safety: mcap's chunked ``Writer`` keeps the open chunk in memory and writes it
 only when it outgrows ``chunk_size``, and the file object buffers on top of that. The
@@ -22,6 +28,7 @@ import json
 import logging
 import math
 import os
+import re
 import threading
 import time
 from collections import deque
@@ -33,11 +40,18 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from realissim.protocol import mcap_proto
 from realissim.protocol.codec import DecodeError, decode, encode
 from realissim.protocol.keys import SCHEMA_VERSION, check_name
-from realissim.protocol.messages import CameraFrame, Message, State, Sync, Trajectory
+from realissim.protocol.messages import (
+    CameraFrame,
+    CameraInfo,
+    Message,
+    State,
+    Sync,
+    Trajectory,
+)
 from realissim.protocol.recording import (
-    MESSAGE_ENCODING,
     METADATA_NAME,
     PROFILE,
     TOPIC_COMMAND,
@@ -48,9 +62,9 @@ from realissim.protocol.recording import (
     TOPIC_STATE,
     TOPIC_SYNC,
     RecordingError,
+    camera_info_topic,
     camera_topic,
     render_topic,
-    schema_name,
 )
 
 from .describe import describe_scene
@@ -74,11 +88,18 @@ def twind_version() -> str:
 
 
 def new_recording_path(folder: str | Path, prefix: str = "demo") -> Path:
-    """A fresh ``<folder>/<prefix>-YYYYmmdd-HHMMSS-NNN.mcap`` path (folder created)."""
+    """A fresh ``<folder>/<prefix>-YYYYmmdd-HHMMSS.mcap`` path (``-NNN`` added if taken).
+
+    ``prefix`` is usually the scene name; characters a file name should not hold become ``_``.
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    prefix = re.sub(r"[^A-Za-z0-9_.-]", "_", str(prefix)).lstrip(".") or "demo"
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    for n in range(1000):
+    p = folder / f"{prefix}-{stamp}.mcap"
+    if not p.exists():
+        return p
+    for n in range(1, 1000):
         p = folder / f"{prefix}-{stamp}-{n:03d}.mcap"
         if not p.exists():
             return p
@@ -194,7 +215,7 @@ class Recorder:
         self._writer = Writer(self._file, chunk_size=chunk_size,
                               compression=_COMPRESSION[compression])
         self._writer.start(profile=PROFILE, library=f"realissim/{twind_version()}")
-        self._channels: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._chan_seq: dict[int, int] = {}
         t0 = _ns(self._start_time)
@@ -285,6 +306,13 @@ class Recorder:
             log_time = st if st >= 0 else self._last_time
         return self._enqueue(topic, _payload(frame, topic), log_time)
 
+    def write_camera_info(self, cam: str, info: CameraInfo | Mapping | bytes,
+                          log_time: float | None = None) -> bool:
+        """Queue a camera's ``camera/<cam>/info`` (a foxglove CameraCalibration in the file)."""
+        topic = camera_info_topic(cam)
+        return self._enqueue(topic, _payload(info, topic),
+                             self._last_time if log_time is None else log_time)
+
     def write(self, topic: str, msg: Message | Mapping | bytes,
               log_time: float | None = None) -> bool:
         """Queue a message on any other topic (``robot/measured``, ``events``, ``lab/truth``)."""
@@ -359,21 +387,24 @@ class Recorder:
         except (DecodeError, KeyError, TypeError, IndexError):
             return None  # a raw payload we were handed is not a State: no start pose
 
-    def _add(self, topic: str, payload: bytes, log_ns: int, pub_ns: int) -> None:
-        ch = self._channels.get(topic)
-        if ch is None:
-            name = schema_name(topic)
-            sid = self._schemas.get(name)
-            if sid is None:
-                sid = self._schemas[name] = self._writer.register_schema(name, "", b"")
-            ch = self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=sid,
-                metadata={"schema_version": str(SCHEMA_VERSION)})
-            self._chan_seq[ch] = 0
-        seq = self._chan_seq[ch]
-        self._chan_seq[ch] = seq + 1
-        self._writer.add_message(channel_id=ch, log_time=log_ns, data=payload,
-                                 publish_time=pub_ns, sequence=seq)
+    def _add(self, topic: str, payload: bytes, sim_ns: int, wall_ns: int) -> None:
+        for rtopic, schema, data in mcap_proto.to_records(topic, payload, sim_ns, wall_ns):
+            # a topic may change schema (a camera switching rgb8 -> jpeg): one channel each
+            ch = self._channels.get((rtopic, schema))
+            if ch is None:
+                sid = self._schemas.get(schema)
+                if sid is None:
+                    sid = self._schemas[schema] = self._writer.register_schema(
+                        schema, mcap_proto.ENCODING, mcap_proto.schema_data(schema))
+                ch = self._channels[(rtopic, schema)] = self._writer.register_channel(
+                    topic=rtopic, message_encoding=mcap_proto.ENCODING, schema_id=sid,
+                    metadata={"schema_version": str(SCHEMA_VERSION),
+                              "format_version": str(mcap_proto.FORMAT_VERSION)})
+                self._chan_seq[ch] = 0
+            seq = self._chan_seq[ch]
+            self._chan_seq[ch] = seq + 1
+            self._writer.add_message(channel_id=ch, log_time=wall_ns, data=data,
+                                     publish_time=wall_ns, sequence=seq)
 
     def _flush(self) -> None:
         self._writer.flush()

@@ -71,7 +71,7 @@ class TwinServer:
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
                  backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
-                 lockstep: Lockstep | None = None):
+                 lockstep: Lockstep | None = None, record_frames: bool = False):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -87,6 +87,7 @@ class TwinServer:
         self.pacing: Lockstep | FreeRun = lockstep or FreeRun()
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
+        self.record_frames = record_frames  # every recording holds camera frames (--record-frames)
         self._last_state: bytes | None = None
         self.ident = instance_id()
 
@@ -125,6 +126,9 @@ class TwinServer:
         # seen after it, and a lockstep tick would take it a tick late (not repeatable)
         declare(s.declare_subscriber(f"{k.root}/c$*/**", self._on_input,
                                      allowed_origin=zenoh.Locality.REMOTE))
+        # what a recording holds besides the tick: every process's events, the real robot
+        declare(s.declare_subscriber(k.events, self._on_recorded))
+        declare(s.declare_subscriber(k.robot_measured, self._on_recorded))
         declare(s.declare_queryable(k.scene, self._on_scene))
         declare(s.declare_queryable(k.info, self._on_info))
         declare(s.declare_queryable(k.ctl_reset, self._on_reset))
@@ -199,13 +203,23 @@ class TwinServer:
 
             self.inbox.put(job)
 
+    def _on_recorded(self, sample: zenoh.Sample) -> None:
+        rec = self.recorder
+        if rec is not None:  # the recorder only queues: safe from a Zenoh thread
+            key = str(sample.key_expr)
+            rec.write("events" if key == self.keys.events else "robot/measured",
+                      sample.payload.to_bytes())
+
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
         info = self._parse(CameraInfo, sample)
         if info is None or cam is None:
             return
+        raw = sample.payload.to_bytes()
 
         def job() -> None:
+            if self.recorder is not None:
+                self.recorder.write_camera_info(cam, raw)
             corrector = self.twin.corrector
             reason = corrector.set_calibration(cam, info) if corrector is not None else None
             if reason:
@@ -285,7 +299,8 @@ class TwinServer:
     def _on_record(self, query: zenoh.Query) -> None:
         def apply(req: RecordRequest) -> dict:
             if req.action == "start":
-                return self.start_recording(req.path or None, req.note, req.with_frames)
+                return self.start_recording(req.path or None, req.note,
+                                            req.with_frames or self.record_frames)
             if req.action == "stop":
                 return self.stop_recording(req.success, req.note)
             return self.recorder.status() if self.recorder else {"recording": False}
@@ -301,7 +316,8 @@ class TwinServer:
         recording is touched. Runs in the tick thread.
         """
         try:
-            target = resolve_record_path(self.record_dir, path, new_recording_path)
+            target = resolve_record_path(  # unnamed: <scene>-<date>-<time>.mcap
+                self.record_dir, path, lambda d: new_recording_path(d, self.twin.scene.name))
         except (RecordPathError, RecordingError, OSError) as e:
             raise CommandError(f"ctl/record: cannot start: {e}") from None
         if self.recorder is not None:

@@ -113,9 +113,10 @@ class TwinLink:
         return self.pool.submit(request, self.session, key, msg, self.query_timeout)
 
     def record(self, action: str, success: bool | None = None, note: str = "",
-               path: str = "") -> Future:
+               path: str = "", with_frames: bool = False) -> Future:
         """Ask the twin's ``ctl/record`` to start or stop a recording."""
-        return self.query(self.keys.ctl_record, RecordRequest(action, path, note, success))
+        return self.query(self.keys.ctl_record,
+                          RecordRequest(action, path, note, success, with_frames))
 
     def reset_block(self, body: str, pose: np.ndarray, q: np.ndarray | None = None) -> dict:
         """Teleport ``body`` to (x, y, yaw) (and the robot to ``q``); waits for the answer."""
@@ -158,11 +159,13 @@ class LoopStats:
 
 def run_teleop(link: TwinLink, source, driver: TipDriver, controller: TeleopController,
                rate: float = 30.0, m: int = 4, duration: float | None = None,
-               out: Callable[[str], None] = print, record_dir: str = "") -> LoopStats:
+               out: Callable[[str], None] = print, record_dir: str = "",
+               record_frames: bool = False) -> LoopStats:
     """Operator loop: poll ``source`` (anything with ``poll() -> Command``), send commands.
 
     Actions: ``record`` starts a recording on the twin (in ``record_dir`` on the
-    twin's machine, or the twin's default folder), ``stop`` ends it as a success,
+    twin's machine, or the twin's default folder; with the cameras' frames if
+    ``record_frames``), ``stop`` ends it as a success,
     ``discard`` ends it marked failed (success false, note "discarded"). Ends on
     the ``quit`` action or after ``duration`` s.
     """
@@ -184,8 +187,8 @@ def run_teleop(link: TwinLink, source, driver: TipDriver, controller: TeleopCont
         for a in cmd.actions:
             if a == "record" and not recording:
                 recording = True
-                _report("recording start", link.record("start", note="teleop", path=record_dir),
-                        out)
+                _report("recording start", link.record("start", note="teleop", path=record_dir,
+                                                          with_frames=record_frames), out)
             elif a == "stop" and recording:
                 recording = False
                 _report("recording stop (success)", link.record("stop", success=True), out)

@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--record-dir", default="", help="a sub-folder of the twin's record folder "
                    "for the recordings (default: that folder itself; see twind --record-dir)")
+    p.add_argument("--record-frames", action="store_true",
+                   help="recordings this client starts also hold the cameras' frames")
     g = p.add_argument_group("scripted expert")
     g.add_argument("--expert", action="store_true", help="let the scripted PushT expert push")
     g.add_argument("--start", default=None, metavar="X,Y,YAW_DEG",
@@ -60,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--timeout", type=float, default=60.0, help="expert: give up after this "
                    "many seconds of twin time")
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    g.add_argument("--record", action="store_true",
+                   help="expert: record the run on the twin (in --record-dir), ended with "
+                   "success true or false as the run ends")
     g.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -97,12 +102,27 @@ def cmd_expert(args, scene, link) -> int:
             print(f"realissim-teleop: reset refused: {ans.get('reason')}", file=sys.stderr)
             return 2
         after = int(ans.get("seq", -1))
+    if args.record:  # started after the reset: the recording begins at the start pose
+        ans = link.record("start", note="expert", path=args.record_dir,
+                          with_frames=args.record_frames).result(link.query_timeout + 1)
+        if not ans.get("ok"):
+            print(f"realissim-teleop: recording refused: {ans.get('reason')}", file=sys.stderr)
+            return 2
+        print(f"expert: recording to {ans.get('path')}")
+    r = None
     try:
         r = run_expert(link, expert, TipDriver(expert.ik), args.rate, args.waypoints,
                        args.timeout, after_seq=after)
     except KeyError as e:  # the twin runs another scene than the --scene recording
         print(f"realissim-teleop: {e.args[0]}", file=sys.stderr)
         return 2
+    finally:
+        if args.record:  # an interrupted run is kept, marked as no success
+            ok = r is not None and r.success
+            ans = link.record("stop", success=ok, note="expert" if r is not None else
+                              "expert interrupted").result(link.query_timeout + 1)
+            print(f"expert: recording stopped (success={ok}): "
+                  f"{ans.get('path', ans.get('reason'))}")
     print(f"expert: {'success' if r.success else 'no success'} after {r.seconds:.1f} s, "
           f"error {1e3 * r.pos_err:.1f} mm / {r.yaw_err_deg:.1f} deg, {r.pushes} pushes")
     _write_json(args.json, {"success": r.success, "seconds": r.seconds, "pos_err": r.pos_err,
@@ -136,7 +156,7 @@ def cmd_teleop(args, scene, link) -> int:
                                               else f"{args.device} input"))
     try:
         run_teleop(link, dev, TipDriver(ik), ctl, args.rate, args.waypoints, args.duration, out,
-                   args.record_dir)
+                   args.record_dir, args.record_frames)
     finally:
         dev.close()
     return 0
