@@ -270,14 +270,13 @@ def _transform(tfs: Any, wall_ns: int, child: str, pos: Any, quat_wxyz: Any) -> 
     t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = x, y, z, w
 
 
-def to_records(topic: str, payload: bytes, sim_ns: int, wall_ns: int
+def to_records(topic: str, payload: bytes, sim_t: float, wall_ns: int
                ) -> list[tuple[str, str, bytes]]:
-    """(topic, schema, protobuf bytes) records for one wire message; the first is the main one.
+    """(topic, schema, protobuf bytes) records for one wire message, companions first.
 
-    ``payload`` is the msgpack wire message; ``sim_ns`` the twin's sim time it is logged at.
-    A payload that is not msgpack is kept whole in ``wire`` of a ``realissim.Message``.
+    ``payload`` is the msgpack wire message; ``sim_t`` the twin's sim time (s) it is
+    logged at. A payload that is not msgpack is kept whole in a ``realissim.Message``.
     """
-    sim_t = sim_ns * 1e-9
     try:
         d = decode(payload)
     except DecodeError:

@@ -106,10 +106,11 @@ def new_recording_path(folder: str | Path, prefix: str = "demo") -> Path:
     raise RecordingError(f"{folder}: no free recording name for {prefix}-{stamp}")
 
 
-def _ns(t: float) -> int:
+def _sim_time(t: float) -> float:
+    """A log time as the recorder stores it: finite (else RecordingError), never negative."""
     if not math.isfinite(t):
         raise RecordingError(f"log time {t!r} is not finite")
-    return max(0, int(round(t * 1e9)))
+    return max(0.0, float(t))
 
 
 def _payload(msg: Message | Mapping | bytes | bytearray | memoryview, what: str) -> bytes:
@@ -218,13 +219,12 @@ class Recorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._chan_seq: dict[int, int] = {}
-        t0 = _ns(self._start_time)
         for topic, payload in static:
-            self._add(topic, payload, t0, time.time_ns())
+            self._add(topic, payload, _sim_time(self._start_time), time.time_ns())
         self._writer.flush()  # the scene must survive even a crash in the first tick
 
         self._cond = threading.Condition()
-        self._queue: deque[tuple[str, bytes, int, int]] = deque()
+        self._queue: deque[tuple[str, bytes, float, int]] = deque()
         self._queued_bytes = 0
         self._closing = False
         self._closed = False
@@ -243,7 +243,7 @@ class Recorder:
 
     # ------------------------------------------------------------ producer side
     def _enqueue(self, topic: str, payload: bytes, log_time: float) -> bool:
-        ns = _ns(log_time)
+        sim_t = _sim_time(log_time)  # a bad time fails here, not in the writer thread
         with self._cond:
             if self._closing or self._error is not None:
                 self._dropped += 1
@@ -252,7 +252,7 @@ class Recorder:
                     or self._queued_bytes + len(payload) > self._max_bytes):
                 self._dropped += 1
                 return False
-            self._queue.append((topic, payload, ns, time.time_ns()))
+            self._queue.append((topic, payload, sim_t, time.time_ns()))
             self._queued_bytes += len(payload)
             self._counts[topic] = self._counts.get(topic, 0) + 1
             # The writer polls every _POLL_S; waking it per message would cost the tick a
@@ -349,7 +349,7 @@ class Recorder:
                "duration": st["duration"], "start_pose": self._start_pose()}
         if self._error is None:
             try:
-                self._add(TOPIC_META_END, _payload(end, TOPIC_META_END), _ns(self._last_time),
+                self._add(TOPIC_META_END, _payload(end, TOPIC_META_END), self._last_time,
                           time.time_ns())
                 self._writer.add_metadata(METADATA_NAME, _metadata_strings({**self._start, **end}))
                 self._writer.finish()
@@ -387,8 +387,8 @@ class Recorder:
         except (DecodeError, KeyError, TypeError, IndexError):
             return None  # a raw payload we were handed is not a State: no start pose
 
-    def _add(self, topic: str, payload: bytes, sim_ns: int, wall_ns: int) -> None:
-        for rtopic, schema, data in mcap_proto.to_records(topic, payload, sim_ns, wall_ns):
+    def _add(self, topic: str, payload: bytes, sim_t: float, wall_ns: int) -> None:
+        for rtopic, schema, data in mcap_proto.to_records(topic, payload, sim_t, wall_ns):
             # a topic may change schema (a camera switching rgb8 -> jpeg): one channel each
             ch = self._channels.get((rtopic, schema))
             if ch is None:
