@@ -362,3 +362,72 @@ def test_recordings_from_before_the_scene_description_still_load(tmp_path, scene
     _write_legacy(bad, scene, broken, states)
     with pytest.raises(RecordingError, match="broken.mcap.*scene/static.*robot"):
         load_recording(bad)
+
+
+def _write_format1(path: Path, scene, states: list[State], frames: list) -> None:
+    """A file as the recorder wrote it before issue 13: msgpack channels, log time = sim time."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="realissim", library="realissim/old")
+        ch: dict[str, int] = {}
+
+        def put(topic: str, payload: bytes, t: float) -> None:
+            if topic not in ch:
+                sid = w.register_schema(f"realissim.{topic}", "", b"")
+                ch[topic] = w.register_channel(topic, "msgpack", sid)
+            w.add_message(ch[topic], int(round(t * 1e9)), payload, time.time_ns())
+
+        put("meta/start", encode({"v": 1, "scene_name": scene.name}), 0.0)
+        put("scene/description", describe_scene(scene).encode(), 0.0)
+        for i, s in enumerate(states):
+            put("state", s.encode(), s.sim_time)
+            put("sync", synth_sync(scene, i).encode(), s.sim_time)
+            if i % 4 == 0:
+                fr = frames[i // 4]
+                put("camera/front/rgb", fr.encode(), s.sim_time)
+        put("meta/end", encode({"v": 1, "success": True, "note": "old"}), states[-1].sim_time)
+        w.finish()
+
+
+def test_format1_and_format2_files_load_the_same(tmp_path, scene):
+    """Old msgpack files still load, into the same arrays and frames a new file gives."""
+    states = [synth_state(scene, i) for i in range(40)]
+    frames = [synth_frame("front", 48, 27, k) for k in range(10)]
+    old = tmp_path / "old.mcap"
+    _write_format1(old, scene, states, frames)
+    new = tmp_path / "new.mcap"
+    with Recorder(new, scene) as rec:
+        for i, s in enumerate(states):
+            assert rec.write_state(s) and rec.write_sync(synth_sync(scene, i))
+            if i % 4 == 0:
+                assert rec.write_frame("front", frames[i // 4])
+    a, b = load_recording(old), load_recording(new)
+    assert a.complete and b.complete and len(a) == len(b) == 40
+    for name in ("t", "seq", "q", "qd", "q_des", "body_pos", "body_quat", "ee_pos", "traj_id",
+                 "traj_progress", "traj_done", "mode"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    # format 1 held log times in whole ns; format 2 keeps the sim time as it was
+    assert np.allclose(a.sync.t, b.sync.t, rtol=0, atol=1e-9)
+    assert np.array_equal(a.sync.seq, b.sync.seq)
+    assert np.allclose(a.frames["front"].t, b.frames["front"].t, rtol=0, atol=1e-9)
+    for k in range(10):
+        assert a.frames["front"][k] == b.frames["front"][k] == frames[k]
+    # the new file's log times are the wall clock; the old one's were sim time
+    assert min(m.log_time for m in iter_messages(new)) > 1.7e18
+    assert max(m.log_time for m in iter_messages(old)) < 1e10
+
+
+def test_a_foreign_encoding_is_refused_by_name(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "json.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("Thing", "jsonschema", b"{}")
+        w.add_message(w.register_channel("state", "json", sid), 1, b"{}", 1)
+        w.finish()
+    with pytest.raises(RecordingError, match=r"json\.mcap.*'state'.*'json'.*protobuf.*msgpack"):
+        load_recording(path)

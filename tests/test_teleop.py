@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
 from realissim.clients.teleop.client import TwinLink, run_teleop
 from realissim.clients.teleop.inputs import (
@@ -36,6 +35,7 @@ from realissim.protocol import request
 from realissim.protocol.codec import decode
 from realissim.protocol.limits import DQ_MAX, JOINT_NAMES, Q_MAX, Q_MIN
 from realissim.protocol.messages import BodyPose, ResetRequest, State
+from realissim.protocol.recording import iter_messages
 from realissim.twind.describe import describe_scene
 from realissim.twind.physics.model import build_model
 from realissim.twind.scene import load_scene
@@ -375,10 +375,9 @@ def test_recording_keys_record_on_the_twin(ik, tmp_path):
     files = sorted(tmp_path.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
     assert len(files) == 2, files
     ends = []
-    for f in files:
-        with open(f, "rb") as fh:
-            for _s, _c, msg in make_reader(fh).iter_messages(topics=["meta/end"]):
-                ends.append(decode(msg.data))
+    for f in files:  # the wire payloads through the protocol's reader (protobuf in the file)
+        for msg in iter_messages(f, topics=["meta/end"]):
+            ends.append(decode(msg.data))
     assert [(e["success"], e["note"]) for e in ends] == [(True, ""), (False, "discarded")]
     assert all(e["states"] > 20 for e in ends)  # ~1 s and ~0.8 s of 60 Hz states
 
@@ -437,3 +436,31 @@ def test_cli_rejects_bad_arguments(capsys):
     assert teleop_main(["--scene", "missing.mcap"]) == 2
     assert "no such recording" in capsys.readouterr().err
     assert teleop_main(["--waypoints", "0"]) == 2
+
+
+def test_expert_record_marks_the_run(tmp_path):
+    """``realissim-teleop --expert --record``: the twin records the run in the named
+    sub-folder and the file ends with success false when the expert gives up (exit 1)."""
+    from realissim.protocol.recording import load_recording
+
+    from .conftest import Daemon
+
+    d = Daemon("--record-dir", str(tmp_path))
+    s = d.client()
+    try:
+        d.wait_ready(s)
+        proc = subprocess.run(
+            [sys.executable, "-m", "realissim.clients.teleop.main", "--connect", d.endpoint,
+             "--twin", d.twin, "--expert", "--timeout", "1.5", "--record", "--record-frames",
+             "--record-dir", "expert"], capture_output=True, text=True, timeout=300)
+    finally:
+        s.close()
+        d.stop()
+    assert proc.returncode == 1, proc.stdout + proc.stderr  # 1.5 s: no success
+    assert "recording stopped (success=False)" in proc.stdout, proc.stdout
+    files = list((tmp_path / "expert").glob("pusht-*.mcap"))
+    assert len(files) == 1, files
+    rec = load_recording(files[0])
+    assert rec.complete and rec.success is False and rec.metadata["note"] == "expert"
+    assert rec.metadata["operator_note"] == "expert" and len(rec) > 60
+    assert len(rec.commands) > 10  # the expert's trajectories are in it
