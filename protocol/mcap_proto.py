@@ -25,11 +25,11 @@ import json
 import math
 from typing import Any
 
+import msgpack
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 from google.protobuf.message import DecodeError as ProtoDecodeError
 
-from .codec import DecodeError, decode
 from .poses import matrix_to_quat
 
 ENCODING = "protobuf"
@@ -204,15 +204,41 @@ def _wall_ns(t: Any, default: int) -> int:
     return int(round(t * 1e9)) if math.isfinite(t) and t > 0 else default
 
 
+def _unpack(payload: bytes) -> Any:
+    """msgpack without the codec's array hook: arrays stay ``{__nd__, ...}`` maps until
+    :func:`_arr` needs one (the hook's checks were done when the twin encoded them, and
+    skipping them halves the writer thread's time per state)."""
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:  # msgpack raises several unrelated exception types
+        return None
+
+
+def _arr(v: Any) -> np.ndarray | None:
+    """An encoded array map (or a list) as float64, None if it is neither."""
+    if isinstance(v, dict) and v.get("__nd__") is True:
+        try:
+            return np.frombuffer(v["data"], np.dtype(v["dtype"])).reshape(v["shape"]).astype(
+                np.float64, copy=False)
+        except (KeyError, TypeError, ValueError):
+            return None
+    if isinstance(v, list | tuple):
+        try:
+            return np.asarray(v, np.float64)
+        except (TypeError, ValueError):
+            return None
+    return None
+
+
 def _floats(v: Any) -> list[float]:
-    return np.asarray(v, np.float64).ravel().tolist() if v is not None else []
+    a = _arr(v)
+    return a.ravel().tolist() if a is not None else []
 
 
 def _jsonable(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
+    if isinstance(v, dict) and v.get("__nd__") is True:
+        a = _arr(v)
+        return a.tolist() if a is not None else None
     if isinstance(v, dict):
         return {str(k): _jsonable(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
@@ -265,9 +291,9 @@ def _is_info_topic(topic: str) -> bool:
 def _transform(tfs: Any, wall_ns: int, child: str, pos: Any, quat_wxyz: Any) -> None:
     t = tfs.transforms.add(parent_frame_id=WORLD_FRAME, child_frame_id=child)
     _stamp(t.timestamp, wall_ns)
-    t.translation.x, t.translation.y, t.translation.z = (float(x) for x in pos)
-    w, x, y, z = (float(c) for c in quat_wxyz)
-    t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = x, y, z, w
+    t.translation.x, t.translation.y, t.translation.z = pos
+    w, t.rotation.x, t.rotation.y, t.rotation.z = quat_wxyz
+    t.rotation.w = w
 
 
 def to_records(topic: str, payload: bytes, sim_t: float, wall_ns: int
@@ -277,10 +303,7 @@ def to_records(topic: str, payload: bytes, sim_t: float, wall_ns: int
     ``payload`` is the msgpack wire message; ``sim_t`` the twin's sim time (s) it is
     logged at. A payload that is not msgpack is kept whole in a ``realissim.Message``.
     """
-    try:
-        d = decode(payload)
-    except DecodeError:
-        d = None
+    d = _unpack(payload)
     if not isinstance(d, dict):
         msg = message_class("realissim.Message")(sim_time=sim_t, wire=payload)
         _stamp(msg.timestamp, wall_ns)
@@ -309,16 +332,18 @@ def to_records(topic: str, payload: bytes, sim_t: float, wall_ns: int
         msg.traj_done = bool(tr.get("done", True))
         tfs = message_class("foxglove.FrameTransforms")()
         ts_ns = _wall_ns(d.get("wall_time"), wall_ns)
-        pos = np.asarray(b.get("pos", np.zeros((0, 3))), np.float64).reshape(-1, 3)
-        quat = np.asarray(b.get("quat", np.zeros((0, 4))), np.float64).reshape(-1, 4)
-        for i, n in enumerate(names[:len(pos)]):
-            _transform(tfs, ts_ns, n, pos[i], quat[i])
-        if d.get("ee_pos") is not None:
-            _transform(tfs, ts_ns, "ee", np.asarray(d["ee_pos"], np.float64), (1, 0, 0, 0))
+        pos, quat = _arr(b.get("pos")), _arr(b.get("quat"))
+        if pos is not None and quat is not None and pos.size == 3 * len(names) == \
+                3 * quat.size // 4:
+            for n, p, q in zip(names, pos.reshape(-1, 3).tolist(), quat.reshape(-1, 4).tolist()):
+                _transform(tfs, ts_ns, n, p, q)
+        ee = _arr(d.get("ee_pos"))
+        if ee is not None and ee.size == 3:
+            _transform(tfs, ts_ns, "ee", ee.tolist(), (1.0, 0.0, 0.0, 0.0))
         out_extra.append((TF_TOPIC, "foxglove.FrameTransforms", tfs.SerializeToString()))
     elif schema == "realissim.Trajectory":
-        w = d.get("waypoints")
-        msg.waypoints = int(np.asarray(w).shape[0]) if w is not None else 0
+        w = _arr(d.get("waypoints"))
+        msg.waypoints = int(w.shape[0]) if w is not None and w.ndim == 2 else 0
         _fill(msg, d, ("id", "horizon", "state_seq"))
     elif schema == "realissim.RobotMeasured":
         _fill(msg, d, ("seq", "status", "tracking_error"))
@@ -373,7 +398,10 @@ def _info_records(topic: str, payload: bytes, d: dict, sim_t: float, wall_ns: in
     cam = topic.split("/")[1]
     meta = message_class("realissim.Message")(sim_time=sim_t, wire=payload)
     _stamp(meta.timestamp, wall_ns)
-    K = np.asarray(d["K"], np.float64).reshape(3, 3)
+    K = _arr(d["K"])
+    if K is None or K.size != 9:
+        return [(topic, "realissim.Message", meta.SerializeToString())]
+    K = K.reshape(3, 3)
     cal = message_class("foxglove.CameraCalibration")(
         frame_id=cam, width=int(d.get("width", 0)), height=int(d.get("height", 0)),
         distortion_model="plumb_bob")
@@ -384,10 +412,10 @@ def _info_records(topic: str, payload: bytes, d: dict, sim_t: float, wall_ns: in
     cal.P.extend(np.column_stack([K, np.zeros(3)]).ravel().tolist())
     out = [(companion_topic(topic), "realissim.Message", meta.SerializeToString()),
            (topic, "foxglove.CameraCalibration", cal.SerializeToString())]
-    T = d.get("T_world_cam")
-    if T is not None:
-        T = np.asarray(T, np.float64).reshape(4, 4)
+    T = _arr(d.get("T_world_cam"))
+    if T is not None and T.size == 16:
+        T = T.reshape(4, 4)
         tfs = message_class("foxglove.FrameTransforms")()
-        _transform(tfs, wall_ns, cam, T[:3, 3], matrix_to_quat(T[:3, :3]))
+        _transform(tfs, wall_ns, cam, T[:3, 3].tolist(), matrix_to_quat(T[:3, :3]).tolist())
         out.append((TF_TOPIC, "foxglove.FrameTransforms", tfs.SerializeToString()))
     return out

@@ -219,7 +219,8 @@ def test_record_frames_from_the_cli_other_tools_decode(tmp_path):
             s.put(d.keys.camera_rgb("front"), payload)
             sent.append(payload)
             time.sleep(0.05)
-        time.sleep(0.5)
+        last = states.wait_for(lambda m: True, timeout=60) and states.latest().seq
+        states.wait_for(lambda m: m.seq >= last + 20, timeout=60)  # all of it handled
         states.close()
     finally:
         s.close()
@@ -229,7 +230,7 @@ def test_record_frames_from_the_cli_other_tools_decode(tmp_path):
     assert re.fullmatch(r"pusht-\d{8}-\d{6}\.mcap", files[0].name), files[0].name
 
     rec = load_recording(files[0])
-    assert rec.complete and len(rec) > 10
+    assert rec.complete and len(rec) >= 20
     front = rec.frames["front"]  # what the README shows
     assert [front[i].encode() for i in range(len(front))] == sent  # byte for byte, in order
     assert np.array_equal(front.image(3), CameraFrame.decode(sent[3]).image())
