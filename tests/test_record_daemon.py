@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from realissim.protocol import request
+from realissim.protocol.keys import Keys
 from realissim.protocol.messages import RecordRequest, State, Trajectory
 from realissim.protocol.recording import load_recording
 from realissim.twind.scene import load_scene
@@ -271,3 +272,61 @@ def test_record_frames_from_the_cli_other_tools_decode(tmp_path):
     assert rr["state_sim_time"] == rec.t.tolist()
     assert len(rr["image_formats"]) == len(sent)
     assert rr["pinhole"] == [w, h]
+
+
+def test_a_record_frames_file_replays_through_realissim_camera(tmp_path):
+    """The Checks line of issue 13: ``twind --record-frames`` then ``realissim-camera replay``
+    republishes the recorded frames byte for byte (it used to find no frames at all)."""
+    import os
+    import subprocess
+    import sys
+
+    from realissim.protocol.messages import CameraFrame
+    from realissim.protocol.session import open_session
+    from realissim.twind.scene import with_real_cameras
+
+    from .conftest import free_port
+
+    w, h = 32, 24
+    scene_path = tmp_path / "small.yaml"
+    scene_path.write_text(with_real_cameras(SCENE.source, w, h))
+    d = Daemon("--record", str(tmp_path / "rec"), "--record-frames", scene=str(scene_path))
+    s = d.client()
+    sent = []
+    try:
+        d.wait_ready(s)
+        for k in range(8):
+            img = np.full((h, w, 3), 10 * k, np.uint8)
+            sent.append(CameraFrame.from_image(img, k, time.time()).encode())
+            s.put(d.keys.camera_rgb("left"), sent[-1])
+            time.sleep(0.05)
+        states = Collector(s, d.keys.state, State.decode)
+        last = states.wait_for(lambda m: True, timeout=60).seq
+        states.wait_for(lambda m: m.seq >= last + 10, timeout=60)
+        states.close()
+    finally:
+        s.close()
+        assert d.stop() == 0
+    (path,) = (tmp_path / "rec").glob("*.mcap")
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session("router", listen=[endpoint])
+    client = open_session("client", connect=[endpoint])
+    got: list[bytes] = []
+    sub = client.declare_subscriber(Keys("replayed").camera_rgb("left"),
+                                    lambda smp: got.append(smp.payload.to_bytes()))
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "realissim.clients.camera.main", "replay", "--recording",
+             str(path), "--twin", "replayed", "--connect", endpoint, "--wait-subscriber", "20",
+             "--speed", "0"], capture_output=True, text=True, timeout=120,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        assert out.returncode == 0, out.stdout + out.stderr
+        end = time.monotonic() + 5
+        while len(got) < len(sent) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert got == sent
+    finally:
+        sub.undeclare()
+        client.close()
+        router.close()
