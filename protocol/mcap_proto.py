@@ -304,10 +304,18 @@ def to_records(topic: str, payload: bytes, sim_t: float, wall_ns: int
     logged at. A payload that is not msgpack is kept whole in a ``realissim.Message``.
     """
     d = _unpack(payload)
-    if not isinstance(d, dict):
-        msg = message_class("realissim.Message")(sim_time=sim_t, wire=payload)
-        _stamp(msg.timestamp, wall_ns)
-        return [(topic, "realissim.Message", msg.SerializeToString())]
+    if isinstance(d, dict):
+        try:
+            return _typed_records(topic, payload, d, sim_t, wall_ns)
+        except (TypeError, ValueError, AttributeError, KeyError, OverflowError):
+            pass  # a field of an odd type: keep the message, without the typed view
+    msg = message_class("realissim.Message")(sim_time=sim_t, wire=payload)
+    _stamp(msg.timestamp, wall_ns)
+    return [(topic, "realissim.Message", msg.SerializeToString())]
+
+
+def _typed_records(topic: str, payload: bytes, d: dict, sim_t: float, wall_ns: int
+                   ) -> list[tuple[str, str, bytes]]:
     if _is_image_topic(topic) and isinstance(d.get("data"), bytes | bytearray):
         return _image_records(topic, d, sim_t, wall_ns)
     if _is_info_topic(topic) and "K" in d:

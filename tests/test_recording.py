@@ -431,3 +431,17 @@ def test_a_foreign_encoding_is_refused_by_name(tmp_path):
         w.finish()
     with pytest.raises(RecordingError, match=r"json\.mcap.*'state'.*'json'.*protobuf.*msgpack"):
         load_recording(path)
+
+
+def test_an_odd_payload_costs_one_message_not_the_recording(tmp_path, scene):
+    """The writer thread turns payloads into protobuf: a state whose fields have odd types is
+    kept (as its wire bytes) and the states after it are still recorded."""
+    path = tmp_path / "odd.mcap"
+    with Recorder(path, scene) as rec:
+        assert rec.write_state(encode({"v": 1, "sim_time": 0.5, "seq": "x", "bodies": 3}), 0.5)
+        good = synth_state(scene, 40)
+        assert rec.write_state(good)
+    st = rec.close()
+    assert st["error"] is None
+    r = load_recording(path)
+    assert r.complete and r.invalid == 1 and r.seq.tolist() == [40]
