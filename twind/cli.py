@@ -202,8 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "ctl/record starts new ones there)")
     s.add_argument("--record-frames", action="store_true",
                    help="every recording (--record, ctl/record) also holds the real cameras' "
-                   "frames and infos (realissim-camera replay needs them; files grow ~60 MB/min "
-                   "for 3 cameras of 480x270 at 30 Hz)")
+                   "frames (realissim-camera replay needs them; 3 cameras of 480x270 rgb8 at "
+                   "30 Hz add ~35 MB/s before compression)")
     s.add_argument("--record-dir", metavar="DIR", default="recordings",
                    help="the only folder ctl/record may write into (default ./recordings; "
                    "--record sets it too)")
