@@ -231,6 +231,12 @@ def _arr(v: Any) -> np.ndarray | None:
 
 
 def _floats(v: Any) -> list[float]:
+    """An encoded array map (or a list) as a flat list of floats; [] if it is neither."""
+    if isinstance(v, dict) and v.get("__nd__") is True:
+        try:  # the wire's arrays are <f8 already: no reshape, no copy before tolist
+            return np.frombuffer(v["data"], v["dtype"]).tolist()
+        except (KeyError, TypeError, ValueError):
+            return []
     a = _arr(v)
     return a.ravel().tolist() if a is not None else []
 
@@ -256,6 +262,12 @@ def _fill(msg: Any, d: dict, names: tuple[str, ...]) -> None:
                 setattr(msg, n, v)
             except (TypeError, ValueError):
                 pass  # out of the field's range (a negative seq): the wire copy still has it
+
+
+# schemas whose typed fields are the wire map's own scalars, by the same names
+_PLAIN = {name: tuple(f[0] for f in _REALISSIM[name.split(".")[1]]
+                      if f[0] not in ("timestamp", "sim_time", "wire"))
+          for name in ("realissim.Sync", "realissim.Event", "realissim.SceneDescription")}
 
 
 def realissim_schema(topic: str) -> str:
@@ -329,25 +341,26 @@ def _typed_records(topic: str, payload: bytes, d: dict, sim_t: float, wall_ns: i
         tr = d.get("traj") or {}
         msg.seq, msg.mode = int(d.get("seq", 0)), str(d.get("mode", ""))
         msg.wall_time = float(d.get("wall_time", 0.0))
-        for n in ("q", "qd", "q_des", "ee_pos"):
-            getattr(msg, n).extend(_floats(d.get(n)))
+        ee = _floats(d.get("ee_pos"))
+        msg.q.extend(_floats(d.get("q")))
+        msg.qd.extend(_floats(d.get("qd")))
+        msg.q_des.extend(_floats(d.get("q_des")))
+        msg.ee_pos.extend(ee)
         names = [str(n) for n in b.get("names", [])]
+        pos, quat = _floats(b.get("pos")), _floats(b.get("quat"))
         msg.body_names.extend(names)
-        msg.body_pos.extend(_floats(b.get("pos")))
-        msg.body_quat_wxyz.extend(_floats(b.get("quat")))
+        msg.body_pos.extend(pos)
+        msg.body_quat_wxyz.extend(quat)
         msg.traj_id = str(tr.get("id", ""))
         msg.traj_progress = float(tr.get("progress", 0.0))
         msg.traj_done = bool(tr.get("done", True))
         tfs = message_class("foxglove.FrameTransforms")()
         ts_ns = _wall_ns(d.get("wall_time"), wall_ns)
-        pos, quat = _arr(b.get("pos")), _arr(b.get("quat"))
-        if pos is not None and quat is not None and pos.size == 3 * len(names) == \
-                3 * quat.size // 4:
-            for n, p, q in zip(names, pos.reshape(-1, 3).tolist(), quat.reshape(-1, 4).tolist()):
-                _transform(tfs, ts_ns, n, p, q)
-        ee = _arr(d.get("ee_pos"))
-        if ee is not None and ee.size == 3:
-            _transform(tfs, ts_ns, "ee", ee.tolist(), (1.0, 0.0, 0.0, 0.0))
+        if len(pos) == 3 * len(names) and len(quat) == 4 * len(names):
+            for i, n in enumerate(names):
+                _transform(tfs, ts_ns, n, pos[3 * i:3 * i + 3], quat[4 * i:4 * i + 4])
+        if len(ee) == 3:
+            _transform(tfs, ts_ns, "ee", ee, (1.0, 0.0, 0.0, 0.0))
         out_extra.append((TF_TOPIC, "foxglove.FrameTransforms", tfs.SerializeToString()))
     elif schema == "realissim.Trajectory":
         w = _arr(d.get("waypoints"))
@@ -359,9 +372,8 @@ def _typed_records(topic: str, payload: bytes, d: dict, sim_t: float, wall_ns: i
         msg.dq.extend(_floats(d.get("dq")))
     elif schema == "realissim.Meta":
         msg.json = json.dumps(_jsonable({k: v for k, v in d.items() if k != "v"}))
-    elif schema in ("realissim.Sync", "realissim.Event", "realissim.SceneDescription"):
-        _fill(msg, d, tuple(f.name for f in msg.DESCRIPTOR.fields
-                            if f.name not in ("timestamp", "sim_time", "wire")))
+    elif schema in _PLAIN:
+        _fill(msg, d, _PLAIN[schema])
     return [(topic, schema, msg.SerializeToString()), *out_extra]
 
 
