@@ -318,6 +318,7 @@ class LabNode:
             next_idle_state = time.monotonic() + IDLE_STATE_PERIOD_S
             last_target: float | None = None
             next_frame = 0.0  # twin time of the next capture
+            grid_resume: float | None = None  # after the frame at an anchor: back on the grid
             next_truth = w.nstep + truth_every
             while not stop.is_set() and time.monotonic() < deadline:
                 with self._wake:
@@ -338,10 +339,14 @@ class LabNode:
                         self.event("warning", f"twin time went back to {target:.3f} s: "
                                    "lockstep clock re-anchored", "warning")
                     self._offset = target - w.time
-                    # capture at the anchor itself: the twin waits for a frame no older than
-                    # its lag, and the next point of a grid fixed at 0 can lie a whole frame
-                    # period ahead of the time it is holding at (one lockstep timeout each)
+                    # capture at the anchor itself, then go on on the grid fixed at 0: the
+                    # twin waits for a frame no older than its lag, and the next grid point
+                    # can lie a whole frame period ahead of the time it is holding at (it
+                    # cost a 5 s lockstep timeout each time the lab joined off the grid)
                     next_frame = target
+                    grid_resume = math.ceil((target - 1e-9) / frame_period) * frame_period
+                    if grid_resume <= target + 1e-9:
+                        grid_resume += frame_period  # on the grid: the anchor frame is on it
                 last_target = target
                 goal = math.floor((target - self._offset) / dt + 1e-6)
                 while True:
@@ -353,7 +358,10 @@ class LabNode:
                             sim_t, qpos = w.snapshot()
                             cams.capture(_Snapshot(sim_t + self._offset, time.time(), qpos),
                                          sim_t + self._offset + lat)
-                        next_frame += frame_period
+                        if grid_resume is not None:
+                            next_frame, grid_resume = grid_resume, None
+                        else:
+                            next_frame += frame_period
                         continue
                     if w.nstep >= goal:
                         break
