@@ -119,10 +119,13 @@ def cmd_expert(args, scene, link) -> int:
     finally:
         if args.record:  # an interrupted run is kept, marked as no success
             ok = r is not None and r.success
-            ans = link.record("stop", success=ok, note="expert" if r is not None else
-                              "expert interrupted").result(link.query_timeout + 1)
-            print(f"expert: recording stopped (success={ok}): "
-                  f"{ans.get('path', ans.get('reason'))}")
+            try:
+                ans = link.record("stop", success=ok, note="expert" if r is not None else
+                                  "expert interrupted").result(link.query_timeout + 1)
+                print(f"expert: recording stopped (success={ok}): "
+                      f"{ans.get('path', ans.get('reason'))}")
+            except Exception as e:  # the twin went away: its own shutdown closes the file
+                print(f"realissim-teleop: recording stop failed ({e})", file=sys.stderr)
     print(f"expert: {'success' if r.success else 'no success'} after {r.seconds:.1f} s, "
           f"error {1e3 * r.pos_err:.1f} mm / {r.yaw_err_deg:.1f} deg, {r.pushes} pushes")
     _write_json(args.json, {"success": r.success, "seconds": r.seconds, "pos_err": r.pos_err,
