@@ -87,6 +87,7 @@ class TwinServer:
         self.pacing: Lockstep | FreeRun = lockstep or FreeRun()
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
+        self._rec_subs: list[Any] = []  # events, robot/measured: declared while recording
         self.record_frames = record_frames  # every recording holds camera frames (--record-frames)
         self._last_state: bytes | None = None
         self.ident = instance_id()
@@ -126,9 +127,6 @@ class TwinServer:
         # seen after it, and a lockstep tick would take it a tick late (not repeatable)
         declare(s.declare_subscriber(f"{k.root}/c$*/**", self._on_input,
                                      allowed_origin=zenoh.Locality.REMOTE))
-        # what a recording holds besides the tick: every process's events, the real robot
-        declare(s.declare_subscriber(k.events, self._on_recorded))
-        declare(s.declare_subscriber(k.robot_measured, self._on_recorded))
         declare(s.declare_queryable(k.scene, self._on_scene))
         declare(s.declare_queryable(k.info, self._on_info))
         declare(s.declare_queryable(k.ctl_reset, self._on_reset))
@@ -332,6 +330,9 @@ class TwinServer:
         except (RecordingError, OSError) as e:
             raise CommandError(f"ctl/record: cannot start: {e}") from None
         self._record_frames = with_frames
+        if not self._rec_subs:  # only while recording: robot/measured comes at ~1 kHz
+            self._rec_subs = [self.session.declare_subscriber(k, self._on_recorded)
+                              for k in (self.keys.events, self.keys.robot_measured)]
         self.event("record", f"recording to {self.recorder.path}", "ctl/record",
                    path=str(self.recorder.path))
         return self.recorder.status()
@@ -342,6 +343,9 @@ class TwinServer:
             raise CommandError("ctl/record: no recording in progress")
         rec, self.recorder = self.recorder, None
         self._record_frames = False
+        for h in self._rec_subs:
+            _undeclare(h)
+        self._rec_subs = []
         summary = rec.close(success=success, note=note)
         self.event("record", f"recording finished: {summary['path']} "
                    f"({summary['states']} states)", "ctl/record", **{
