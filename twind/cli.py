@@ -143,7 +143,7 @@ def cmd_serve(args) -> int:
     session, listen = _open_router(args)
     server = TwinServer(twin, session, Keys(args.twin), rate, backend, args.device,
                         record_dir=args.record or args.record_dir, lockstep=lockstep,
-                        views=views)
+                        views=views, record_frames=args.record_frames)
     try:
         server.open()
     except TwinConflict as e:
@@ -153,7 +153,7 @@ def cmd_serve(args) -> int:
     _install_signals(server.stop)
     try:
         if args.record:
-            server.start_recording()
+            server.start_recording(with_frames=args.record_frames)
         # the server's "twind started" event names scene, rate and backend: only the rest here
         log.info("rs/%s on %s, scene file %s, device %s%s", args.twin, listen or "config",
                  scene.path, args.device,
@@ -248,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", metavar="DIR", default=None,
                    help="record from the start into DIR (one MCAP file per recording; "
                    "ctl/record starts new ones there)")
+    s.add_argument("--record-frames", action="store_true",
+                   help="every recording (--record, ctl/record) also holds the real cameras' "
+                   "frames (realissim-camera replay needs them; 3 cameras of 480x270 rgb8 at "
+                   "30 Hz add ~35 MB/s before compression)")
     s.add_argument("--record-dir", metavar="DIR", default="recordings",
                    help="the only folder ctl/record may write into (default ./recordings; "
                    "--record sets it too)")

@@ -72,7 +72,8 @@ class TwinServer:
 
     def __init__(self, twin: Twin, session: zenoh.Session, keys: Keys, rate: float,
                  backend: str = "mujoco", device: str = "cpu", record_dir: str | None = None,
-                 lockstep: Lockstep | None = None, views: Views | None = None):
+                 lockstep: Lockstep | None = None, views: Views | None = None,
+                 record_frames: bool = False):
         self.twin, self.session, self.keys = twin, session, keys
         self.loop = RateLoop(rate)
         self.backend, self.device = backend, device
@@ -91,6 +92,8 @@ class TwinServer:
                         if views is not None and views.jobs else None)
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
+        self._rec_subs: list[Any] = []  # events, robot/measured: declared while recording
+        self.record_frames = record_frames  # every recording holds camera frames (--record-frames)
         self._last_state: bytes | None = None
         self.ident = instance_id()
 
@@ -209,13 +212,23 @@ class TwinServer:
 
             self.inbox.put(job)
 
+    def _on_recorded(self, sample: zenoh.Sample) -> None:
+        rec = self.recorder
+        if rec is not None:  # the recorder only queues: safe from a Zenoh thread
+            key = str(sample.key_expr)
+            rec.write("events" if key == self.keys.events else "robot/measured",
+                      sample.payload.to_bytes())
+
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
         info = self._parse(CameraInfo, sample)
         if info is None or cam is None:
             return
+        raw = sample.payload.to_bytes()
 
         def job() -> None:
+            if self.recorder is not None:
+                self.recorder.write_camera_info(cam, raw)
             corrector = self.twin.corrector
             reason = corrector.set_calibration(cam, info) if corrector is not None else None
             views = self.renders.views if self.renders is not None else None
@@ -301,7 +314,8 @@ class TwinServer:
     def _on_record(self, query: zenoh.Query) -> None:
         def apply(req: RecordRequest) -> dict:
             if req.action == "start":
-                return self.start_recording(req.path or None, req.note, req.with_frames)
+                return self.start_recording(req.path or None, req.note,
+                                            req.with_frames or self.record_frames)
             if req.action == "stop":
                 return self.stop_recording(req.success, req.note)
             return self.recorder.status() if self.recorder else {"recording": False}
@@ -317,7 +331,8 @@ class TwinServer:
         recording is touched. Runs in the tick thread.
         """
         try:
-            target = resolve_record_path(self.record_dir, path, new_recording_path)
+            target = resolve_record_path(  # unnamed: <scene>-<date>-<time>.mcap
+                self.record_dir, path, lambda d: new_recording_path(d, self.twin.scene.name))
         except (RecordPathError, RecordingError, OSError) as e:
             raise CommandError(f"ctl/record: cannot start: {e}") from None
         if self.recorder is not None:
@@ -332,6 +347,9 @@ class TwinServer:
         except (RecordingError, OSError) as e:
             raise CommandError(f"ctl/record: cannot start: {e}") from None
         self._record_frames = with_frames
+        if not self._rec_subs:  # only while recording: robot/measured comes at ~1 kHz
+            self._rec_subs = [self.session.declare_subscriber(k, self._on_recorded)
+                              for k in (self.keys.events, self.keys.robot_measured)]
         self.event("record", f"recording to {self.recorder.path}", "ctl/record",
                    path=str(self.recorder.path))
         return self.recorder.status()
@@ -342,6 +360,9 @@ class TwinServer:
             raise CommandError("ctl/record: no recording in progress")
         rec, self.recorder = self.recorder, None
         self._record_frames = False
+        for h in self._rec_subs:
+            _undeclare(h)
+        self._rec_subs = []
         summary = rec.close(success=success, note=note)
         self.event("record", f"recording finished: {summary['path']} "
                    f"({summary['states']} states)", "ctl/record", **{
