@@ -80,21 +80,26 @@ class PhysicsConfig:
 
 @dataclass
 class GroundConfig:
-    """The table top: a plane at height ``z`` with its friction."""
+    """The table top: a plane at height ``z`` with its friction.
+
+    ``size`` is the half extent in x and y (MuJoCo's plane size) around ``center`` (x, y):
+    a real table need not be centred on the robot base.
+    """
 
     z: float = 0.0
     friction: float = 0.5
     color: np.ndarray = field(default_factory=lambda: np.array([0.62, 0.58, 0.52]))
     size: np.ndarray = field(default_factory=lambda: np.array([1.2, 1.2]))
+    center: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 @dataclass
 class BodyConfig:
-    """A rigid free body built from fixed-radius spheres (body frame)."""
+    """A rigid free body built from spheres (body frame), one radius or one per sphere."""
 
     name: str
     spheres: np.ndarray  # (K, 3) centres in the body frame
-    radius: float
+    radius: float  # the largest sphere radius (the one radius of fixed-radius bodies)
     mass: float
     friction: float
     init: Pose
@@ -103,9 +108,18 @@ class BodyConfig:
     visual_forces: bool = True
     correction_dofs: str = "planar"  # "planar" (x, y, yaw: resting on the table) or "full"
     shape: dict = field(default_factory=dict)  # generator parameters, kept for renderers
+    radii: np.ndarray | None = None  # (K,) per-sphere radii; None: all equal ``radius``
+    explicit_com: np.ndarray | None = None  # (3,) body-frame centre of mass, if given
+
+    def __post_init__(self) -> None:
+        if self.radii is None:
+            self.radii = np.full(len(self.spheres), float(self.radius))
 
     @property
     def com(self) -> np.ndarray:
+        """Centre of mass in the body frame: the explicit one, else the sphere centres' mean."""
+        if self.explicit_com is not None:
+            return self.explicit_com
         return self.spheres.mean(axis=0)
 
 
@@ -119,6 +133,7 @@ class ToolConfig:
     offset: float = 0.0  # start of the cylinder along the link's z axis
     mass: float = 0.1
     friction: float = 0.3
+    color: np.ndarray = field(default_factory=lambda: np.array([0.12, 0.12, 0.12]))
 
     @property
     def tip_offset(self) -> float:
@@ -138,6 +153,7 @@ class RobotConfig:
     gravcomp: bool = True
     tool: ToolConfig = field(default_factory=ToolConfig)
     color: np.ndarray = field(default_factory=lambda: np.array([0.92, 0.92, 0.92]))
+    link_colors: dict[str, np.ndarray] = field(default_factory=dict)  # per link, over ``color``
 
 
 @dataclass
@@ -226,12 +242,14 @@ class Scene:
 
 
 # ---------------------------------------------------------------- generators
-def tblock_spheres(bar: tuple[float, float], stem: tuple[float, float], radius: float
-                   ) -> np.ndarray:
-    """Sphere centres filling a T (bar on top along x, stem below along -y), one layer.
+def tblock_spheres(bar: tuple[float, float], stem: tuple[float, float], radius: float,
+                   height: float | None = None) -> np.ndarray:
+    """Sphere centres filling a T (bar on top along x, stem below along -y).
 
     The body origin is the top-centre of the bar's lower edge, as in the PushT
-    task; spheres sit at z = radius so the block rests on its origin plane.
+    task; the lowest spheres sit at z = radius so the block rests on its origin
+    plane. ``height`` (default ``2 * radius``: one layer) stacks layers evenly so
+    that the top spheres reach it.
     """
     d = 2 * radius
     pts = []
@@ -243,64 +261,115 @@ def tblock_spheres(bar: tuple[float, float], stem: tuple[float, float], radius: 
     for i in range(nsx):
         for j in range(nsy):
             pts.append((-stem[0] / 2 + (i + 0.5) * stem[0] / nsx, -(j + 0.5) * stem[1] / nsy))
-    p = np.array(pts)
-    return np.column_stack([p, np.full(len(p), radius)])
+    return _stack(np.array(pts), radius, height)
 
 
-def _body(r: Fields, base_dir: Path) -> BodyConfig:
-    name = r.str("name")
-    radius = r.num("sphere_radius", above=0.0)
-    sources = [k for k in ("shape", "spheres", "spheres_file") if r.has(k)]
-    if len(sources) != 1:
-        raise SceneError(f"{r.path}: give exactly one of 'shape', 'spheres', 'spheres_file'")
-    shape: dict = {}
-    if r.has("shape"):
-        s = r.sub("shape")
-        kind = s.str("kind", choices=("tblock", "box"))
-        if kind == "tblock":
-            bar, stem = s.vec("bar", 2), s.vec("stem", 2)
-            if (bar <= 0).any() or (stem <= 0).any():
-                raise SceneError(f"{s.path}: bar and stem sizes must be > 0")
-            spheres = tblock_spheres(tuple(bar), tuple(stem), radius)
-            shape = {"kind": kind, "bar": bar.tolist(), "stem": stem.tolist()}
-        else:
-            size = s.vec("size", 2)
-            if (size <= 0).any():
-                raise SceneError(f"{s.path}.size: must be > 0")
-            spheres = tblock_spheres((size[0], size[1]), (1e-9, 1e-9), radius)[:-1]
-            spheres[:, 1] -= size[1] / 2
-            shape = {"kind": kind, "size": size.tolist()}
-        s.done()
-    elif r.has("spheres"):
+def _stack(xy: np.ndarray, radius: float, height: float | None) -> np.ndarray:
+    """Layers of the (N, 2) footprint centres from z = radius up to z = height - radius,
+    no farther apart than one diameter (one layer when height is the diameter)."""
+    d = 2 * radius
+    height = d if height is None else float(height)
+    nz = max(1, math.ceil((height - d) / d - 1e-9) + 1)
+    zs = np.linspace(radius, height - radius, nz) if nz > 1 else np.array([radius])
+    return np.concatenate([np.column_stack([xy, np.full(len(xy), z)]) for z in zs])
+
+
+def _radius_and_spheres(r: Fields, base_dir: Path) -> tuple[float | None, np.ndarray,
+                                                             np.ndarray | None]:
+    """(one radius or None, centres (K, 3), per-sphere radii (K,) or None) of an explicit list."""
+    if r.has("spheres"):
         try:
-            spheres = np.asarray(r.raw("spheres"), dtype=np.float64)
+            raw = np.asarray(r.raw("spheres"), dtype=np.float64)
         except (TypeError, ValueError):
-            raise SceneError(f"{r.path}.spheres: must be a list of [x, y, z]") from None
-        if spheres.ndim != 2 or spheres.shape[1] != 3 or len(spheres) == 0:
-            raise SceneError(f"{r.path}.spheres: must be a non-empty list of [x, y, z]")
+            raise SceneError(f"{r.path}.spheres: must be a list of [x, y, z] or [x, y, z, r]"
+                             ) from None
+        if raw.ndim != 2 or raw.shape[1] not in (3, 4) or len(raw) == 0:
+            raise SceneError(f"{r.path}.spheres: must be a non-empty list of [x, y, z] or "
+                             "[x, y, z, r]")
+        where = f"{r.path}.spheres"
     else:
         fname = r.str("spheres_file")
         p = (base_dir / fname) if not Path(fname).is_absolute() else Path(fname)
         if not p.exists():
             raise SceneError(f"{r.path}.spheres_file: {p} does not exist")
-        spheres = np.load(p)["centers"] if p.suffix == ".npz" else np.loadtxt(p, ndmin=2)
-        if spheres.ndim != 2 or spheres.shape[1] != 3:
-            raise SceneError(f"{r.path}.spheres_file: expected an (N, 3) array of centres")
-    if not np.all(np.isfinite(spheres)):
+        if p.suffix == ".npz":
+            z = np.load(p)
+            raw = z["centers"]
+            if "radii" in z and raw.ndim == 2:
+                raw = np.column_stack([raw, np.asarray(z["radii"]).reshape(-1)])
+        else:
+            raw = np.loadtxt(p, ndmin=2)
+        if raw.ndim != 2 or raw.shape[1] not in (3, 4) or len(raw) == 0:
+            raise SceneError(f"{r.path}.spheres_file: expected an (N, 3) array of centres "
+                             "(and optional radii)")
+        where = f"{r.path}.spheres_file"
+    if not np.all(np.isfinite(raw)):
         raise SceneError(f"{r.path}: sphere centres must be finite")
+    if raw.shape[1] == 4:
+        if r.has("sphere_radius"):
+            raise SceneError(f"{r.path}: give 'sphere_radius' or per-sphere radii in {where}, "
+                             "not both")
+        radii = raw[:, 3].copy()
+        if (radii <= 0).any():
+            raise SceneError(f"{where}: sphere radii must be > 0")
+        return float(radii.max()), raw[:, :3].copy(), radii
+    return None, raw, None
+
+
+def _body(r: Fields, base_dir: Path) -> BodyConfig:
+    name = r.str("name")
+    sources = [k for k in ("shape", "spheres", "spheres_file") if r.has(k)]
+    if len(sources) != 1:
+        raise SceneError(f"{r.path}: give exactly one of 'shape', 'spheres', 'spheres_file'")
+    shape: dict = {}
+    radii = None
+    if r.has("shape"):
+        radius = r.num("sphere_radius", above=0.0)
+        s = r.sub("shape")
+        kind = s.str("kind", choices=("tblock", "box"))
+        height = s.num("height", 2 * radius, above=0.0)
+        if height < 2 * radius - 1e-9:
+            raise SceneError(f"{s.path}.height: {height} is less than the spheres' diameter "
+                             f"{2 * radius} (use a smaller sphere_radius)")
+        if kind == "tblock":
+            bar, stem = s.vec("bar", 2), s.vec("stem", 2)
+            if (bar <= 0).any() or (stem <= 0).any():
+                raise SceneError(f"{s.path}: bar and stem sizes must be > 0")
+            spheres = tblock_spheres(tuple(bar), tuple(stem), radius, height)
+            shape = {"kind": kind, "bar": bar.tolist(), "stem": stem.tolist()}
+        else:
+            size = s.vec("size", 2)
+            if (size <= 0).any():
+                raise SceneError(f"{s.path}.size: must be > 0")
+            one = tblock_spheres((size[0], size[1]), (1e-9, 1e-9), radius)[:-1]
+            spheres = _stack(one[:, :2], radius, height)
+            spheres[:, 1] -= size[1] / 2
+            shape = {"kind": kind, "size": size.tolist()}
+        if s.has("height"):
+            shape["height"] = height
+        s.done()
+    else:
+        given, spheres, radii = _radius_and_spheres(r, base_dir)
+        radius = given if given is not None else r.num("sphere_radius", above=0.0)
+    com = r.vec("com", 3) if r.has("com") else None
     init = Pose.read(r.sub("init_pose"))
     goal = Pose.read(r.sub("goal_pose")) if r.has("goal_pose") else None
-    color = r.vec("color", 3, [0.8, 0.3, 0.2])
-    if (color < 0).any() or (color > 1).any():
-        raise SceneError(f"{r.path}.color: components must lie in [0, 1]")
+    color = _color(r, "color", [0.8, 0.3, 0.2])
     b = BodyConfig(name=name, spheres=spheres, radius=radius,
                    mass=r.num("mass", above=0.0),
                    friction=r.num("friction", 0.5, lo=0.0), init=init, goal=goal, color=color,
                    visual_forces=r.bool("visual_forces", True),
                    correction_dofs=r.str("correction_dofs", "planar", choices=("planar", "full")),
-                   shape=shape)
+                   shape=shape, radii=radii, explicit_com=com)
     r.done()
     return b
+
+
+def _color(r: Fields, key: str, default: list[float]) -> np.ndarray:
+    c = r.vec(key, 3, default)
+    if (c < 0).any() or (c > 1).any():
+        raise SceneError(f"{r.path}.{key}: components must lie in [0, 1]")
+    return c
 
 
 def _robot(r: Fields) -> RobotConfig:
@@ -320,13 +389,19 @@ def _robot(r: Fields) -> RobotConfig:
                           radius=t.num("radius", 0.012, above=0),
                           length=t.num("length", 0.10, above=0),
                           offset=t.num("offset", 0.0), mass=t.num("mass", 0.1, lo=0),
-                          friction=t.num("friction", 0.3, lo=0))
+                          friction=t.num("friction", 0.3, lo=0),
+                          color=_color(t, "color", [0.12, 0.12, 0.12]))
         t.done()
     base = Pose.read(r.sub("base")) if r.has("base") else RobotConfig().base
+    link_colors = {}
+    if r.has("link_colors"):
+        lc = r.sub("link_colors")
+        link_colors = {str(k): _color(lc, k, None) for k in list(lc.d)}
+        lc.done()
     cfg = RobotConfig(model=r.str("model", "panda", choices=("panda",)), base=base, q_init=q,
                       kp=kp, kv=kv, armature=r.num("armature", 0.1, lo=0),
                       gravcomp=r.bool("gravcomp", True), tool=tool,
-                      color=r.vec("color", 3, [0.92, 0.92, 0.92]))
+                      color=_color(r, "color", [0.92, 0.92, 0.92]), link_colors=link_colors)
     r.done()
     return cfg
 
@@ -394,8 +469,11 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
     if r.has("ground"):
         g = r.sub("ground")
         ground = GroundConfig(z=g.num("z", 0.0), friction=g.num("friction", 0.5, lo=0.0),
-                              color=g.vec("color", 3, [0.62, 0.58, 0.52]),
-                              size=g.vec("size", 2, [1.2, 1.2]))
+                              color=_color(g, "color", [0.62, 0.58, 0.52]),
+                              size=g.vec("size", 2, [1.2, 1.2]),
+                              center=g.vec("center", 2, [0.0, 0.0]))
+        if (ground.size <= 0).any():
+            raise SceneError("ground.size: half extents must be > 0")
         g.done()
     raw_bodies = r.raw("bodies", [])
     if not isinstance(raw_bodies, list):
@@ -448,6 +526,7 @@ def robot_links() -> tuple[str, ...]:
 def _check_links(scene: Scene) -> None:
     """Every robot link a scene names exists, so a typo fails at load, not every tick."""
     refs = [("robot.tool.link", scene.robot.tool.link)]
+    refs += [(f"robot.link_colors.{k}", k) for k in scene.robot.link_colors]
     for i, cam in enumerate(scene.cameras):
         if cam.attach:
             refs.append((f"cameras[{i}].attach (camera {cam.name!r})", cam.attach))

@@ -89,6 +89,9 @@ def build_spec(scene: Scene) -> mujoco.MjSpec:
         b = spec.body(name)
         if b is not None:
             b.gravcomp = 1.0 if rb.gravcomp else 0.0
+            color = rb.link_colors.get(name, rb.color)
+            for g in b.geoms:  # drawn by MuJoCo viewers; the twin's Gaussians read the scene
+                g.rgba = [*color, 1.0]
     base = spec.body("panda_link0")
     base.pos, base.quat = rb.base.pos, rb.base.quat
     for j, name in enumerate(JOINT_NAMES):
@@ -110,32 +113,34 @@ def build_spec(scene: Scene) -> mujoco.MjSpec:
                   size=[tool.radius, tool.length / 2, 0],
                   pos=[0, 0, tool.offset + tool.length / 2], mass=tool.mass,
                   friction=[tool.friction, 0.005, 0.0001], contype=_CONTACT_WORLD,
-                  conaffinity=_CONTACT_WORLD, condim=3)
+                  conaffinity=_CONTACT_WORLD, condim=3, rgba=[*tool.color, 1.0])
 
     world = spec.worldbody
     world.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE,
                    size=[scene.ground.size[0], scene.ground.size[1], 0.05],
-                   pos=[0, 0, scene.ground.z], friction=[scene.ground.friction, 0.005, 0.0001],
+                   pos=[*scene.ground.center, scene.ground.z],
+                   friction=[scene.ground.friction, 0.005, 0.0001], rgba=[*scene.ground.color, 1],
                    contype=_CONTACT_WORLD, conaffinity=_CONTACT_WORLD)
     for b in scene.bodies:
         body = world.add_body(name=b.name, pos=b.init.pos, quat=b.init.quat)
         body.add_freejoint(name=f"{b.name}_free")
-        # Spheres of equal mass: inertia from point masses plus each sphere's own.
+        # Sphere masses in proportion to their volumes (all equal for one radius): inertia
+        # about the centre of mass (an explicit one where the scene gives it) from point
+        # masses plus each sphere's own.
         c = b.com
-        m_i = b.mass / len(b.spheres)
+        m = b.mass * b.radii**3 / np.sum(b.radii**3)
         rel = b.spheres - c
-        inertia = np.zeros((3, 3))
-        for r in rel:
-            inertia += m_i * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
-        inertia += np.eye(3) * len(b.spheres) * 0.4 * m_i * b.radius**2
+        inertia = np.einsum("k,kij->ij", m, np.einsum("ki,ki->k", rel, rel)[:, None, None]
+                            * np.eye(3) - rel[:, :, None] * rel[:, None, :])
+        inertia += np.eye(3) * np.sum(0.4 * m * b.radii**2)
         body.explicitinertial = True
         body.mass = b.mass
         body.ipos = c
         body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2],
                             inertia[0, 1], inertia[0, 2], inertia[1, 2]]
-        for k, s in enumerate(b.spheres):
+        for k, (s, rad) in enumerate(zip(b.spheres, b.radii)):
             body.add_geom(name=f"{b.name}_s{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                          size=[b.radius, 0, 0], pos=s, friction=[b.friction, 0.005, 0.0001],
+                          size=[float(rad), 0, 0], pos=s, friction=[b.friction, 0.005, 0.0001],
                           rgba=[*b.color, 1.0], contype=_CONTACT_WORLD,
                           conaffinity=_CONTACT_WORLD, condim=3, mass=0)
     return spec

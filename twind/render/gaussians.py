@@ -31,7 +31,7 @@ from ..scene import BodyConfig, Scene
 # Panda links that carry a collision mesh (example-robot-data file names).
 _LINK_MESHES = {f"panda_link{i}": f"link{i}.stl" for i in range(8)} | {"panda_hand": "hand.stl"}
 _LINK_GREY = {"panda_link7": 0.35}  # the real arm's wrist flange is dark grey
-PUSHER_COLOR = np.array([0.12, 0.12, 0.12])
+PUSHER_COLOR = np.array([0.12, 0.12, 0.12])  # the scene's default robot.tool.color
 
 
 @dataclass
@@ -200,21 +200,24 @@ def sample_prism(rects, height: float, spacing: float) -> tuple[np.ndarray, np.n
     return np.concatenate(pts), np.concatenate(nrm), np.concatenate(top)
 
 
-def sample_spheres(centers: np.ndarray, radius: float, spacing: float
+def sample_spheres(centers: np.ndarray, radius: float | np.ndarray, spacing: float
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Surface points of a union of equal spheres (Fibonacci lattice per sphere)."""
-    n = max(8, int(round(4 * math.pi * radius**2 / spacing**2)))
-    i = np.arange(n) + 0.5
-    phi = np.arccos(1 - 2 * i / n)
-    th = math.pi * (1 + 5**0.5) * i
-    unit = np.column_stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)])
+    """Surface points of a union of spheres, one radius or one per sphere (Fibonacci lattice)."""
+    centers = np.asarray(centers, np.float64)
+    radii = np.broadcast_to(np.asarray(radius, np.float64), (len(centers),))
     pts, nrm = [], []
-    for c in centers:
-        p = c + radius * unit
+    for k, (c, rad) in enumerate(zip(centers, radii)):
+        n = max(8, int(round(4 * math.pi * rad**2 / spacing**2)))
+        i = np.arange(n) + 0.5
+        phi = np.arccos(1 - 2 * i / n)
+        th = math.pi * (1 + 5**0.5) * i
+        unit = np.column_stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)])
+        p = c + rad * unit
         d = np.linalg.norm(p[:, None, :] - centers[None, :, :], axis=2)
-        # a point on sphere c is inside another sphere when closer than radius to its centre
-        own = np.linalg.norm(centers - c, axis=1) < 1e-12
-        exposed = (d[:, ~own] >= radius * 0.999).all(axis=1)
+        # a point on sphere k is hidden when inside another sphere (closer than its radius)
+        other = np.arange(len(centers)) != k
+        other &= np.linalg.norm(centers - c, axis=1) >= 1e-12
+        exposed = (d[:, other] >= radii[other] * 0.999).all(axis=1)
         pts.append(p[exposed])
         nrm.append(unit[exposed])
     return np.concatenate(pts), np.concatenate(nrm)
@@ -282,8 +285,8 @@ def build_scene_gaussians(scene: Scene, model: mujoco.MjModel, idx: ModelIndex,
     gr = scene.ground
     sp = dens.table_spacing
     nx, ny = max(1, round(2 * gr.size[0] / sp)), max(1, round(2 * gr.size[1] / sp))
-    gx = -gr.size[0] + (np.arange(nx) + 0.5) * 2 * gr.size[0] / nx
-    gy = -gr.size[1] + (np.arange(ny) + 0.5) * 2 * gr.size[1] / ny
+    gx = gr.center[0] - gr.size[0] + (np.arange(nx) + 0.5) * 2 * gr.size[0] / nx
+    gy = gr.center[1] - gr.size[1] + (np.arange(ny) + 0.5) * 2 * gr.size[1] / ny
     X, Y = np.meshgrid(gx, gy, indexing="ij")
     pts = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, gr.z - 0.002)])
     shade = 1.0 + dens.table_texture * rng.uniform(-1, 1, len(pts))
@@ -302,22 +305,23 @@ def build_scene_gaussians(scene: Scene, model: mujoco.MjModel, idx: ModelIndex,
         p, n = sample_mesh(read_stl(path), dens.robot_spacing, rng)
         grey = _LINK_GREY.get(link)
         color = scene.robot.color if grey is None else np.full(3, grey)
+        color = scene.robot.link_colors.get(link, color)
         out.add(link, bid, p, n, dens.robot_spacing, color)
     tool = scene.robot.tool
     tool_bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool.link)
     p, n = sample_cylinder(tool.radius, tool.offset, tool.offset + tool.length,
                            dens.body_spacing)
-    out.add("pusher", tool_bid, p, n, dens.body_spacing, PUSHER_COLOR)
+    out.add("pusher", tool_bid, p, n, dens.body_spacing, tool.color)
 
     # scene bodies: shaped ones as prisms (top + walls), others as their sphere union
     for b, bid in zip(scene.bodies, idx.body_ids):
         rects = _rects(b)
         if rects:
-            height = float(b.spheres[:, 2].max() + b.radius)
+            height = float((b.spheres[:, 2] + b.radii).max())
             p, n, top = sample_prism(rects, height, dens.body_spacing)
             color = np.where(top[:, None], b.color[None, :], dens.wall_shade * b.color[None, :])
         else:
-            p, n = sample_spheres(b.spheres, b.radius, dens.body_spacing)
+            p, n = sample_spheres(b.spheres, b.radii, dens.body_spacing)
             color = b.color
         out.add(b.name, int(bid), p, n, dens.body_spacing, color)
     return out.done()
