@@ -227,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     eval_cli.add_parser(sub)
     render_demos.add_parser(sub)
+    from .scenebuild import cli as scenebuild_cli  # twind scene build
+    scenebuild_cli.add_parser(sub)
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.set_defaults(fn=cmd_scenes)
