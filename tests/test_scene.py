@@ -86,3 +86,90 @@ def test_masks_and_resized_cameras(tmp_path):
     assert small.K[0, 0] == pytest.approx(full.K[0, 0] * s_)
     assert small.K[0, 2] == pytest.approx((full.K[0, 2] + 0.5) * s_ - 0.5)
     assert small.K[1, 2] == pytest.approx((full.K[1, 2] + 0.5) * s_ - 0.5)
+
+
+def _real_cell_scene() -> dict:
+    d = _pusht()
+    d["ground"].update({"center": [0.40, 0.0], "size": [0.65, 0.65], "color": [0.2, 0.3, 0.6]})
+    d["robot"]["tool"]["color"] = [0.1, 0.8, 0.1]
+    d["robot"]["link_colors"] = {"panda_link3": [0.9, 0.1, 0.1]}
+    return d
+
+
+def test_scene_describes_a_real_cell_and_renders_it():
+    import mujoco
+
+    from realissim.twind.physics.mujoco_backend import MujocoPhysics
+    from realissim.twind.render.gaussians import build_scene_gaussians, world_gaussians
+    from realissim.twind.render.rasterizer import rasterize
+
+    s = parse_scene(yaml.safe_dump(_real_cell_scene()))
+    assert s.robot.tool.color == pytest.approx([0.1, 0.8, 0.1])
+    assert s.ground.center == pytest.approx([0.4, 0.0])
+    phys = MujocoPhysics(s)
+    m = phys.model
+
+    gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ground")
+    assert m.geom_pos[gid][:2] == pytest.approx([0.4, 0.0])
+    assert m.geom_size[gid][:2] == pytest.approx([0.65, 0.65])
+    tool = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "pusher")
+    assert m.geom_rgba[tool][:3] == pytest.approx([0.1, 0.8, 0.1])
+    g = build_scene_gaussians(s, m, phys.idx)
+    assert np.allclose(g.color[g.parts["pusher"]], [0.1, 0.8, 0.1])
+    assert np.allclose(g.color[g.parts["panda_link3"]], [0.9, 0.1, 0.1])
+    assert not np.allclose(g.color[g.parts["panda_link2"]], [0.9, 0.1, 0.1])
+    t = g.mean[g.parts["table"]]
+    assert t[:, 0].min() > -0.25 - 0.03 and t[:, 0].max() < 1.05 + 0.03
+    assert t[:, 0].min() < -0.2 and t[:, 1].max() > 0.6
+    # a render: the table ends where the scene says; the tool is drawn in its colour
+    pos, quat = phys.link_poses()
+    means, quats = world_gaussians(g, pos[0], quat[0])
+    cam = s.camera("front")
+    V = np.linalg.inv(cam.T)
+    rgb, _, _ = rasterize(means, quats, g.scale, g.opacity, g.color, V[None], cam.K[None],
+                          cam.width, cam.height, background=[1.0, 1.0, 1.0], device="cpu")
+
+    def pixel(p):
+        pc = V @ np.append(p, 1.0)
+        u, v = (cam.K @ pc[:3])[:2] / pc[2]
+        assert 0 <= u < cam.width and 0 <= v < cam.height
+        return rgb[0][int(round(v)), int(round(u))]
+
+    assert pixel([0.55, 0.5, 0.0]) == pytest.approx([0.2, 0.3, 0.6], abs=0.06)  # on the table
+    assert pixel([0.55, 0.72, 0.0]) == pytest.approx([1.0, 1.0, 1.0], abs=0.02)  # past its edge
+    d = phys.datas[0]  # at the scene's q_init
+    tb = m.geom_bodyid[tool]
+    tip = d.xpos[tb] + d.xmat[tb].reshape(3, 3) @ [0, 0, s.robot.tool.tip_offset - 0.01]
+    assert pixel(tip) == pytest.approx([0.1, 0.8, 0.1], abs=0.1)
+
+
+def test_per_sphere_radii_com_and_tblock_height():
+    d = _pusht()
+    b = d["bodies"][0]
+    b["shape"]["height"] = 0.04
+    b["sphere_radius"] = 0.01
+    s = parse_scene(yaml.safe_dump(d))
+    sp = s.bodies[0].spheres
+    assert sp[:, 2].min() == pytest.approx(0.01) and sp[:, 2].max() == pytest.approx(0.03)
+    assert s.bodies[0].shape["height"] == 0.04
+    b["shape"]["height"] = 0.015  # below the spheres' diameter
+    with pytest.raises(SceneError, match="shape.height"):
+        parse_scene(yaml.safe_dump(d))
+    del b["shape"]
+    del b["sphere_radius"]
+    b["spheres"] = [[0, 0, 0.01, 0.01], [0.03, 0, 0.005, 0.005]]
+    b["com"] = [0.001, 0.0, 0.008]
+    s = parse_scene(yaml.safe_dump(d))
+    assert s.bodies[0].radii == pytest.approx([0.01, 0.005]) and s.bodies[0].radius == 0.01
+    assert s.bodies[0].com == pytest.approx([0.001, 0.0, 0.008])
+    b["sphere_radius"] = 0.01
+    with pytest.raises(SceneError, match="not both"):
+        parse_scene(yaml.safe_dump(d))
+    del b["sphere_radius"]
+    b["spheres"][1][3] = -1
+    with pytest.raises(SceneError, match="radii must be > 0"):
+        parse_scene(yaml.safe_dump(d))
+    d2 = _real_cell_scene()
+    d2["robot"]["link_colors"] = {"panda_lnk3": [1, 0, 0]}
+    with pytest.raises(SceneError, match="robot.link_colors.panda_lnk3: unknown robot link"):
+        parse_scene(yaml.safe_dump(d2))
