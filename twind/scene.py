@@ -318,13 +318,15 @@ def _radius_and_spheres(r: Fields, base_dir: Path) -> tuple[float | None, np.nda
 
 def _body(r: Fields, base_dir: Path) -> BodyConfig:
     name = r.str("name")
+    # read first: a bad radius is named even when the rest of the body is missing too
+    radius_given = r.num("sphere_radius", above=0.0) if r.has("sphere_radius") else None
     sources = [k for k in ("shape", "spheres", "spheres_file") if r.has(k)]
     if len(sources) != 1:
         raise SceneError(f"{r.path}: give exactly one of 'shape', 'spheres', 'spheres_file'")
     shape: dict = {}
     radii = None
     if r.has("shape"):
-        radius = r.num("sphere_radius", above=0.0)
+        radius = radius_given if radius_given is not None else r.num("sphere_radius")
         s = r.sub("shape")
         kind = s.str("kind", choices=("tblock", "box"))
         height = s.num("height", 2 * radius, above=0.0)
@@ -350,7 +352,8 @@ def _body(r: Fields, base_dir: Path) -> BodyConfig:
         s.done()
     else:
         given, spheres, radii = _radius_and_spheres(r, base_dir)
-        radius = given if given is not None else r.num("sphere_radius", above=0.0)
+        radius = given if given is not None else (
+            radius_given if radius_given is not None else r.num("sphere_radius"))
     com = r.vec("com", 3) if r.has("com") else None
     init = Pose.read(r.sub("init_pose"))
     goal = Pose.read(r.sub("goal_pose")) if r.has("goal_pose") else None
