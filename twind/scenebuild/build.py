@@ -19,7 +19,8 @@ class BuildOptions:
 
     ground: str = "auto"  # "fit" (RANSAC on depth), "calibration" (z = 0) or "auto"
     voxel: float = 0.001
-    depth_margin: float = 0.001
+    depth_margin: float = 0.0005  # depth noise a surface may show (raise for noisy sensors)
+    reach: float = 0.5  # voxels a sphere may pass the hull's face
     min_radius: float = 0.002
     coverage: float = 0.98
     max_spheres: int = 400
@@ -57,7 +58,8 @@ def build_scene(capture: Capture, opts: BuildOptions | None = None) -> BuildResu
     bodies = []
     for name in names:
         hull = carve(capture, name, ground, opts.voxel, depth_margin=opts.depth_margin)
-        c, r = pack_spheres(hull, opts.min_radius, opts.coverage, opts.max_spheres)
+        c, r = pack_spheres(hull, opts.min_radius, opts.coverage, opts.max_spheres,
+                            opts.reach)
         b = build_body(name, hull, c, r, ground, opts.density, mean_color(capture, name),
                        opts.planar)
         log.info("%s: hull %.1f cm^3, %d spheres (radii %.1f..%.1f mm), mass %.3f kg", name,

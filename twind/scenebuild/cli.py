@@ -23,6 +23,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    "come from (file or shipped name; default pusht)")
     b.add_argument("--ground", choices=("auto", "fit", "calibration"), default="auto")
     b.add_argument("--voxel", type=float, default=0.001, help="carving voxel, m (default 1 mm)")
+    b.add_argument("--depth-margin", type=float, default=0.0005,
+                   help="depth noise tolerated before a voxel counts as seen empty, m")
     b.add_argument("--density", type=float, default=700.0, help="kg/m^3 (default 700)")
     b.add_argument("--min-radius", type=float, default=0.002, help="smallest sphere, m")
     b.add_argument("--max-spheres", type=int, default=400)
@@ -38,13 +40,15 @@ def cmd_build(args) -> int:
     from .capture import CaptureError, load_capture
 
     try:
-        if args.voxel <= 0 or args.density <= 0 or args.min_radius <= 0 or args.max_spheres < 1:
-            raise CaptureError("--voxel, --density, --min-radius must be > 0 and "
-                               "--max-spheres >= 1")
+        if (min(args.voxel, args.density, args.min_radius) <= 0 or args.depth_margin < 0
+                or args.max_spheres < 1):
+            raise CaptureError("--voxel, --density, --min-radius must be > 0, --depth-margin "
+                               ">= 0 and --max-spheres >= 1")
         base = load_scene(args.base)
         cap = load_capture(args.capture)
         res = build_scene(cap, BuildOptions(ground=args.ground, voxel=args.voxel,
-                                            density=args.density, min_radius=args.min_radius,
+                                            density=args.density, depth_margin=args.depth_margin,
+                                            min_radius=args.min_radius,
                                             max_spheres=args.max_spheres,
                                             objects=list(args.object)))
         out = Path(args.out)

@@ -88,7 +88,7 @@ def _bilinear(depth: np.ndarray, uv: np.ndarray, smooth: float = 0.005) -> np.nd
 
 
 def carve(capture: Capture, name: str, ground: Ground, voxel: float = 0.001,
-          bounds: tuple[np.ndarray, np.ndarray] | None = None, depth_margin: float = 0.001,
+          bounds: tuple[np.ndarray, np.ndarray] | None = None, depth_margin: float = 0.0005,
           max_height: float = 0.3, chunk: int = 1_000_000) -> VoxelHull:
     """The visual hull of object ``name`` on a ``voxel`` grid whose layers start at the ground.
 
@@ -144,18 +144,20 @@ def _bounds(capture: Capture, name: str, ground: Ground, depth_margin: float,
 
 
 def pack_spheres(hull: VoxelHull, min_radius: float = 0.002, coverage: float = 0.98,
-                 max_spheres: int = 400) -> tuple[np.ndarray, np.ndarray]:
+                 max_spheres: int = 400, reach: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """World centres (K, 3) and radii (K,) of spheres inside the hull covering it.
 
     Greedy on the distance transform: the uncovered voxel deepest inside the hull gets
     the largest sphere that stays inside, until ``coverage`` of the voxels are covered,
     the next sphere would be smaller than ``min_radius``, or ``max_spheres`` are placed.
     Big spheres fill the inside, small ones the edges and corners, so the footprint and
-    height reach the hull's walls.
+    height reach the hull's walls; ``reach`` (in voxels) lets each sphere pass the hull's
+    face by that much, trading a bulge of half a voxel for filling the scallops between
+    spheres along flat walls.
     """
     v = hull.voxel
     occ = np.pad(hull.occ, 1)  # the grid's border is outside
-    rad_grid = (ndimage.distance_transform_edt(occ) * v - v / 2)[1:-1, 1:-1, 1:-1]
+    rad_grid = (ndimage.distance_transform_edt(occ) * v - v / 2 + reach * v)[1:-1, 1:-1, 1:-1]
     cells = np.argwhere(hull.occ)  # work on the occupied voxels only
     rad = rad_grid[tuple(cells.T)]
     slot = np.full(hull.occ.shape, -1, np.int64)
