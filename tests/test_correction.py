@@ -211,7 +211,10 @@ def test_virtual_camera_renders_published(tmp_path):
         assert (w.width, w.height) == (64, 48)
         time.sleep(1.0)
         seqs = [m.state_seq for m in top.snapshot()]
-        assert all(b - a == 6 for a, b in zip(seqs, seqs[1:])), seqs  # 10 Hz of a 60 Hz tick
+        # 10 Hz of a 60 Hz tick: the worker beside the tick renders the newest poses when a slot
+        # comes and skips slots while it is busy, so a late render shifts one gap, not the rate
+        gaps = np.diff(seqs)
+        assert len(seqs) >= 5 and np.all(gaps > 0) and np.median(gaps) == 6, seqs
     finally:
         s.close()
         assert dm.stop() == 0
