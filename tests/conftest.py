@@ -137,3 +137,15 @@ def daemon() -> Iterator[tuple[Daemon, Any]]:
         s.close()
         rc = d.stop()
         assert rc == 0, f"twind exited with {rc} on SIGTERM:\n{d.output()[-3000:]}"
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """One torch intra-op thread for a module: on the small shared CI box it is several times
+    faster than the default."""
+    import torch  # only the policy tests ask for it
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -38,15 +38,6 @@ STEPS, EVERY = 400, 20
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    # the CI box is small and shared: one intra-op thread is several times faster here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
 def scene():
     return load_scene("pusht.yaml")
 

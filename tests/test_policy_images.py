@@ -65,14 +65,6 @@ def add_front_frames(rec, st: State) -> None:
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
 def scene():
     return load_scene("pusht.yaml")
 
