@@ -290,6 +290,10 @@ class PushTExpert:
         """Distance (m) between the pusher's side and the block's footprint."""
         return float(self.shape.sdf(to_body(np.asarray(tip_xy)[:2], pose))) - self.R
 
+    def holding(self) -> GoalHold:
+        """A fresh timer of this expert's success rule for one episode."""
+        return GoalHold(self)
+
     # ------------------------------------------------------------ acting
     def tips(self, state: State, m: int, tick_dt: float = TICK_DT) -> np.ndarray:
         """Tip targets (m, 3) for the m ticks after ``state``; re-plans as needed."""
@@ -384,3 +388,21 @@ class PushTExpert:
         p = make_path(now, pts, sp, "park")
         # hold the last point for a while before re-planning
         return Path(np.append(p.t, p.t[-1] + max(hold, 0.25)), np.vstack([p.p, p.p[-1]]), "park")
+
+
+class GoalHold:
+    """The expert's success rule over one episode: the block within tolerance of the goal with
+    the pusher clear of it (2 mm), held for ``cfg.settle_s`` of sim time."""
+
+    def __init__(self, expert: PushTExpert):
+        self.expert = expert
+        self.since: float | None = None  # sim time the block has been held at the goal since
+
+    def update(self, sim_time: float, tip_xy: np.ndarray, pose: np.ndarray) -> bool:
+        """Feed one state; True once the rule has held for ``settle_s``."""
+        e = self.expert
+        if e.within(pose) and e.tip_clearance(tip_xy, pose) > 0.002:
+            self.since = sim_time if self.since is None else self.since
+            return sim_time - self.since >= e.cfg.settle_s
+        self.since = None
+        return False

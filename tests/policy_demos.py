@@ -37,20 +37,16 @@ def record_expert_demo(scene: Scene, start: Sequence[float], path: Path, seed: i
     driver = TipDriver(expert.ik, TICK_DT)
     rec = Recorder(path, scene, {"source": "test-expert", "seed": seed})
     out = twin.tick({})
-    held_since, success, ticks = None, False, 0
+    hold, success, ticks = expert.holding(), False, 0
     while True:
         st = out.state
         rec.write_state(st)
         if on_state is not None:
             on_state(rec, st)
         pose = body_pose(st, body)
-        if expert.within(pose) and expert.tip_clearance(st.ee_pos[:2], pose) > 0.002:
-            held_since = st.sim_time if held_since is None else held_since
-            if st.sim_time - held_since >= expert.cfg.settle_s:
-                success = True
-                break
-        else:
-            held_since = None
+        if hold.update(st.sim_time, st.ee_pos[:2], pose):
+            success = True
+            break
         if st.sim_time >= max_sim_s:
             break
         if ticks % period == 0:

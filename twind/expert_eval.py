@@ -101,9 +101,8 @@ def run_expert_offline(scene: Scene, start_pose, seed: int = 0, max_sim_s: float
                                   q=scene.robot.q_init.copy()))
     expert = PushTExpert(desc, body, ik=ik, config=config, seed=seed)
     driver = TipDriver(expert.ik, TICK_DT)
-    cfg = expert.cfg
     out = twin.tick({})
-    held_since = None
+    hold = expert.holding()
     success = False
     q_excess, overlap = 0.0, 0
     zlo, zhi = np.inf, -np.inf
@@ -122,14 +121,9 @@ def run_expert_offline(scene: Scene, start_pose, seed: int = 0, max_sim_s: float
             overlap += 1
         if pen > -0.002:  # touching: the pushing height is what matters
             zlo, zhi = min(zlo, ee[2]), max(zhi, ee[2])
-        ok = expert.within(pose) and expert.tip_clearance(ee[:2], pose) > 0.002
-        if ok:
-            held_since = st.sim_time if held_since is None else held_since
-            if st.sim_time - held_since >= cfg.settle_s:
-                success = True
-                break
-        else:
-            held_since = None
+        if hold.update(st.sim_time, ee[:2], pose):
+            success = True
+            break
         if st.sim_time >= max_sim_s:
             break
         if ticks % period == 0:
@@ -146,7 +140,7 @@ def run_expert_offline(scene: Scene, start_pose, seed: int = 0, max_sim_s: float
         out = twin.tick({})
         ticks += 1
     dp, dy = expert.errors(pose)
-    t_end = held_since if success else out.state.sim_time
+    t_end = hold.since if success else out.state.sim_time
     return EpisodeResult((float(pose0[0]), float(pose0[1]), float(pose0[2])), seed, success,
                          float(t_end), dp, math.degrees(dy), expert.pushes, expert.lifts, ticks,
                          time.perf_counter() - t_wall, max(q_excess, 0.0),

@@ -243,19 +243,15 @@ def run_expert(link: TwinLink, expert: PushTExpert, driver: TipDriver, rate: flo
     t0 = st.sim_time
     pose = body_pose(st, expert.body)
     j0 = float(pose_cost(pose, expert.goal, expert.cfg.rho))
-    held = None
+    hold = expert.holding()
     success = False
     next_t = time.monotonic()
     while st.sim_time - t0 < timeout:
         st = link.latest()
         pose = body_pose(st, expert.body)
-        if expert.within(pose) and expert.tip_clearance(st.ee_pos[:2], pose) > 0.002:
-            held = st.sim_time if held is None else held
-            if st.sim_time - held >= expert.cfg.settle_s:
-                success = True
-                break
-        else:
-            held = None
+        if hold.update(st.sim_time, st.ee_pos[:2], pose):
+            success = True
+            break
         tips = expert.tips(st, m)
         link.send(driver.trajectory(st.q_des, tips, st.seq, "expert"))
         _account(stats, st)
