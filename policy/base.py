@@ -23,8 +23,9 @@ class Chunk:
 class Policy(Protocol):
     """A policy evaluated offline (``twind eval``): one call decides for every active world.
 
-    A policy may also offer ``act_batch(obs, points, active) -> (worlds, waypoints (k, m, 8),
-    horizon)`` over arrays of all worlds, which the evaluator then prefers.
+    A policy may instead offer ``act_batch(obs, points, active[, images]) -> (worlds, waypoints
+    (k, m, 8), horizon)`` over arrays of all worlds (``ArrayPolicy``), which the evaluator then
+    calls instead of ``act``.
     """
 
     period: int  # ticks between two calls
@@ -34,3 +35,16 @@ class Policy(Protocol):
 
     def act(self, states: Sequence[State | None]) -> list[Chunk | None]:
         """A chunk (or None: keep the current one) per world; None states are inactive."""
+
+
+class ArrayPolicy(Protocol):
+    """A policy over arrays of all worlds (e.g. a network): no per-world messages are built."""
+
+    period: int  # ticks between two calls
+
+    def reset(self, nworld: int, seeds: Sequence[int]) -> None:
+        """New episodes begin in all ``nworld`` worlds (``seeds`` one per world)."""
+
+    def act_batch(self, obs, pts, active: np.ndarray, images: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
+        """(worlds, waypoints (k, m, 8), horizon) for the active worlds of this call."""

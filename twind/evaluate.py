@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from realissim.policy.base import Chunk, Policy
+from realissim.policy.base import ArrayPolicy, Chunk, Policy
 from realissim.protocol.messages import BodyState, State
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
@@ -152,15 +152,16 @@ class _Progress:
                   end="" if self.done < self.total else "\n", file=sys.stderr, flush=True)
 
 
-def evaluate(model: TwinModel, policy: Policy, episodes: Sequence[Episode], nworld: int = 8,
-             config: EvalConfig | None = None, progress: bool = False,
+def evaluate(model: TwinModel, policy: Policy | ArrayPolicy, episodes: Sequence[Episode],
+             nworld: int = 8, config: EvalConfig | None = None, progress: bool = False,
              on_batch: Callable[[int, int], None] | None = None) -> EvalResult:
     """Run ``episodes`` in batches of ``nworld`` worlds with ``policy``; see the module doc."""
     return evaluate_sweep(model, [policy], episodes, nworld, config, progress, on_batch)[0]
 
 
-def evaluate_sweep(model: TwinModel, policies: Sequence[Policy], episodes: Sequence[Episode],
-                   nworld: int = 8, config: EvalConfig | None = None, progress: bool = False,
+def evaluate_sweep(model: TwinModel, policies: Sequence[Policy | ArrayPolicy],
+                   episodes: Sequence[Episode], nworld: int = 8,
+                   config: EvalConfig | None = None, progress: bool = False,
                    on_batch: Callable[[int, int], None] | None = None) -> list[EvalResult]:
     """Every policy on the same ``episodes``, all (policy, episode) pairs sharing the worlds.
 

@@ -20,7 +20,7 @@ from .policy import Policy
 
 
 class CFMBatchPolicy:
-    """``Policy`` (the evaluator's protocol, with ``act_batch``) over a trained CFM policy."""
+    """An ``ArrayPolicy`` (the evaluator calls ``act_batch``) over a trained CFM policy."""
 
     def __init__(self, policy: Policy, period_s: float = 0.5, tick_dt: float = 1.0 / 60.0,
                  steps: int | None = None, step: int | None = None, body_index: int = 0):
@@ -37,9 +37,6 @@ class CFMBatchPolicy:
     def reset(self, nworld: int, seeds: Sequence[int]) -> None:
         """One noise generator per world, seeded by its episode."""
         self._rngs = [np.random.default_rng(int(s)) for s in seeds]
-
-    def act(self, states):
-        raise NotImplementedError("CFMBatchPolicy is used through act_batch")
 
     def act_batch(self, obs, pts, active: np.ndarray, images: np.ndarray | None = None):
         """(worlds, waypoints (k, m, 8), horizon) for the active worlds; ``images`` (N, H, W, 3)
