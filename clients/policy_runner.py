@@ -65,7 +65,7 @@ class RunResult:
 
     reason: str = ""  # "progress", "stopped", "twin gone", "timeout", "error: ..."
     chunks: int = 0
-    progress: float = 0.0
+    progress: float = 0.0  # the highest progress a state of our chunks reported
     latencies_ms: list[float] = field(default_factory=list)
     sent: list[Trajectory] = field(default_factory=list)
 
@@ -86,6 +86,9 @@ class PolicyRunner:
         # ids unique to this run, so a chunk another runner left in the twin is not ours
         self.id_prefix = f"{ID_PREFIX}-{uuid.uuid4().hex[:8]}"
         self._sent_ids: set[str] = set()
+        # the highest progress of any state running one of our chunks: checked on every state,
+        # since the worker only looks at the newest one and a peak can fall between two looks
+        self._peak = 0.0
         self._image: np.ndarray | None = None
         self.image_key = image_key(keys, policy.cfg.repr, policy.cfg.camera) \
             if policy.cfg.images else None
@@ -110,6 +113,8 @@ class PolicyRunner:
             if self._state is None or s.seq >= self._state.seq:
                 self._state = s
                 self._state_wall = time.monotonic()
+            if s.traj_id in self._sent_ids:
+                self._peak = max(self._peak, s.traj_progress)
             self._cond.notify_all()
 
     def stop(self) -> None:
@@ -191,11 +196,11 @@ class PolicyRunner:
                     res.reason = "stopped" if self._stop.is_set() else "twin gone"
                     return
                 last_seq = s.seq
-                if s.traj_id in self._sent_ids:
-                    res.progress = s.traj_progress
-                    if s.traj_progress > cfg.stop_progress:
-                        res.reason = "progress"
-                        return
+                with self._cond:
+                    res.progress = self._peak
+                if res.progress > cfg.stop_progress:
+                    res.reason = "progress"
+                    return
                 if t_first is not None and cfg.max_s is not None and \
                         s.sim_time - t_first > cfg.max_s:
                     res.reason = "timeout"

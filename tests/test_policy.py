@@ -35,6 +35,10 @@ from .policy_demos import record_expert_demos
 STARTS = [(0.50, 0.05, 0.3), (0.58, 0.14, 1.2), (0.52, 0.16, 0.6), (0.60, 0.05, 0.9)]
 SMALL = dict(channels=(32, 64), cond_dim=64, batch=64, lr=2e-3)
 STEPS, EVERY = 400, 20
+# the runner's stop threshold here: 400 steps on 4 demos give a policy whose progress plateaus
+# at 0.87-0.93 from STARTS[0] (offline and online), so the default 0.9 would test the policy's
+# training, not the runner stopping on progress
+STOP = 0.75
 
 
 @pytest.fixture(scope="module")
@@ -209,7 +213,8 @@ def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, o
                              q=scene.robot.q_init.copy())
         for r in s.get(d.keys.ctl_reset, payload=reset.encode(), timeout=5.0):
             assert r.ok is not None
-        runner = PolicyRunner(s, d.keys, policy, RunnerConfig(period_s=0.5, max_s=30.0))
+        runner = PolicyRunner(s, d.keys, policy, RunnerConfig(period_s=0.5, stop_progress=STOP,
+                                                                max_s=30.0))
         done = threading.Thread(target=runner.run)
         done.start()
         done.join(120)
@@ -221,8 +226,11 @@ def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, o
             states.close()
         s.close()
         assert d.stop() == 0, d.output()[-3000:]
-    assert res.reason == "progress", res.reason
-    assert res.progress > 0.9 and res.chunks >= 3
+    assert res.reason == "progress", (res.reason, res.progress)
+    assert res.progress > STOP and res.chunks >= 3
+    # the progress it stopped on is one that a state of its chunks reported
+    ours_p = np.array([m.traj_progress for m in seen if m.traj_id in {t.id for t in res.sent}])
+    assert np.min(np.abs(ours_p - res.progress)) < 1e-12
     sent = {t.id: t for t in res.sent}
     ours = [m for m in seen if m.traj_id in sent]
     assert ours, "the twin never ran one of the runner's chunks"
