@@ -172,7 +172,7 @@ def train_npz(args, path: Path, out: Path) -> None:
     z = np.load(path)
     ds = ChunkDataset(z["obs"], z["actions"], z["demo"], str(z["scene_hash"]))
     t0 = time.monotonic()
-    res = train(policy_config(args), ds, out, args.steps, max(1, args.steps // 4), args.device,
+    res = train(policy_config(args), ds, out, args.steps, max(1, args.steps // 10), args.device,
                 progress=sys.stderr)
     print(json.dumps({"step": res.step, "loss": res.losses[-1] if res.losses else None,
                       "wall_s": time.monotonic() - t0, "device": args.device}))

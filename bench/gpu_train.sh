@@ -6,11 +6,14 @@ nvidia-smi --query-gpu=name --format=csv,noheader
 npz=${NPZ:-.gputrain/demos30.npz}
 steps=${STEPS:-20000}
 # the default net and a wider one, side by side on the one GPU
-python bench/bench_policy_lab.py --train-npz "$npz" --out "$OUT/run-default" --steps "$steps" \
+# a time cap per run (TRAIN_S) keeps the call inside the session's device budget: the
+# checkpoints written by then (every steps/10) come back under $OUT
+cap=${TRAIN_S:-600}
+timeout "$cap" python bench/bench_policy_lab.py --train-npz "$npz" --out "$OUT/run-default" --steps "$steps" \
   --device cuda > "$OUT/train-default.log" 2>&1 &
-python bench/bench_policy_lab.py --train-npz "$npz" --out "$OUT/run-wide" --steps "$steps" \
+timeout "$cap" python bench/bench_policy_lab.py --train-npz "$npz" --out "$OUT/run-wide" --steps "$steps" \
   --device cuda --config-json '{"channels": [128, 256, 512], "cond_dim": 256}' \
   > "$OUT/train-wide.log" 2>&1 &
 wait
 tail -c 300 "$OUT"/train-*.log
-python bench/bench_policy.py --device cuda --out "$OUT/policy-cuda.json" 2>&1 | tail -20 || true
+timeout "${BENCH_S:-120}" python bench/bench_policy.py --device cuda --out "$OUT/policy-cuda.json" 2>&1 | tail -20 || true

@@ -233,7 +233,7 @@ class Dashboard:
                 self._log(p, rr.Asset3D(path=path, albedo_factor=color), static=True)
         for b in scene.bodies:
             name = _chunk(b.name)
-            radii = np.full(len(b.spheres), b.radius)
+            radii = np.asarray(b.radii, np.float64)
             self._body_com[b.name] = np.asarray(b.com, np.float64)
             self._log(entity("body_spheres", body=name),
                       rr.Points3D(b.spheres, radii=radii, colors=[_rgb(b.color)]), static=True)

@@ -132,12 +132,12 @@ class PushPlanner:
     """Chooses the next push for a block pose from all candidate contacts and directions."""
 
     def __init__(self, shape: BlockShape, pusher_radius: float, cfg: ExpertConfig,
-                 workspace: Workspace, spheres: np.ndarray, sphere_radius: float,
+                 workspace: Workspace, spheres: np.ndarray, sphere_radius: float | np.ndarray,
                  seed: int = 0):
         self.shape = BlockShape(shape.centers, shape.halves, shape.com, shape.c * cfg.c_scale)
         self.R = pusher_radius
         self.spheres = np.asarray(spheres, np.float64)[:, :2]
-        self.reach = pusher_radius + sphere_radius
+        self.reach = pusher_radius + np.asarray(sphere_radius, np.float64)  # () or (K,)
         self.cfg = cfg
         self.ws = workspace
         self.rng = np.random.default_rng(seed)
@@ -248,9 +248,10 @@ class PushTExpert:
         self.R = scene.robot.tool.radius
         self.ws = workspace or Workspace()
         self.shape = BlockShape.from_body(b)
-        self.spheres, self.radius = np.asarray(b.spheres, np.float64), float(b.radius)
+        self.spheres = np.asarray(b.spheres, np.float64)
+        self.radii = np.asarray(b.radii, np.float64)  # per sphere (built bodies differ)
         self.planner = PushPlanner(self.shape, self.R, self.cfg, self.ws, self.spheres,
-                                   self.radius, seed)
+                                   self.radii, seed)
         self.ground = scene.ground.z
         self.middle = np.array([0.52, 0.0])  # a block here can be pushed from every side
         self.path: Path | None = None
@@ -284,7 +285,7 @@ class PushTExpert:
         dz = np.maximum(tip[2] - (b[:, 2] + self.ground), 0.0)  # tip above the centre
         # distance from each sphere centre to the cylinder (radius R, from the tip up)
         d = np.hypot(np.maximum(d_xy - self.R, 0.0), dz)
-        return float(np.max(self.radius - d))
+        return float(np.max(self.radii - d))
 
     def tip_clearance(self, tip_xy: np.ndarray, pose: np.ndarray) -> float:
         """Distance (m) between the pusher's side and the block's footprint."""

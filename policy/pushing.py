@@ -240,10 +240,11 @@ def edge_span(shape: BlockShape, p: np.ndarray, n: np.ndarray, margin: float = 0
     return lo, hi
 
 
-def first_contact(starts: np.ndarray, dirs: np.ndarray, centers: np.ndarray, reach: float
-                  ) -> np.ndarray:
-    """Travel (C,) along ``dirs`` from ``starts`` (C, 2) until a disc of radius ``reach`` about
-    any of ``centers`` (C, K, 2) or (K, 2) is touched; inf where the line misses them all.
+def first_contact(starts: np.ndarray, dirs: np.ndarray, centers: np.ndarray,
+                  reach: float | np.ndarray) -> np.ndarray:
+    """Travel (C,) along ``dirs`` from ``starts`` (C, 2) until a disc of radius ``reach`` (one,
+    or (K,) one per centre) about any of ``centers`` (C, K, 2) or (K, 2) is touched; inf where
+    the line misses them all.
 
     With ``reach`` = pusher radius + sphere radius this is where a round pusher
     first meets a block made of spheres.

@@ -108,11 +108,11 @@ def _color(d: dict, name: str, default: Any = ..., where: str = "") -> np.ndarra
 
 @dataclass
 class BodyDescription:
-    """A rigid body made of equal spheres; poses are of its body-frame origin."""
+    """A rigid body made of spheres; poses are of its body-frame origin."""
 
     name: str
     spheres: np.ndarray  # (K, 3) sphere centres, body frame
-    radius: float
+    radius: float  # the largest sphere's radius (every sphere's, for fixed-radius bodies)
     mass: float
     color: np.ndarray  # (3,) RGB in [0, 1]
     init: BodyPose
@@ -120,10 +120,16 @@ class BodyDescription:
     com: np.ndarray  # (3,) centre of mass in the body frame (the origin is the pose)
     shape: dict = field(default_factory=dict)  # generator parameters ("kind": "tblock", ...)
     visual_forces: bool = True
+    radii: np.ndarray | None = None  # (K,) per-sphere radii; None: all ``radius``
+
+    def __post_init__(self) -> None:
+        if self.radii is None:
+            self.radii = np.full(len(self.spheres), float(self.radius))
 
     def to_wire(self) -> dict:
         return {"name": self.name, "spheres": np.asarray(self.spheres, np.float64),
-                "radius": float(self.radius), "mass": float(self.mass),
+                "radius": float(self.radius), "radii": np.asarray(self.radii, np.float64),
+                "mass": float(self.mass),
                 "color": np.asarray(self.color, np.float64), "init": _pose_wire(self.init),
                 "goal": None if self.goal is None else _pose_wire(self.goal),
                 "com": np.asarray(self.com, np.float64), "shape": _plain(self.shape),
@@ -142,12 +148,17 @@ class BodyDescription:
         if not isinstance(shape, dict):
             raise ProtocolError(f"{w}field 'shape' must be a map")
         goal = d.get("goal")
-        return cls(name, spheres, _num(d, "radius", lo=0.0, where=w),
+        radius = _num(d, "radius", lo=0.0, where=w)
+        # "radii" is newer than "radius": a description without it has equal spheres
+        radii = _arr(d, "radii", (len(spheres),), where=w) if "radii" in d else None
+        if radii is not None and (not np.all(radii > 0) or radii.max() > radius + 1e-9):
+            raise ProtocolError(f"{w}field 'radii' must be > 0 and at most 'radius' ({radius})")
+        return cls(name, spheres, radius,
                    _num(d, "mass", lo=0.0, where=w), _color(d, "color", where=w),
                    _pose(_get(d, "init", where=w), "init", w),
                    None if goal is None else _pose(goal, "goal", w),
                    _arr(d, "com", (3,), where=w), dict(shape),
-                   _bool(d, "visual_forces", True, where=w))
+                   _bool(d, "visual_forces", True, where=w), radii)
 
 
 @dataclass
@@ -253,15 +264,17 @@ class RobotDescription:
 
 @dataclass
 class GroundDescription:
-    """The table plane: height, half sizes in x and y, colour."""
+    """The table plane: height, half sizes in x and y about ``center`` (world x, y), colour."""
 
     z: float = 0.0
     size: np.ndarray = field(default_factory=lambda: np.array([1.2, 1.2]))
     color: np.ndarray = field(default_factory=lambda: np.array([0.62, 0.58, 0.52]))
+    center: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
     def to_wire(self) -> dict:
         return {"z": float(self.z), "size": np.asarray(self.size, np.float64),
-                "color": np.asarray(self.color, np.float64)}
+                "color": np.asarray(self.color, np.float64),
+                "center": np.asarray(self.center, np.float64)}
 
     @classmethod
     def parse(cls, d: dict) -> GroundDescription:
@@ -269,7 +282,9 @@ class GroundDescription:
         size = _arr(d, "size", (2,), where=w)
         if size.min() <= 0:
             raise ProtocolError(f"{w}field 'size' must be positive")
-        return cls(_num(d, "z", where=w), size, _color(d, "color", where=w))
+        # "center" is newer than the rest: an answer without it has the plane about the origin
+        return cls(_num(d, "z", where=w), size, _color(d, "color", where=w),
+                   _arr(d, "center", (2,), where=w) if "center" in d else np.zeros(2))
 
 
 @dataclass

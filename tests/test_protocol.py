@@ -130,6 +130,16 @@ def test_scene_description_round_trips_as_the_scene_answer(description):
         back.body("nope")
 
 
+def test_a_description_without_radii_has_equal_spheres(description):
+    """An older twind's answer (no per-sphere radii) still parses: every sphere is 'radius'."""
+    from realissim.protocol import SceneDescription
+
+    d = _wire(description)
+    d["static"]["bodies"][0].pop("radii")
+    t = SceneDescription.from_wire(d).body("tblock")
+    assert t.radii.shape == (len(t.spheres),) and np.all(t.radii == t.radius)
+
+
 def _wire(description):
     return decode(description.encode())
 
@@ -146,6 +156,9 @@ def _wire(description):
     (lambda d: d["static"]["bodies"].append(d["static"]["bodies"][0]), "names repeat"),
     (lambda d: d["static"].update(bodies={"a": 1}), "field 'bodies' must be a list"),
     (lambda d: d["static"]["ground"].update(size=[1.0, float("nan")]), "NaN"),
+    (lambda d: d["static"]["bodies"][0].update(radii=[0.01]), "field 'bodies.tblock.radii'"),
+    (lambda d: d["static"]["bodies"][0].update(
+        radii=[1.0] * len(d["static"]["bodies"][0]["spheres"])), "at most 'radius'"),
 ])
 def test_scene_description_rejections_name_the_field(description, edit, reason):
     from realissim.protocol import SceneDescription

@@ -152,6 +152,15 @@ def test_built_scene_loads_and_builds_physics(built, tmp_path):
     assert m.body_ipos[i] == pytest.approx(b.com, abs=1e-6)
     geoms = [k for k in range(m.ngeom) if m.geom_bodyid[k] == i]
     assert sorted(m.geom_size[geoms, 0]) == pytest.approx(sorted(b.radii))
+    # the scene answer carries the radii, so clients (the expert, viz) see the built shape
+    from realissim.protocol import SceneDescription
+    from realissim.twind.describe import describe_scene
+
+    desc = SceneDescription.decode(describe_scene(s).encode())
+    assert desc.ground.center == pytest.approx(s.ground.center, abs=1e-12)
+    back = desc.body("tblock")
+    assert np.allclose(back.radii, b.radii) and back.radius == pytest.approx(b.radii.max())
+    assert len(np.unique(np.round(back.radii, 5))) > 1
 
 
 def test_capture_roundtrip_and_bad_input(capture, tmp_path):

@@ -36,7 +36,8 @@ def describe_scene(scene: Scene, model: Any = None) -> SceneDescription:
             color=np.asarray(b.color, np.float64).copy(), init=_pose(b.init),
             goal=None if b.goal is None else _pose(b.goal),
             com=np.asarray(b.com, np.float64).copy(), shape=dict(b.shape),
-            visual_forces=bool(b.visual_forces)) for b in scene.bodies],
+            visual_forces=bool(b.visual_forces),
+            radii=np.asarray(b.radii, np.float64).copy()) for b in scene.bodies],
         cameras=[CameraDescription(
             name=c.name, real=bool(c.real), width=int(c.width), height=int(c.height),
             K=np.asarray(c.K, np.float64).copy(), T=np.asarray(c.T, np.float64).copy(),
@@ -49,4 +50,5 @@ def describe_scene(scene: Scene, model: Any = None) -> SceneDescription:
             color=np.asarray(rb.color, np.float64).copy()),
         ground=GroundDescription(float(scene.ground.z),
                                  np.asarray(scene.ground.size, np.float64).copy(),
-                                 np.asarray(scene.ground.color, np.float64).copy()))
+                                 np.asarray(scene.ground.color, np.float64).copy(),
+                                 np.asarray(scene.ground.center, np.float64).copy()))

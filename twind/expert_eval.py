@@ -110,7 +110,7 @@ def run_expert_offline(scene: Scene, start_pose, seed: int = 0, max_sim_s: float
     pose = pose0
     descents = 0
     last_z = float(out.state.ee_pos[2])
-    top = scene.ground.z + float(np.max(expert.spheres[:, 2])) + expert.radius
+    top = scene.ground.z + float(np.max(expert.spheres[:, 2] + expert.radii))
     while True:
         st = out.state
         pose = body_pose(st, body)
