@@ -15,3 +15,10 @@ python bench/bench_lab.py --device cuda --renderers warp --supersample 2 --sizes
 timeout 90 python -m realissim.clients.lab.main --listen tcp/127.0.0.1:7461 --renderer warp \
   --render-device cuda --fps 90 --duration 10 > $OUT/lab-realtime.txt 2>&1
 echo "lab exit $?"; grep -v "^Module\|^Warp\|^   " $OUT/lab-realtime.txt | tail -4
+# issue 15 item 2: the whole online loop in real time (twin on cuda, lab on warp, follower,
+# expert), 60 s of twin time; the demo's last lines hold the twin-vs-lab block error
+timeout 240 python -m realissim.clients.demo --device cuda --duration 60 --port 7463 \
+  > $OUT/demo-cuda.txt 2>&1
+echo "demo exit $?"; tail -6 $OUT/demo-cuda.txt
+d=$(sed -n 's/^realissim demo: logs in \([^;]*\);.*/\1/p' $OUT/demo-cuda.txt)
+[ -n "$d" ] && mkdir -p $OUT/demo-logs && cp "$d"/*.log $OUT/demo-logs/ 2>/dev/null

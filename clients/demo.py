@@ -77,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--width", type=int, default=192, help="camera width on the CPU")
     p.add_argument("--height", type=int, default=108, help="camera height on the CPU")
+    p.add_argument("--fps", type=float, default=None,
+                   help="the lab cameras' frame rate (default: 30 on the CPU, 60 with cuda)")
+    p.add_argument("--renderer", choices=("opengl", "warp", "auto"), default=None,
+                   help="the lab's camera renderer (default: opengl on the CPU; auto with cuda, "
+                   "which is mujoco-warp's ray tracer where OpenGL does not start, as on a "
+                   "headless GPU server)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT)
     p.add_argument("--twin", default="twin")
     p.add_argument("--record", metavar="DIR", default=None, help="record the session")
@@ -96,22 +102,23 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--width/--height must lie in 8..4096, got {args.width}x{args.height}")
     if not 1 <= args.port <= 65535:
         p.error(f"--port must lie in 1..65535, got {args.port}")
+    if args.fps is not None and not (math.isfinite(args.fps) and 1 <= args.fps <= 240):
+        p.error(f"--fps must lie in 1..240, got {args.fps}")
     return run_demo(args)
 
 
-def run_demo(args: argparse.Namespace) -> int:
-    """Run the demo until Ctrl-C or ``--duration`` s of twin time."""
-    port = args.port
-    ep = f"tcp/127.0.0.1:{port}"
+def commands(args: argparse.Namespace, ep: str) -> dict[str, list[str]]:
+    """The processes the demo starts (name -> argv), twind first; the lab renders with OpenGL
+    in lockstep on the CPU, and in real time with ``--renderer auto`` (warp on a GPU server
+    without OpenGL) at 60 fps with ``--device cuda``."""
+    py = sys.executable
     twin = args.twin
     cuda = args.device == "cuda"
     w, h = (480, 270) if cuda else (args.width, args.height)
-    folder = Path(tempfile.mkdtemp(prefix="realissim-demo-"))
-    py = sys.executable
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env.setdefault("MUJOCO_GL", "egl")
     common = ["--connect", ep, "--twin", twin]
     lock = [] if cuda else ["--lockstep"]
+    fps = args.fps if getattr(args, "fps", None) else (60.0 if cuda else 30.0)
+    renderer = getattr(args, "renderer", None) or ("auto" if cuda else "opengl")
     cmds = {
         # the twin's real cameras shrunk to the lab's image size (the same lenses)
         "twind": [py, "-m", "realissim.twind.cli", "serve", "--scene", "pusht.yaml",
@@ -119,7 +126,7 @@ def run_demo(args: argparse.Namespace) -> int:
                   "--device", args.device, *lock,
                   *(["--record", args.record] if args.record else [])],
         "lab": [py, "-m", "realissim.clients.lab.main", *common, *lock, "--width", str(w),
-                "--height", str(h), "--fps", "30",
+                "--height", str(h), "--fps", f"{fps:g}", "--renderer", renderer,
                 *([] if cuda else ["--no-shadows"]),
                 "--block-offset", "0.012", "0.006", "5"],
         "follower": [py, "-m", "realissim.clients.follower.main", "--lab", *common,
@@ -130,6 +137,18 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.viz:
         cmds["viz"] = [py, "-m", "realissim.clients.viz", *common,
                        *(["--save", args.viz] if args.viz.endswith(".rrd") else [])]
+    return cmds
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Run the demo until Ctrl-C or ``--duration`` s of twin time."""
+    port = args.port
+    ep = f"tcp/127.0.0.1:{port}"
+    twin = args.twin
+    folder = Path(tempfile.mkdtemp(prefix="realissim-demo-"))
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("MUJOCO_GL", "egl")
+    cmds = commands(args, ep)
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: open(folder / f"{n}.log", "w") for n in cmds}
     stop = threading.Event()

@@ -108,6 +108,24 @@ def test_the_demo_is_a_client_and_twind_only_runs_it():
     assert r.returncode == 2 and "realissim-demo: error: --width/--height" in r.stderr
 
 
+def test_the_gpu_demo_runs_the_lab_in_real_time_without_opengl():
+    """--device cuda: no lockstep, 480x270 at 60 fps, the lab's renderer auto (warp where OpenGL
+    does not start, as on a headless GPU server); the CPU demo keeps OpenGL in lockstep."""
+    from realissim.clients.demo import build_parser, commands
+
+    gpu = commands(build_parser().parse_args(["--device", "cuda"]), "tcp/127.0.0.1:1")
+    lab = gpu["lab"]
+    assert "--lockstep" not in lab and "--lockstep" not in gpu["twind"]
+    assert lab[lab.index("--renderer") + 1] == "auto" and lab[lab.index("--fps") + 1] == "60"
+    assert lab[lab.index("--width") + 1:lab.index("--width") + 4] == ["480", "--height", "270"]
+    cpu = commands(build_parser().parse_args(["--renderer", "warp", "--fps", "45"]), "x")
+    assert "--lockstep" in cpu["lab"] and cpu["lab"][cpu["lab"].index("--renderer") + 1] == "warp"
+    assert cpu["lab"][cpu["lab"].index("--fps") + 1] == "45"
+    r = subprocess.run([sys.executable, "-m", "realissim.clients.demo", "--fps", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--fps must lie in 1..240" in r.stderr
+
+
 ENTRY_POINTS = {  # console script -> the module whose main() it runs (pyproject.toml)
     "twind": "realissim.twind.cli", "realissim-lab": "realissim.clients.lab.main",
     "realissim-teleop": "realissim.clients.teleop.main",
