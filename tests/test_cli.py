@@ -135,6 +135,7 @@ ENTRY_POINTS = {  # console script -> the module whose main() it runs (pyproject
     "realissim-train": "realissim.clients.train",
     "realissim-policy": "realissim.clients.policy_runner",
     "realissim-export": "realissim.clients.export",
+    "realissim-capture": "realissim.clients.capture",
 }
 
 

@@ -36,6 +36,9 @@ class VoxelHull:
         return float(self.occ.sum()) * self.voxel**3
 
 
+MAX_VOXELS = 60_000_000  # ~1.5 GB of index arrays while carving
+
+
 def _grid(lo: np.ndarray, hi: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     n = np.maximum(1, np.ceil((hi - lo) / voxel - 1e-9).astype(int))
     return lo, n
@@ -43,8 +46,10 @@ def _grid(lo: np.ndarray, hi: np.ndarray, voxel: float) -> tuple[np.ndarray, np.
 
 def _carve_points(capture: Capture, name: str, pts: np.ndarray, depth_margin: float
                   ) -> np.ndarray:
-    """Which world points (N, 3) no view shows to be empty of object ``name``."""
+    """Which world points (N, 3) no view shows to be empty of object ``name`` and at least one
+    view shows on its mask (a point no camera sees is not evidence of the object)."""
     keep = np.ones(len(pts), bool)
+    seen_on = np.zeros(len(pts), bool)
     for v in capture.views:
         mask = v.masks.get(name)
         if mask is None:
@@ -72,7 +77,8 @@ def _carve_points(capture: Capture, name: str, pts: np.ndarray, depth_margin: fl
             # on the mask: the voxel floats in front of the surface the camera saw
             empty |= on & has & (z[idx] < d - depth_margin)
         keep[idx[empty]] = False
-    return keep
+        seen_on[idx[on]] = True
+    return keep & seen_on
 
 
 def _bilinear(depth: np.ndarray, uv: np.ndarray, smooth: float = 0.005) -> np.ndarray:
@@ -107,6 +113,12 @@ def carve(capture: Capture, name: str, ground: Ground, voxel: float = 0.001,
     lo[2] = max(lo[2], gz)  # layers start on the ground: bottom spheres can touch it
     lo[2] = gz + np.floor((lo[2] - gz) / voxel) * voxel
     lo, n = _grid(lo, hi, voxel)
+    if int(np.prod(n)) > MAX_VOXELS:
+        size = " x ".join(f"{k * voxel:.2f}" for k in n)
+        raise CaptureError(f"object {name!r}: its search box is {size} m, {int(np.prod(n))} "
+                           f"voxels of {voxel * 1e3:g} mm (at most {MAX_VOXELS}): its masks "
+                           "leave too much of the cell uncarved; check them, or use a coarser "
+                           "--voxel")
     ii = np.indices(tuple(n)).reshape(3, -1).T
     keep = np.zeros(len(ii), bool)
     for s in range(0, len(ii), chunk):
