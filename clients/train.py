@@ -144,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default {default_cache_dir()})")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's, one per core; on a small shared "
+                   "machine 1 is often several times faster)")
     p.add_argument("--include-failed", action="store_true",
                    help="also learn from demos recorded as failed")
     p.add_argument("--no-resume", action="store_true",
@@ -167,8 +170,15 @@ def _demos(folder: str, args, cfg: PolicyConfig) -> list[DemoArrays]:
 @entry
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    args = build_parser().parse_args(argv)
+    p = build_parser()
+    args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.threads is not None:
+        if args.threads < 1:
+            p.error(f"--threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         img = dict(camera=args.camera, image_size=parse_size(args.image_size),
                    vision_width=args.vision_width) if args.repr != "state" else {}

@@ -193,7 +193,7 @@ def test_mismatched_checkpoints_are_refused(run, demos, one_thread, tmp_path):
 def test_train_cli_refuses_another_shape(run, demo_dir):
     cmd = [sys.executable, "-m", "realissim.clients.train", "--demos", str(demo_dir),
            "--out", str(run), "--steps", str(STEPS + 1), "--channels", "16,32", "--quiet",
-           "--include-failed"]
+           "--threads", "1", "--include-failed"]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert p.returncode == 3, p.stderr
     assert "cannot resume" in p.stderr and "channels" in p.stderr
