@@ -109,6 +109,41 @@ def test_holding_still_never_succeeds_and_its_stuck_states_reload_exactly(model,
         assert np.array_equal(first.bodies.pos, back.observe().body_pos[k])
 
 
+class ClaimsDone:
+    """Holds still but claims progress 1 in its first chunk; counts its calls per world."""
+
+    period = 6
+
+    def __init__(self, horizon: float):
+        self.horizon, self.calls = horizon, []
+
+    def reset(self, nworld, seeds):
+        self.calls = []
+
+    def act(self, states):
+        self.calls.append([s is not None for s in states])
+        return [None if s is None else
+                Chunk(np.column_stack([np.tile(s.q_des, (32, 1)), np.ones(32)]), self.horizon,
+                      "claims") for s in states]
+
+
+@pytest.mark.parametrize("finish", [True, False])
+def test_a_policy_past_its_progress_runs_its_last_chunk_out_before_scoring(model, finish):
+    """As on the robot, where the runner stops asking but the twin runs the chunk it was sent
+    to its end: no more calls for that world, scored after the chunk and settle_s."""
+    pol = ClaimsDone(horizon=1.0)
+    cfg = EvalConfig(max_sim_s=5.0, settle_s=0.3, finish_chunk=finish)
+    res = evaluate(model, pol, episodes_for(STARTS[:1], 1), nworld=1, config=cfg)
+    o = res.outcomes[0]
+    assert o.progress_success and not o.success
+    # the first chunk's progress passes at once, so that call is the only one
+    assert [c for c in pol.calls if any(c)] == [[True]]
+    if finish:
+        assert o.sim_time == pytest.approx(1.0 + 0.3, abs=3 * model.dt)  # tick rounding
+    else:
+        assert o.sim_time < 0.1
+
+
 def test_wilson_interval():
     lo, hi = wilson(57, 100)
     assert lo == pytest.approx(0.472, abs=1e-3) and hi == pytest.approx(0.662, abs=1e-3)

@@ -3,7 +3,10 @@
 The same core, trajectory following and model as the daemon: episodes start from
 given block poses, a policy is asked for a chunk every ``period`` ticks per world
 (one call for all worlds), and each episode ends when it succeeds (held), when the
-policy's own progress passes ``stop_progress``, or at ``max_sim_s``. Outcomes are
+policy's own progress passes ``stop_progress``, or at ``max_sim_s``. As on the robot,
+where the runner stops asking but the twin runs the chunk it was sent to its end, a
+world whose progress passed is no longer asked and is scored once that chunk is done
+and ``settle_s`` has passed (``EvalConfig.finish_chunk``). Outcomes are
 scored two ways (the paper's): the policy's progress and the ground truth (block
 within ``pos_tol``/``yaw_tol`` of its goal). States where an episode got stuck are
 kept as exact world states, to be saved as start states of later runs.
@@ -70,6 +73,9 @@ class EvalConfig:
     stop_progress: float = 0.9
     stuck_s: float = 8.0  # no improvement of the pose error for this long = stuck
     stuck_far: float = 0.02  # ... while farther than this (m, pose cost) from the goal
+    # after progress passed: run the last chunk out and settle before scoring (the robot
+    # does); False scores at the tick progress passed
+    finish_chunk: bool = True
 
 
 @dataclass
@@ -280,6 +286,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
     best = np.full(n, np.inf)
     best_tick = np.zeros(n, np.int64)
     max_prog = np.zeros(n)
+    finished = np.full(n, -1, np.int64)  # tick the last chunk ended after progress passed
     stuck = np.zeros(n, bool)
     wticks = np.zeros(n, np.int64)
     ended: list[Outcome | None] = [None] * n
@@ -310,7 +317,13 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                                   "sim_time": float(ps.time[w]),
                                   "pose": [*ps.body_pos[w, b, :2].tolist(), float(yaw[w])],
                                   "cost": float(cost[w])}))
-        done = active & ((held > settle) | (max_prog > cfg.stop_progress) | (tick >= ticks_max))
+        passed = max_prog > cfg.stop_progress
+        if cfg.finish_chunk:
+            finished = np.where(active & passed & pts.done & (finished < 0), tick, finished)
+            scored = (finished >= 0) & (tick - finished >= settle)
+        else:
+            scored = passed
+        done = active & ((held > settle) | scored | (tick >= ticks_max))
         if done.any():
             for w in np.nonzero(done)[0]:
                 active[w] = False
@@ -328,9 +341,10 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
             for k in due:
                 p, sl = groups[k]
-                if active[sl].any():
+                asking = active & ~passed  # past its progress a world only runs its chunk out
+                if asking[sl].any():
                     images = _images(model, policies[p], obs, n, renderers, views)
-                    _ask(model, policies[p], st, obs, pts, active, sl,
+                    _ask(model, policies[p], st, obs, pts, asking, sl,
                          None if images is None else images[sl])
         pts = step(model, st, Control())
         wticks += active
