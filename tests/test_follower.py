@@ -608,7 +608,14 @@ def test_follower_process_refuses_a_far_robot_unless_a_slow_move_is_allowed(rout
             if "following" in st:
                 break
         assert {"slow_move", "following"} <= {m.status for m in measured.snapshot()}
-        assert np.max(np.abs(measured.latest().q - Q0)) < 0.05
+        # it switches to following within near_rad (0.05 rad) of the twin, then closes the gap
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10 and np.max(np.abs(measured.latest().q - Q0)) >= 0.01:
+            pub.put(RobotQ(seq, time.time(), seq / RATE, Q0).encode())
+            seq += 1
+            time.sleep(1 / RATE)
+        assert np.max(np.abs(measured.latest().q - Q0)) < 0.01
+        assert measured.latest().status == "following"
         procs[1].send_signal(signal.SIGTERM)
         out = procs[1].communicate(timeout=15)[0].decode()
         assert procs[1].returncode == 0, out
