@@ -43,11 +43,12 @@ def _stats(x: list[float]) -> dict:
     if not len(a):
         return {"n": 0}
     return {"n": len(a), "p50": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-            "mean": float(a.mean())}
+            "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
 
 
 def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = True,
-        device: str = "cpu", rate: float | None = None) -> dict:
+        device: str = "cpu", rate: float | None = None, lab_fps: float = 30.0,
+        lab_renderer: str = "auto") -> dict:
     """One configuration: twind + lab (real time) + follower --fake, measured for ``seconds``.
 
     Without correction the twin keeps its 60 Hz on any machine, which is what the
@@ -130,7 +131,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
             s.declare_subscriber(keys.robot_measured, on_meas)]
     common = ["--connect", ep, "--twin", twin, *flag]
     procs.append(subprocess.Popen([py, "-m", "realissim.clients.lab.main", *common, "--width",
-                                   str(w), "--height", str(h), "--no-shadows", "--fps", "30"],
+                                   str(w), "--height", str(h), "--no-shadows", "--fps",
+                                   f"{lab_fps:g}", "--renderer", lab_renderer],
                                   stdout=log, stderr=subprocess.STDOUT, env=env))
     procs.append(subprocess.Popen([py, "-m", "realissim.clients.follower.main", "--fake",
                                    *common, "--publish-hz", "1000"],
@@ -143,6 +145,7 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     time.sleep(seconds)
     with lock:
         out = {"shm": shm, "correction": correction, "size": f"{w}x{h}", "device": device,
+               "rate": rate, "lab_fps": lab_fps, "lab_renderer": lab_renderer,
                "state_rate_hz": n_states[0] / seconds, "tick_ms": _stats(ticks),
                "overruns_in_window": (overruns[-1] - overruns[0]) if overruns else -1,
                "frame_age_at_correction_ms": _stats(ages),
@@ -171,21 +174,24 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--rate", type=float, default=None, help="tick rate (default: scene)")
     ap.add_argument("--configs", default="shm-corr,shm-nocorr,noshm-corr,noshm-nocorr")
+    ap.add_argument("--lab-fps", type=float, default=30.0, help="the lab cameras' frame rate")
+    ap.add_argument("--lab-renderer", default="auto", choices=("auto", "opengl", "warp"),
+                    help="the lab's renderer (auto: warp where OpenGL does not start)")
     ap.add_argument("--out", default="bench/out/latency.json")
     a = ap.parse_args()
     res = [run(c.startswith("shm"), a.seconds, (a.width, a.height), c.endswith("-corr"),
-               a.device, a.rate) for c in a.configs.split(",")]
+               a.device, a.rate, a.lab_fps, a.lab_renderer) for c in a.configs.split(",")]
     print(f"{'shm':5s} {'corr':5s} {'frame age at correction':>26s} {'capture->state':>18s} "
-          f"{'tick->follower':>18s}   (ms, p50 / p95)")
+          f"{'tick->follower':>18s}   (ms, p50 / p99)")
     for r in res:
         print(f"  {r['device']} {r['size']}: state at the client {r['state_rate_hz']:.1f} Hz, "
               f"tick p50 {r['tick_ms'].get('p50', float('nan')):.2f} ms "
-              f"p95 {r['tick_ms'].get('p95', float('nan')):.2f} ms, "
+              f"p99 {r['tick_ms'].get('p99', float('nan')):.2f} ms, "
               f"{r['overruns_in_window']} overruns in the window")
         cols = [r[k] for k in ("frame_age_at_correction_ms", "capture_to_state_at_client_ms",
                                "twin_tick_to_follower_ms")]
         print(f"{str(r['shm']):5s} {str(r['correction']):5s} " + " ".join(
-            f"{c.get('p50', float('nan')):>11.2f} / {c.get('p95', float('nan')):6.2f}"
+            f"{c.get('p50', float('nan')):>11.2f} / {c.get('p99', float('nan')):6.2f}"
             for c in cols))
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
