@@ -104,6 +104,40 @@ def test_robust_to_noise_and_brightness(scene, truth_images):
     assert all(1.1 < g < 1.3 for g in gains), gains  # the 20 % exposure change was found
 
 
+def test_online_appearance_refinement_learns_the_table_where_no_body_is(scene, truth_images):
+    """correction.appearance_rate > 0: a slow lighting change on part of the table (12 %
+    darker) is learnt into the static layer; the block, seen where the estimate is not yet,
+    is not; tracking stays as good; rate 0 leaves the layer as modelled."""
+    import dataclasses
+
+    imgs = truth_images.astype(np.float32)
+    stain = np.zeros(imgs.shape[:3], bool)
+    stain[:, int(H * 0.55):int(H * 0.8), int(W * 0.05):int(W * 0.3)] = True
+    imgs[stain] *= 0.88
+    imgs = imgs.astype(np.uint8)
+    res = {}
+    for rate in (0.0, 0.1):
+        sc = dataclasses.replace(scene, correction=dataclasses.replace(scene.correction,
+                                                                       appearance_rate=rate))
+        twin, outs = run_in_process(sc, imgs, 60, displaced())
+        e = twin.corrector.estimator
+        bg = e.r_dyn.bg.numpy().reshape(imgs.shape).astype(np.float64)
+        mask = e.mask.numpy().reshape(imgs.shape[:3]) > 0
+        gain = np.array([outs[-1].cameras[c.name]["gain"] for c in e.cams])[:, None, None, :]
+        target = imgs.astype(np.float64) / 255.0 / gain
+        sel = stain & mask
+        assert sel.sum() > 50
+        res[rate] = (float(np.abs(bg - target)[sel].mean()), pose_error(outs[-1].state), e)
+    (err0, (dp0, dy0), _), (err1, (dp1, dy1), e1) = res[0.0], res[0.1]
+    assert err1 < 0.25 * err0, (err0, err1)  # the stain is learnt
+    assert dp1 < max(dp0, 1.5e-3) + 5e-4 and dy1 < max(dy0, 1.0) + 0.5, (dp0, dp1, dy0, dy1)
+    # under the (estimated) block nothing is learnt: the residual there is exactly zero
+    alpha = e1.r_dyn.out_alpha.numpy().reshape(imgs.shape[:3])
+    resid = e1.bg_resid.numpy().reshape(imgs.shape)
+    assert (alpha > 0.5).sum() > 20 and np.all(resid[alpha > 0.5] == 0.0)
+    assert not hasattr(res[0.0][2], "bg_resid")  # off by default: no residual at all
+
+
 def test_camera_that_stops_is_ignored(scene, truth_images):
     twin, outs = run_in_process(scene, truth_images, 80, displaced(), drop_after=10)
     info = outs[-1].cameras

@@ -208,6 +208,10 @@ class CorrectionConfig:
     max_torque: float = 1.0
     stale_s: float = 0.5
     masks: dict[str, CameraMask] = field(default_factory=dict)  # by real camera name
+    # online refinement of the static layer's colours: per new frame, each pixel the
+    # corrected bodies do not cover moves this fraction of the way to the (exposure-
+    # compensated) camera image; 0 (the default) keeps the modelled colours
+    appearance_rate: float = 0.0
 
 
 @dataclass
@@ -498,7 +502,10 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         d = CorrectionConfig()
         num = {k: c.num(k, getattr(d, k), lo=0) for k in (
             "lr_pos", "lr_rot", "kp_force", "ki_force", "kd_force", "kp_torque", "ki_torque",
-            "kd_torque", "integral_limit", "max_force", "max_torque", "stale_s")}
+            "kd_torque", "integral_limit", "max_force", "max_torque", "stale_s",
+            "appearance_rate")}
+        if num["appearance_rate"] > 0.5:
+            c.fail("appearance_rate", f"must lie in [0, 0.5], got {num['appearance_rate']}")
         masks = _masks(c, base_dir, [k.name for k in cams if k.real]) if c.has("masks") else {}
         corr = CorrectionConfig(iterations=c.int("iterations", d.iterations, lo=0),
                                 loss=c.str("loss", d.loss, choices=("l1", "l2", "huber")),

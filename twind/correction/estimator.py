@@ -13,7 +13,10 @@ Per tick, for the bodies that take visual forces:
    Adam iterations (when a camera brought a new frame) on the photometric loss
    (L1, L2 or Huber) between the render and the newest frame of every fresh
    camera, after per-camera, per-channel gain compensation (exposure changes do
-   not look like motion).
+   not look like motion);
+3. optionally (``correction.appearance_rate`` > 0), the static layer's colours follow
+   the frames slowly where no corrected body is drawn and the difference is small
+   (lighting drift), as a per-pixel residual reset wherever the static render changes.
 
 The estimate, its Adam moments and the whole refinement live on the device
 (``kernels.py``): per tick the host uploads the new frames' bytes, the twin's pose
@@ -227,6 +230,12 @@ class PoseEstimator:
                                                          self.H).ravel() for c in self.cams]),
                              float)
         self.grad_img = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
+        # online appearance refinement (off at rate 0): the static render and its residual
+        self.appearance_rate = float(self.cfg.appearance_rate)
+        if self.appearance_rate > 0:
+            self.bg_base = wp.full(self.C * self.npix, wp.vec3(-1.0, -1.0, -1.0),
+                                   dtype=wp.vec3, device=d)
+            self.bg_resid = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
         self.loss = wp.zeros(self.C, dtype=float, device=d)
         self.ro = wp.zeros((self.C, 3), dtype=float, device=d)
         self.rr = wp.zeros((self.C, 3), dtype=float, device=d)
@@ -312,6 +321,12 @@ class PoseEstimator:
                           self.link_quat], outputs=[self.means_s, self.quats_s])
         rgb, alpha, depth = self.r_static.forward(self.means_s, self.quats_s, self.w_scales_s,
                                                   self.w_opac_s, self.w_col_s)
+        if self.appearance_rate > 0:
+            wp.launch(ck.static_layer_refined, dim=self.C * self.npix, device=d,
+                      inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask,
+                              self.bg_base, self.bg_resid],
+                      outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
+            return
         wp.launch(ck.static_layer, dim=self.C * self.npix, device=d,
                   inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask],
                   outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
@@ -376,8 +391,8 @@ class PoseEstimator:
             wp.launch(ck.pose_gaussians, dim=len(self.dyn_idx), device=d,
                       inputs=[self.w_slot, self.w_mean_local, self.w_quat_local, self.est_com,
                               self.est_quat], outputs=[self.means_d, self.quats_d])
-            rgb, _, _ = self.r_dyn.forward(self.means_d, self.quats_d, self.w_scales_d,
-                                           self.w_opac_d, self.w_col_d)
+            rgb, alpha, _ = self.r_dyn.forward(self.means_d, self.quats_d, self.w_scales_d,
+                                               self.w_opac_d, self.w_col_d)
             flat = rgb.flatten()
             if it == 0:  # exposure compensation from the first render of the tick
                 self.ro.zero_()
@@ -403,6 +418,12 @@ class PoseEstimator:
                               1.0 - b1**t, 1.0 - b2**t, self.adam_m, self.adam_v,
                               self.est_com, self.est_quat, self.twin_com, self.twin_quat,
                               self.TRUST_M, self.TRUST_RAD, self.flags])
+        if self.appearance_rate > 0 and cfg.iterations > 0:
+            # where the last render drew no corrected body, the frame teaches the static layer
+            wp.launch(ck.refine_background, dim=n, device=d,
+                      inputs=[self.obs, alpha.flatten(), self.mask, self.gain, self.weight,
+                              self.npix, self.appearance_rate, self.bg_base, self.bg_resid],
+                      outputs=[self.r_dyn.bg])
         self._pack_ops()
 
     def _replay(self, name: str, ops: Callable[[], None]) -> None:

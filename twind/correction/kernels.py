@@ -85,6 +85,58 @@ def static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
         mask[i] = 0.0
 
 
+@wp.kernel(enable_backward=False)
+def static_layer_refined(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
+                          depth: wp.array(dtype=float), user_mask: wp.array(dtype=float),
+                          base: wp.array(dtype=wp.vec3), resid: wp.array(dtype=wp.vec3),
+                          bg: wp.array(dtype=wp.vec3), bg_depth: wp.array(dtype=float),
+                          mask: wp.array(dtype=float)):
+    """``static_layer`` plus the learnt colour residual of each pixel (online refinement)."""
+    i = wp.tid()
+    c = rgb[i]
+    d = c - base[i]
+    if wp.max(wp.abs(d[0]), wp.max(wp.abs(d[1]), wp.abs(d[2]))) > 0.02:
+        # the static render changed here (the robot moved): what was learnt is stale
+        resid[i] = wp.vec3(0.0)
+    base[i] = c
+    bg[i] = c + resid[i]
+    if alpha[i] > 0.5:
+        bg_depth[i] = depth[i]
+        mask[i] = user_mask[i]
+    else:
+        bg_depth[i] = wp.inf
+        mask[i] = 0.0
+
+
+DRIFT_MAX = wp.constant(0.08)  # colour difference (0..1) the refinement still learns
+
+
+@wp.kernel(enable_backward=False)
+def refine_background(obs: wp.array(dtype=wp.vec3), alpha_dyn: wp.array(dtype=float),
+                      mask: wp.array(dtype=float), gain: wp.array2d(dtype=float),
+                      weight: wp.array(dtype=float), npix: int, rate: float,
+                      base: wp.array(dtype=wp.vec3), resid: wp.array(dtype=wp.vec3),
+                      bg: wp.array(dtype=wp.vec3)):
+    """Move the static layer's colour a step toward a fresh camera's exposure-compensated
+    image where no corrected body is drawn and the two differ by less than ``DRIFT_MAX``
+    (lighting drifts slowly; a larger difference is something else, the tracked object
+    itself where the estimate is not yet, and must not become background); the residual
+    is bounded (+-0.5)."""
+    i = wp.tid()
+    c = i // npix
+    if weight[c] <= 0.0 or mask[i] <= 0.0 or alpha_dyn[i] > 1.0e-3:
+        return
+    o = obs[i]
+    t = wp.vec3(o[0] / gain[c, 0], o[1] / gain[c, 1], o[2] / gain[c, 2])
+    e = t - bg[i]
+    if wp.max(wp.abs(e[0]), wp.max(wp.abs(e[1]), wp.abs(e[2]))) > DRIFT_MAX:
+        return
+    r = resid[i] + rate * e
+    r = wp.vec3(wp.clamp(r[0], -0.5, 0.5), wp.clamp(r[1], -0.5, 0.5), wp.clamp(r[2], -0.5, 0.5))
+    resid[i] = r
+    bg[i] = base[i] + r
+
+
 # Per-camera sums (exposure fit, loss) are reduced by REDUCE_THREADS threads per camera,
 # each looping over its share of the pixels: one atomic per thread instead of one per
 # pixel, which serialized on a handful of addresses (2.8 ms per tick on an H100).
