@@ -110,28 +110,23 @@ class Grabber:
         return name
 
     def _on_frame(self, sample) -> None:
-        name = self._name(str(sample.key_expr))
-        if name is None:
-            return
-        try:
-            f = CameraFrame.decode(sample.payload.to_bytes())
-        except ProtocolError as e:
-            log.warning("ignoring a bad frame of %s: %s", name, e)
-            return
-        with self.lock:
-            self.frames[name] = f
+        self._keep(sample, CameraFrame, self.frames)
 
     def _on_info(self, sample) -> None:
+        self._keep(sample, CameraInfo, self.infos)
+
+    def _keep(self, sample, cls, store: dict) -> None:
+        """Decode one message of a camera we want and keep it as that camera's newest."""
         name = self._name(str(sample.key_expr))
         if name is None:
             return
         try:
-            info = CameraInfo.decode(sample.payload.to_bytes())
+            msg = cls.decode(sample.payload.to_bytes())
         except ProtocolError as e:
-            log.warning("ignoring a bad camera info of %s: %s", name, e)
+            log.warning("ignoring a bad %s of %s: %s", cls.KIND, name, e)
             return
         with self.lock:
-            self.infos[name] = info
+            store[name] = msg
 
     def ready(self) -> list[str]:
         """The cameras with both a frame and a calibration of the frame's size."""

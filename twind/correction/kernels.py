@@ -68,13 +68,11 @@ def trust_clip(b: int, est_com: wp.array(dtype=wp.vec3), est_quat: wp.array(dtyp
 
 
 # ---------------------------------------------------------------- kernels
-@wp.kernel(enable_backward=False)
-def static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
-                  depth: wp.array(dtype=float), user_mask: wp.array(dtype=float),
-                  bg: wp.array(dtype=wp.vec3), bg_depth: wp.array(dtype=float),
-                  mask: wp.array(dtype=float)):
-    i = wp.tid()
-    bg[i] = rgb[i]
+@wp.func
+def layer_depth_and_mask(i: int, alpha: wp.array(dtype=float), depth: wp.array(dtype=float),
+                         user_mask: wp.array(dtype=float), bg_depth: wp.array(dtype=float),
+                         mask: wp.array(dtype=float)):
+    """The static layer's depth and compared-pixel mask at pixel ``i``."""
     # pixels the scene's Gaussians do not cover (beyond the table) are not compared:
     # the twin has no model of what is there; nor are those the scene's masks leave out
     if alpha[i] > 0.5:
@@ -83,6 +81,16 @@ def static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
     else:
         bg_depth[i] = wp.inf
         mask[i] = 0.0
+
+
+@wp.kernel(enable_backward=False)
+def static_layer(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float),
+                  depth: wp.array(dtype=float), user_mask: wp.array(dtype=float),
+                  bg: wp.array(dtype=wp.vec3), bg_depth: wp.array(dtype=float),
+                  mask: wp.array(dtype=float)):
+    i = wp.tid()
+    bg[i] = rgb[i]
+    layer_depth_and_mask(i, alpha, depth, user_mask, bg_depth, mask)
 
 
 @wp.kernel(enable_backward=False)
@@ -100,12 +108,7 @@ def static_layer_refined(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=flo
         resid[i] = wp.vec3(0.0)
     base[i] = c
     bg[i] = c + resid[i]
-    if alpha[i] > 0.5:
-        bg_depth[i] = depth[i]
-        mask[i] = user_mask[i]
-    else:
-        bg_depth[i] = wp.inf
-        mask[i] = 0.0
+    layer_depth_and_mask(i, alpha, depth, user_mask, bg_depth, mask)
 
 
 DRIFT_MAX = wp.constant(0.08)  # colour difference (0..1) the refinement still learns
