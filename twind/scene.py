@@ -223,6 +223,9 @@ class Scene:
     correction: CorrectionConfig
     source: str = ""  # YAML text, kept so recordings can store the scene
     path: str = ""
+    # fitted Gaussians (twind scene appearance) replacing the procedural ones of the parts
+    # the file holds; "" = all procedural
+    appearance: str = ""
 
     @property
     def hash(self) -> str:
@@ -504,9 +507,17 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
                                 loss=c.str("loss", d.loss, choices=("l1", "l2", "huber")),
                                 masks=masks, **num)
         c.done()
+    appearance = ""
+    if r.has("appearance"):
+        f = Path(r.str("appearance"))
+        f = f if f.is_absolute() else base_dir / f
+        if not f.is_file():
+            raise SceneError(f"appearance: no such file {str(f)!r} (a path relative to the "
+                             f"scene file, written by 'twind scene appearance')")
+        appearance = str(f)
     scene = Scene(name=r.str("name", Path(path).stem or "scene"), physics=phys, ground=ground,
                   bodies=bodies, robot=robot, cameras=cams, correction=corr, source=text,
-                  path=path)
+                  path=path, appearance=appearance)
     r.done()
     _check_links(scene)
     return scene

@@ -26,7 +26,7 @@ from realissim.protocol.poses import quat_mul as quat_mul
 from realissim.protocol.poses import quat_rotate as quat_rotate
 
 from ..physics.model import ModelIndex, panda_urdf
-from ..scene import BodyConfig, Scene
+from ..scene import BodyConfig, Scene, SceneError
 
 # Panda links that carry a collision mesh (example-robot-data file names).
 _LINK_MESHES = {f"panda_link{i}": f"link{i}.stl" for i in range(8)} | {"panda_hand": "hand.stl"}
@@ -91,6 +91,86 @@ class SceneGaussians:
         return {"body": self.body, "mean": self.mean, "quat": self.quat, "scale": self.scale,
                 "opacity": self.opacity, "color": self.color,
                 "parts": [[k, s.start, s.stop] for k, s in self.parts.items()]}
+
+
+# ---------------------------------------------------------------- appearance files
+APPEARANCE_FORMAT = "realissim-appearance/1"
+# the parts an appearance file may hold besides the scene's bodies, links and pusher;
+# both are static (world frame): the table, and what the cameras see beyond it
+WORLD_PARTS = ("table", "background")
+_PART_FIELDS = {"mean": 3, "quat": 4, "scale": 3, "opacity": 0, "color": 3}
+
+
+@dataclass
+class PartAppearance:
+    """Fitted Gaussians of one part, in its parent's frame (its body; the world for the
+    table and the background); ``scale`` standard deviations, ``opacity`` and ``color`` in
+    [0, 1]."""
+
+    mean: np.ndarray  # (N, 3)
+    quat: np.ndarray  # (N, 4) (w, x, y, z)
+    scale: np.ndarray  # (N, 3)
+    opacity: np.ndarray  # (N,)
+    color: np.ndarray  # (N, 3)
+
+    def __len__(self) -> int:
+        return len(self.mean)
+
+
+def save_appearance(parts: dict[str, PartAppearance], path) -> str:
+    """Write an appearance file (npz: ``<part>/<field>`` arrays and the format tag)."""
+    arrays: dict[str, np.ndarray] = {"format": np.array(APPEARANCE_FORMAT)}
+    for name, a in parts.items():
+        for f in _PART_FIELDS:
+            arrays[f"{name}/{f}"] = np.asarray(getattr(a, f), np.float32)
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    return path
+
+
+def load_appearance(path) -> dict[str, PartAppearance]:
+    """Read and check an appearance file; SceneError names the file and the bad entry."""
+    where = f"appearance {os.fspath(path)!r}"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise SceneError(f"{where}: no such file") from None
+    except (OSError, ValueError, EOFError) as e:
+        raise SceneError(f"{where}: not a readable npz file ({e})") from None
+    fmt = str(data.pop("format", ""))
+    if fmt != APPEARANCE_FORMAT:
+        raise SceneError(f"{where}: format {fmt!r}, expected {APPEARANCE_FORMAT!r}")
+    names = sorted({k.split("/", 1)[0] for k in data})
+    parts = {}
+    for name in names:
+        got = {}
+        for f in _PART_FIELDS:
+            a = data.get(f"{name}/{f}")
+            if a is None:
+                raise SceneError(f"{where}: part {name!r} has no {f!r} array")
+            got[f] = np.asarray(a, np.float64)
+        n = len(got["mean"])
+        for f, width in _PART_FIELDS.items():
+            a = got[f]
+            want = (n, width) if width else (n,)
+            if a.shape != want or not np.isfinite(a).all():
+                raise SceneError(f"{where}: {name}/{f} must be finite with shape {want}, got "
+                                 f"{a.shape}")
+        if n == 0 or (got["scale"] <= 0).any() or (np.linalg.norm(got["quat"], axis=1) < 1e-9
+                                                   ).any():
+            raise SceneError(f"{where}: part {name!r} needs Gaussians with scales > 0 and "
+                             f"non-zero quaternions")
+        if ((got["opacity"] < 0) | (got["opacity"] > 1)).any() or \
+                ((got["color"] < 0) | (got["color"] > 1)).any():
+            raise SceneError(f"{where}: part {name!r}: opacity and color must be in [0, 1]")
+        got["quat"] = got["quat"] / np.linalg.norm(got["quat"], axis=1, keepdims=True)
+        parts[name] = PartAppearance(**got)
+    if not parts:
+        raise SceneError(f"{where}: holds no parts")
+    return parts
 
 
 # ---------------------------------------------------------------- geometry helpers
@@ -249,12 +329,16 @@ def sample_cylinder(radius: float, z0: float, z1: float, spacing: float
 class _Builder:
     def __init__(self, dens: GaussianDensity):
         self.d = dens
+        self.fitted: dict[str, PartAppearance] = {}  # parts that replace the sampled ones
         self.rows: list[tuple] = []
         self.parts: dict[str, slice] = {}
         self.n = 0
 
     def add(self, name: str, body: int, pts: np.ndarray, nrm: np.ndarray, spacing: float,
             color: np.ndarray) -> None:
+        if name in self.fitted:
+            self.add_fitted(name, body, self.fitted[name])
+            return
         g = len(pts)
         if g == 0:
             return
@@ -263,6 +347,12 @@ class _Builder:
         col = np.broadcast_to(np.asarray(color, dtype=np.float64), (g, 3))
         self.rows.append((np.full(g, body), pts, quat_z_to(nrm), scale,
                           np.full(g, self.d.opacity), np.clip(col, 0.0, 1.0)))
+        self.parts[name] = slice(self.n, self.n + g)
+        self.n += g
+
+    def add_fitted(self, name: str, body: int, a: PartAppearance) -> None:
+        g = len(a)
+        self.rows.append((np.full(g, body), a.mean, a.quat, a.scale, a.opacity, a.color))
         self.parts[name] = slice(self.n, self.n + g)
         self.n += g
 
@@ -275,11 +365,21 @@ class _Builder:
 
 def build_scene_gaussians(scene: Scene, model: mujoco.MjModel, idx: ModelIndex,
                           density: GaussianDensity | None = None) -> SceneGaussians:
-    """Gaussians of the table, every scene body, the Franka links and the pusher."""
+    """Gaussians of the table, every scene body, the Franka links and the pusher; a part
+    the scene's appearance file holds (and its ``background``) comes from the file instead."""
     dens = density or GaussianDensity()
     dens.check()
     rng = np.random.default_rng(dens.seed)
     out = _Builder(dens)
+    fitted = load_appearance(scene.appearance) if scene.appearance else {}
+    known = set(WORLD_PARTS) | set(_LINK_MESHES) | {"pusher"} | {b.name for b in scene.bodies}
+    unknown = sorted(set(fitted) - known)
+    if unknown:
+        raise SceneError(f"appearance {scene.appearance!r}: parts {unknown} are not in this "
+                         f"scene (its parts: {sorted(known)})")
+    # a fitted part is still sampled first, so the random stream (every other part) is
+    # the procedural one
+    out.fitted = fitted
 
     # table: the ground plane patch (MuJoCo plane size = half extents), just below z
     gr = scene.ground
@@ -292,6 +392,8 @@ def build_scene_gaussians(scene: Scene, model: mujoco.MjModel, idx: ModelIndex,
     shade = 1.0 + dens.table_texture * rng.uniform(-1, 1, len(pts))
     out.add("table", 0, pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1)), sp,
             gr.color[None, :] * shade[:, None])
+    if "background" in fitted:
+        out.add_fitted("background", 0, fitted["background"])
 
     # robot links from the collision meshes, in each link's own frame
     mesh_dir = os.path.join(os.path.dirname(panda_urdf()), "..", "meshes", "collision")

@@ -1,4 +1,5 @@
-"""``twind scene build CAPTURE --out DIR``: scene-file ground and bodies from a capture."""
+"""``twind scene build CAPTURE --out DIR``: scene-file ground and bodies from a capture;
+``twind scene appearance CAPTURE --scene S --out DIR``: Gaussians fitted to its views."""
 
 from __future__ import annotations
 
@@ -30,7 +31,64 @@ def add_parser(sub) -> argparse.ArgumentParser:
     b.add_argument("--max-spheres", type=int, default=400)
     b.add_argument("--object", action="append", default=[], help="only these objects")
     b.set_defaults(fn=cmd_build)
+    a = ssub.add_parser("appearance", help="fit the scene's Gaussians to a capture's views",
+                        description="Optimise the Gaussians of the masked bodies, the table, "
+                        "the robot links and a background sphere against the capture's views "
+                        "(the scene posed as captured); write DIR/appearance/<scene>.npz, "
+                        "DIR/scene.yaml (the scene naming it) and a report in "
+                        "DIR/appearance_report (PNG per view, psnr.yaml, appearance.rrd).")
+    a.add_argument("capture", help="capture folder (capture.yaml + one npz per view)")
+    a.add_argument("--scene", required=True, help="the built (or a shipped) scene, posed as "
+                   "in the capture (its bodies' init poses)")
+    a.add_argument("--out", required=True, help="output folder")
+    a.add_argument("--holdout", action="append", default=[],
+                   help="a view to leave out of the fit and only report (repeatable)")
+    a.add_argument("--iters", type=int, default=300)
+    a.add_argument("--robot-q", type=float, nargs=7, default=None, metavar="Q",
+                   help="the arm's joint angles in the capture (default: the scene's q_init)")
+    a.add_argument("--ssim-weight", type=float, default=0.2)
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    a.add_argument("--quiet", action="store_true", help="no progress bar")
+    a.set_defaults(fn=cmd_appearance)
     return sc
+
+
+def cmd_appearance(args) -> int:
+    """Run the fit and write the files; exit 2 with a clear message on bad input."""
+    import re
+
+    from ..render.gaussians import save_appearance
+    from ..scene import SceneError, load_scene, parse_scene
+    from .appearance import AppearanceOptions, fit_appearance
+    from .appearance_report import write_report
+    from .capture import CaptureError, load_capture
+
+    try:
+        scene = load_scene(args.scene)
+        cap = load_capture(args.capture)
+        fit = fit_appearance(cap, scene, AppearanceOptions(
+            iters=args.iters, holdout=list(args.holdout), robot_q=args.robot_q,
+            ssim_weight=args.ssim_weight, seed=args.seed, progress=not args.quiet,
+            device=args.device))
+        out = Path(args.out)
+        rel = f"appearance/{re.sub(r'[^A-Za-z0-9_.-]', '_', scene.name)}.npz"
+        save_appearance(fit.parts, out / rel)
+        d = yaml.safe_load(scene.source)
+        d["appearance"] = rel
+        text = yaml.safe_dump(d, sort_keys=False, default_flow_style=None)
+        parse_scene(text, str(out / "scene.yaml"), out)  # what we write must load
+        (out / "scene.yaml").write_text(text)
+        written = write_report(fit, out / "appearance_report")
+    except (CaptureError, SceneError, OSError) as e:
+        print(f"twind scene appearance: error: {e}", file=sys.stderr)
+        return 2
+    for n in fit.views:
+        role = "held-out" if n in fit.holdout else "train"
+        print(f"{n} ({role}): PSNR {fit.psnr_before[n]:.2f} -> {fit.psnr_after[n]:.2f} dB")
+    print(f"wrote {out / rel}, {out / 'scene.yaml'} and {len(written)} report files in "
+          f"{out / 'appearance_report'}")
+    return 0
 
 
 def cmd_build(args) -> int:
