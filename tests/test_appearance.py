@@ -90,9 +90,12 @@ def test_fitted_gaussians_match_the_held_out_view(fit):
         assert fit.psnr_after[n] > fit.psnr_before[n] + 10, (n, fit.psnr_before, fit.psnr_after)
     for n in fit.train:
         assert fit.psnr_after[n] >= 28.0, fit.psnr_after
-    # the held-out camera over what the training views showed (most of its image)
+    # the held-out camera, whole image (measured 28.7 dB; 8-10 dB procedural) and over the
+    # pixels showing what the training views showed (87 % of its image; 31.5 dB): the rest
+    # is the upper arm and a table corner no training camera sees
+    assert fit.psnr_after["hold"] >= 28.0, fit.psnr_after
     assert fit.seen_fraction["hold"] >= 0.8, fit.seen_fraction
-    assert fit.psnr_seen["hold"] >= 28.0, fit.psnr_seen
+    assert fit.psnr_seen["hold"] >= 30.0, fit.psnr_seen
     assert fit.loss[-1] < 0.5 * fit.loss[0]
     # the block's Gaussians stayed on the block (bounded offsets, body frame)
     tb = fit.parts["tblock"]
@@ -109,8 +112,8 @@ def test_fit_is_deterministic(capture, scene):
 
 
 def test_twin_renders_with_the_appearance_file(fit, capture, tmp_path):
-    from realissim.twind.views import SceneRenderer
     from realissim.twind.scenebuild.appearance import twin_poses
+    from realissim.twind.views import SceneRenderer
 
     save_appearance(fit.parts, tmp_path / "appearance" / "lab.npz")
     (tmp_path / "scene.yaml").write_text(scene_text(POSE, appearance="appearance/lab.npz"))

@@ -20,6 +20,7 @@ with :func:`~..render.gaussians.save_appearance` and named by the scene's ``appe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -144,7 +145,9 @@ def with_backdrop(g: SceneGaussians, center: np.ndarray, radius: float, spacing:
     if BACKGROUND in g.parts:
         return g
     p, n = sample_backdrop(center, radius, spacing)
-    sig = dens.sigma_ratio * spacing
+    # wider than the bodies' disks: the sphere must be opaque, or each renderer's own
+    # background colour (the daemon's grey, the correction's black) would leak through
+    sig = spacing
     k = len(p)
     parts = dict(g.parts)
     parts[BACKGROUND] = slice(len(g), len(g) + k)
@@ -175,6 +178,34 @@ def _backdrop_colors(pts: np.ndarray, views, beyond) -> np.ndarray:
     out = np.tile(fill, (len(pts), 1))
     hit = cnt > 0
     out[hit] = acc[hit] / cnt[hit, None]
+    return out
+
+
+def fill_unseen(g: SceneGaussians, color: np.ndarray, shown: np.ndarray, k: int = 4,
+                normal_cost: float = 0.02) -> np.ndarray:
+    """Colours with each part's unseen Gaussians (the table under the block, a link's far
+    side) given the mean colour of the ``k`` nearest shown ones of that part, nearness
+    counting a turned normal as ``normal_cost`` metres: once the block moves, the table it
+    hid must not show the procedural colour as a ghost of it. The background keeps its own
+    fill (see :func:`_backdrop_colors`)."""
+    from realissim.protocol.poses import quat_rotate
+
+    out = color.copy()
+    normal = quat_rotate(g.quat, np.array([0.0, 0.0, 1.0]))
+    for name, sl in g.parts.items():
+        if name == BACKGROUND:
+            continue
+        idx = np.arange(sl.start, sl.stop)
+        s, u = idx[shown[idx]], idx[~shown[idx]]
+        if len(s) == 0 or len(u) == 0:
+            continue
+        kk = min(k, len(s))
+        for c in range(0, len(u), 512):
+            uc = u[c:c + 512]
+            cost = np.linalg.norm(g.mean[uc, None] - g.mean[None, s], axis=2)
+            cost += normal_cost * (1.0 - normal[uc] @ normal[s].T)
+            near = np.argpartition(cost, kk - 1, axis=1)[:, :kk]
+            out[uc] = color[s[near]].mean(axis=1)
     return out
 
 
@@ -409,10 +440,6 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
 
     with torch.no_grad():
         params = assemble()
-        after = {n: to_u8(render(n, params)) for n in names}
-        # each pixel's share of Gaussians the training views show: render "shown" as colour
-        cover = {n: render(n, (*params[:4], shown[:, None].expand(-1, 3)))[..., 0].cpu().numpy()
-                 > 0.5 for n in names}
         color = torch.sigmoid(color_logit).cpu().numpy().astype(np.float64)
         off = local_offset().cpu().numpy().astype(np.float64)
         q = (quat_g / torch.linalg.norm(quat_g, dim=1, keepdim=True)).cpu().numpy()
@@ -423,6 +450,13 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     scale, opac = g.scale.copy(), g.opacity.copy()
     mean[geo] += off
     quat[geo], scale[geo], opac[geo] = q, sc, op
+    color = fill_unseen(dataclasses.replace(g, mean=mean, quat=quat), color, shown_np)
+    with torch.no_grad():
+        final = (*params[:4], T(color))  # what the appearance file will hold
+        after = {n: to_u8(render(n, final)) for n in names}
+        # each pixel's share of Gaussians the training views show: render "shown" as colour
+        cover = {n: render(n, (*params[:4], shown[:, None].expand(-1, 3)))[..., 0].cpu().numpy()
+                 > 0.5 for n in names}
     parts = {n: PartAppearance(mean[s], quat[s], scale[s], opac[s], color[s])
              for n, s in g.parts.items()}
     rgb = {n: v.rgb for n, v in views.items()}
