@@ -30,6 +30,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     b.add_argument("--min-radius", type=float, default=0.002, help="smallest sphere, m")
     b.add_argument("--max-spheres", type=int, default=400)
     b.add_argument("--object", action="append", default=[], help="only these objects")
+    b.add_argument("--appearance", action="store_true", help="then fit the built scene's "
+                   "Gaussians to the views, as 'twind scene appearance' (into DIR)")
+    b.add_argument("--holdout", action="append", default=[],
+                   help="with --appearance: a view left out of the fit, only reported")
+    b.add_argument("--iters", type=int, default=300, help="with --appearance: iterations")
     b.set_defaults(fn=cmd_build)
     a = ssub.add_parser("appearance", help="fit the scene's Gaussians to a capture's views",
                         description="Optimise the Gaussians of the masked bodies, the table, "
@@ -52,43 +57,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
     a.add_argument("--quiet", action="store_true", help="no progress bar")
     a.set_defaults(fn=cmd_appearance)
     return sc
-
-
-def cmd_appearance(args) -> int:
-    """Run the fit and write the files; exit 2 with a clear message on bad input."""
-    import re
-
-    from ..render.gaussians import save_appearance
-    from ..scene import SceneError, load_scene, parse_scene
-    from .appearance import AppearanceOptions, fit_appearance
-    from .appearance_report import write_report
-    from .capture import CaptureError, load_capture
-
-    try:
-        scene = load_scene(args.scene)
-        cap = load_capture(args.capture)
-        fit = fit_appearance(cap, scene, AppearanceOptions(
-            iters=args.iters, holdout=list(args.holdout), robot_q=args.robot_q,
-            ssim_weight=args.ssim_weight, seed=args.seed, progress=not args.quiet,
-            device=args.device))
-        out = Path(args.out)
-        rel = f"appearance/{re.sub(r'[^A-Za-z0-9_.-]', '_', scene.name)}.npz"
-        save_appearance(fit.parts, out / rel)
-        d = yaml.safe_load(scene.source)
-        d["appearance"] = rel
-        text = yaml.safe_dump(d, sort_keys=False, default_flow_style=None)
-        parse_scene(text, str(out / "scene.yaml"), out)  # what we write must load
-        (out / "scene.yaml").write_text(text)
-        written = write_report(fit, out / "appearance_report")
-    except (CaptureError, SceneError, OSError) as e:
-        print(f"twind scene appearance: error: {e}", file=sys.stderr)
-        return 2
-    for n in fit.views:
-        role = "held-out" if n in fit.holdout else "train"
-        print(f"{n} ({role}): PSNR {fit.psnr_before[n]:.2f} -> {fit.psnr_after[n]:.2f} dB")
-    print(f"wrote {out / rel}, {out / 'scene.yaml'} and {len(written)} report files in "
-          f"{out / 'appearance_report'}")
-    return 0
 
 
 def cmd_build(args) -> int:
@@ -123,4 +91,57 @@ def cmd_build(args) -> int:
     for b in res.bodies:
         print(f"{b.name}: {len(b.spheres)} spheres, mass {b.mass:.3f} kg")
     print(f"wrote {out / 'scene.yaml'} and {out / 'entries.yaml'}")
+    if args.appearance:
+        from .appearance import AppearanceOptions
+
+        return _appearance(cap, out / "scene.yaml", out, AppearanceOptions(
+            iters=args.iters, holdout=list(args.holdout)), "twind scene build")
+    return 0
+
+
+def cmd_appearance(args) -> int:
+    """Run the fit and write the files; exit 2 with a clear message on bad input."""
+    from .appearance import AppearanceOptions
+    from .capture import CaptureError, load_capture
+
+    try:
+        cap = load_capture(args.capture)
+    except CaptureError as e:
+        print(f"twind scene appearance: error: {e}", file=sys.stderr)
+        return 2
+    return _appearance(cap, args.scene, Path(args.out), AppearanceOptions(
+        iters=args.iters, holdout=list(args.holdout), robot_q=args.robot_q,
+        ssim_weight=args.ssim_weight, seed=args.seed, progress=not args.quiet,
+        device=args.device), "twind scene appearance")
+
+
+def _appearance(cap, scene_path, out: Path, opts, who: str) -> int:
+    """Fit, write the appearance file, the scene naming it and the report; 2 on bad input."""
+    import re
+
+    from ..render.gaussians import save_appearance
+    from ..scene import SceneError, load_scene, parse_scene
+    from .appearance import fit_appearance
+    from .appearance_report import write_report
+    from .capture import CaptureError
+
+    try:
+        scene = load_scene(scene_path)
+        fit = fit_appearance(cap, scene, opts)
+        rel = f"appearance/{re.sub(r'[^A-Za-z0-9_.-]', '_', scene.name)}.npz"
+        save_appearance(fit.parts, out / rel)
+        d = yaml.safe_load(scene.source)
+        d["appearance"] = rel
+        text = yaml.safe_dump(d, sort_keys=False, default_flow_style=None)
+        parse_scene(text, str(out / "scene.yaml"), out)  # what we write must load
+        (out / "scene.yaml").write_text(text)
+        written = write_report(fit, out / "appearance_report")
+    except (CaptureError, SceneError, OSError) as e:
+        print(f"{who}: error: {e}", file=sys.stderr)
+        return 2
+    for n in fit.views:
+        role = "held-out" if n in fit.holdout else "train"
+        print(f"{n} ({role}): PSNR {fit.psnr_before[n]:.2f} -> {fit.psnr_after[n]:.2f} dB")
+    print(f"wrote {out / rel}, {out / 'scene.yaml'} and {len(written)} report files in "
+          f"{out / 'appearance_report'}")
     return 0
