@@ -280,13 +280,12 @@ def fit_appearance(capture: Capture, scene: Scene, opts: AppearanceOptions | Non
     """Fit the Gaussians of ``scene`` (posed as in the capture) to the capture's views."""
     import torch
 
+    opts = opts or AppearanceOptions()
     prev = torch.get_num_threads()
-    if opts is not None and opts.cpu_threads:
+    if opts.cpu_threads:
         torch.set_num_threads(opts.cpu_threads)
-    elif opts is None:
-        torch.set_num_threads(1)
     try:
-        return _fit(capture, scene, opts or AppearanceOptions())
+        return _fit(capture, scene, opts)
     finally:
         torch.set_num_threads(prev)
 
