@@ -190,6 +190,11 @@ def test_cli_writes_appearance_scene_and_report(capture, tmp_path):
 
     img = cv2.imread(str(out / "appearance_report" / "hold.png"))
     assert img.shape == (H, 3 * W, 3)
+    # the same report as a Rerun recording: view, procedural, fitted, difference per view
+    from .test_viz import rrd_entities
+
+    ents = rrd_entities(out / "appearance_report" / "appearance.rrd")
+    assert {f"hold/{k}" for k in ("view", "procedural", "fitted", "difference")} <= ents
     # bad input: a clear message and exit 2
     assert main(["scene", "appearance", str(tmp_path / "cap"), "--scene",
                  str(tmp_path / "s.yaml"), "--out", str(out), "--holdout", "nope"]) == 2
