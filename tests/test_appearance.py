@@ -138,6 +138,14 @@ def test_twin_renders_with_the_appearance_file(fit, capture, tmp_path):
     g0 = build_scene_gaussians(s0, model, idx)
     assert "background" not in g0.parts
     assert not np.allclose(g0.color[g0.parts["tblock"]], g.color[g.parts["tblock"]])
+    # the scene's identity covers the file's content (checkpoints of image policies name it)
+    assert s0.hash == parse_scene(scene_text(POSE), "q.yaml").hash
+    f = tmp_path / "appearance" / "lab.npz"
+    before = s.hash
+    other = dict(fit.parts)
+    other["tblock"] = dataclasses.replace(other["tblock"], color=other["tblock"].color * 0.9)
+    save_appearance(other, f)
+    assert load_scene(tmp_path / "scene.yaml").hash != before
 
 
 def test_bad_or_missing_appearance_file_is_a_scene_error(fit, scene, tmp_path):

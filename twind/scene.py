@@ -230,10 +230,15 @@ class Scene:
     # fitted Gaussians (twind scene appearance) replacing the procedural ones of the parts
     # the file holds; "" = all procedural
     appearance: str = ""
+    appearance_digest: str = ""  # sha256 of the appearance file's bytes, read at load
 
     @property
     def hash(self) -> str:
-        return hashlib.sha256(self.source.encode()).hexdigest()[:16]
+        """The scene's identity: its text, and the appearance file's content when it has one
+        (renders, so image policies, depend on it; scenes without one keep their hash)."""
+        text = self.source + (f"\nappearance-sha256: {self.appearance_digest}"
+                              if self.appearance_digest else "")
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def body(self, name: str) -> BodyConfig:
         for b in self.bodies:
@@ -524,7 +529,9 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         appearance = str(f)
     scene = Scene(name=r.str("name", Path(path).stem or "scene"), physics=phys, ground=ground,
                   bodies=bodies, robot=robot, cameras=cams, correction=corr, source=text,
-                  path=path, appearance=appearance)
+                  path=path, appearance=appearance,
+                  appearance_digest=(hashlib.sha256(Path(appearance).read_bytes()).hexdigest()
+                                     if appearance else ""))
     r.done()
     _check_links(scene)
     return scene
