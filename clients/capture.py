@@ -7,7 +7,10 @@ as soon as every camera has sent a frame and its calibration) writes one capture
 camera the newest frame, its intrinsics and pose, and object masks cut by colour
 (``--mask tblock=#c23d30``: pixels whose hue lies within ``--hue-tol`` degrees of that
 colour's, saturated and bright enough; hue survives the shading that changes brightness).
-Masks can also be drawn later and added to the view's npz as ``mask_<object>``.
+Masks can also be drawn later and added to the view's npz as ``mask_<object>``. Each view
+also keeps the arm's joints (``robot_q``) from ``robot/measured`` (the follower) or the
+lab's ``lab/robot/state`` when one arrived in the last second: captures at several arm poses
+let ``twind scene appearance`` fit the links' look from every side.
 
     realissim-capture --connect tcp/gpu-box:7457 --out captures/cell --mask tblock=#c23d30
     realissim-capture --connect tcp/127.0.0.1:7457 --out cap --once --cameras front,side
@@ -33,7 +36,13 @@ import numpy as np
 from realissim.protocol.capture import Capture, View, save_capture
 from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import CameraFrame, CameraInfo, ProtocolError
+from realissim.protocol.messages import (
+    CameraFrame,
+    CameraInfo,
+    JointState,
+    ProtocolError,
+    RobotMeasured,
+)
 from realissim.protocol.session import add_session_args, session_from_args
 
 log = logging.getLogger("realissim.capture")
@@ -99,9 +108,12 @@ class Grabber:
         self.keys, self.cameras = keys, cameras
         self.frames: dict[str, CameraFrame] = {}
         self.infos: dict[str, CameraInfo] = {}
+        self.robot: tuple[float, np.ndarray] | None = None  # (receive time, q) newest
         self.lock = threading.Lock()
         self.subs = [session.declare_subscriber(keys.camera_rgb_all, self._on_frame),
-                     session.declare_subscriber(keys.camera_info_all, self._on_info)]
+                     session.declare_subscriber(keys.camera_info_all, self._on_info),
+                     session.declare_subscriber(keys.robot_measured, self._on_robot),
+                     session.declare_subscriber(keys.lab_robot_state, self._on_robot)]
 
     def _name(self, key: str) -> str | None:
         name = self.keys.camera_from_key(key)
@@ -114,6 +126,22 @@ class Grabber:
 
     def _on_info(self, sample) -> None:
         self._keep(sample, CameraInfo, self.infos)
+
+    def _on_robot(self, sample) -> None:
+        cls = RobotMeasured if str(sample.key_expr) == self.keys.robot_measured else JointState
+        try:
+            q = cls.decode(sample.payload.to_bytes()).q
+        except ProtocolError as e:
+            log.warning("ignoring a bad %s: %s", cls.KIND, e)
+            return
+        with self.lock:
+            self.robot = (time.monotonic(), np.array(q, np.float64))
+
+    def robot_q(self, max_age: float = 1.0) -> np.ndarray | None:
+        """The arm's newest joints, None when none arrived in the last ``max_age`` s."""
+        with self.lock:
+            r = self.robot
+        return None if r is None or time.monotonic() - r[0] > max_age else r[1].copy()
 
     def _keep(self, sample, cls, store: dict) -> None:
         """Decode one message of a camera we want and keep it as that camera's newest."""
@@ -163,13 +191,14 @@ class Grabber:
     def capture(self, masks: list[ColorMask]) -> Capture:
         """The newest view of every ready camera, masks cut."""
         views = []
+        q = self.robot_q()
         for name in self.ready():
             with self.lock:
                 f, info = self.frames[name], self.infos[name]
             rgb = f.image()
             views.append(View(name, np.asarray(info.K, np.float64),
                               np.asarray(info.T_world_cam, np.float64), np.array(rgb),
-                              masks={m.name: m(rgb) for m in masks}))
+                              masks={m.name: m(rgb) for m in masks}, robot_q=q))
         return Capture(views)
 
     def close(self) -> None:

@@ -5,7 +5,9 @@ On disk a capture is a folder: ``capture.yaml`` lists the views (name, intrinsic
 ``<view>.npz`` per view holding ``rgb`` (H, W, 3) uint8, optionally ``depth`` (H, W)
 metres along the optical axis (0 or NaN: no reading) and ``known`` (H, W) bool
 (False where something else hides the scene, so a missing mask says nothing), and
-one ``mask_<object>`` (H, W) bool per object seen.
+one ``mask_<object>`` (H, W) bool per object seen. A view may name the arm's joints when
+it was taken (``robot_q``, 7 angles): views of the arm at several poses let its look be
+fitted from every side.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class View:
     depth: np.ndarray | None = None  # (H, W) float metres along z; 0/NaN: none
     masks: dict[str, np.ndarray] = field(default_factory=dict)  # object -> (H, W) bool
     known: np.ndarray | None = None  # (H, W) bool; False: hidden by an occluder
+    robot_q: np.ndarray | None = None  # (7,) the arm's joints in this view; None: unknown
 
     @property
     def size(self) -> tuple[int, int]:
@@ -54,6 +57,10 @@ class View:
             raise CaptureError(f"{w}.depth: shape {self.depth.shape}, image is {hw}")
         if self.known is not None and self.known.shape != hw:
             raise CaptureError(f"{w}.known: shape {self.known.shape}, image is {hw}")
+        if self.robot_q is not None and (np.shape(self.robot_q) != (7,)
+                                         or not np.isfinite(self.robot_q).all()):
+            raise CaptureError(f"{w}.robot_q: need 7 finite joint angles, got "
+                               f"{np.shape(self.robot_q)}")
         for k, m in self.masks.items():
             if m.shape != hw or m.dtype != bool:
                 raise CaptureError(f"{w}.masks[{k!r}]: need a bool {hw} mask, got {m.shape} "
@@ -139,6 +146,8 @@ def save_capture(capture: Capture, folder: str | Path) -> Path:
                                        float(K[1, 2])],
                         "T_world_cam": np.asarray(v.T_world_cam, float).tolist(),
                         "file": f"{v.name}.npz"})
+        if v.robot_q is not None:
+            entries[-1]["robot_q"] = [float(x) for x in v.robot_q]
     out = folder / "capture.yaml"
     out.write_text(yaml.safe_dump({"views": entries}, sort_keys=False))
     return out
@@ -164,6 +173,7 @@ def load_capture(path: str | Path) -> Capture:
             T = np.asarray(e["T_world_cam"], dtype=np.float64)
             name, fname = str(e["name"]), str(e["file"])
             w, h = int(e["width"]), int(e["height"])
+            rq = None if e.get("robot_q") is None else np.asarray(e["robot_q"], np.float64)
         except (KeyError, TypeError, ValueError) as ex:
             raise CaptureError(f"{p}: {where}: need name, width, height, intrinsics [fx, fy, "
                                f"cx, cy], T_world_cam (4x4) and file ({ex!r})") from None
@@ -176,7 +186,7 @@ def load_capture(path: str | Path) -> Capture:
             masks = {k[5:]: z[k].astype(bool) for k in z.files if k.startswith("mask_")}
             v = View(name, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), T, z["rgb"],
                      z["depth"].astype(np.float64) if "depth" in z else None, masks,
-                     z["known"].astype(bool) if "known" in z else None)
+                     z["known"].astype(bool) if "known" in z else None, rq)
         if v.size != (w, h):
             raise CaptureError(f"{p}: {where}: images are {v.size}, the entry says {(w, h)}")
         views.append(v)

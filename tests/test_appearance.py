@@ -85,6 +85,7 @@ def fit(capture, scene):
 
 
 def test_fitted_gaussians_match_the_held_out_view(fit):
+    assert not fit.links_fitted  # one arm pose: the links' colours only
     assert fit.train == ["front", "left", "right"] and fit.holdout == ["hold"]
     for n in fit.views:  # the procedural look (flat colours, grey sky) is far off
         assert fit.psnr_after[n] > fit.psnr_before[n] + 10, (n, fit.psnr_before, fit.psnr_after)
@@ -101,6 +102,53 @@ def test_fitted_gaussians_match_the_held_out_view(fit):
     tb = fit.parts["tblock"]
     assert np.abs(tb.mean[:, 2]).max() < 0.03 and len(tb) > 100
     assert np.median(tb.color, axis=0)[0] > 2 * np.median(tb.color, axis=0)[1]  # red
+
+
+def arm_poses_capture(qs, tag: str, w: int = 160, h: int = 90) -> list[View]:
+    """The lab's three cameras with the arm teleported to each of ``qs`` (views named
+    ``<camera><tag><k>``, each with its ``robot_q``), the block at POSE."""
+    cfg = load_config().with_overrides(width=w, height=h, shadows=False)
+    lab = Lab(cfg)
+    views = []
+    try:
+        lab.world.set_block_pose(POSE[:2], POSE[2])
+        m = lab.world.model
+        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tblock")
+        block = [i for i in range(m.ngeom) if m.geom_bodyid[i] == bid]
+        for k, q in enumerate(qs):
+            lab.world.data.qpos[lab.world._q] = q  # a teleport: the lab's arm at rest there
+            d = lab._view_now()
+            for c in cfg.cameras:
+                ids = lab.renderer.render_geom_ids(d, c.name)
+                views.append(View(f"{c.name}{tag}{k}", np.array(c.K), np.array(c.T_world_cam),
+                                  lab.renderer.render(d, c.name),
+                                  masks={"tblock": np.isin(ids, block)}, robot_q=np.array(q)))
+    finally:
+        lab.close()
+    return views
+
+
+def test_views_at_several_arm_poses_fit_the_links_shapes(scene, tmp_path):
+    """Three arm poses show every link from several sides: fitting the links' offsets,
+    scales, rotations and opacity (not only colour) matches views of the arm at a fourth,
+    held-out pose better (measured +1.4 to +2.0 dB at 160x90, 60 iterations)."""
+    from realissim.twind.scenebuild.capture import load_capture
+
+    q0 = np.array(load_config().robot.q_init)
+    train_q = [q0, q0 + [0.5, 0, 0, 0, 0, 0, 0], q0 + [-0.5, 0.2, 0, 0.2, 0, 0, 0]]
+    views = arm_poses_capture(train_q, "@") + arm_poses_capture([q0 + [0.25, 0.1, 0, 0.1, 0, 0,
+                                                                       0]], "#")
+    save_capture(Capture(views), tmp_path / "cap")
+    cap = load_capture(tmp_path / "cap")  # robot_q travels in capture.yaml
+    assert all(np.allclose(a.robot_q, b.robot_q) for a, b in zip(cap.views, views))
+    hold = [v.name for v in views if "#" in v.name]
+    fits = {fl: fit_appearance(cap, scene, AppearanceOptions(iters=60, holdout=hold,
+                                                             progress=False, fit_links=fl))
+            for fl in (None, False)}
+    assert fits[None].links_fitted and not fits[False].links_fitted
+    for n in hold:
+        gain = fits[None].psnr_after[n] - fits[False].psnr_after[n]
+        assert gain > 0.7, (n, fits[None].psnr_after[n], fits[False].psnr_after[n])
 
 
 def test_fit_is_deterministic(capture, scene):

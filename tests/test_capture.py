@@ -84,6 +84,8 @@ def test_capture_from_the_lab_streams_builds_the_block(tmp_path):
         sx = 480 / c.width
         assert v.K[0, 0] == pytest.approx(c.K[0][0] * sx, rel=1e-6)
         assert 0.002 < v.masks["tblock"].mean() < 0.2
+        # the lab's arm state came with the frames: the view knows where the arm was
+        assert v.robot_q is not None and np.allclose(v.robot_q, cfg.robot.q_init, atol=0.02)
     # the lab's block rests where its config puts it; the built body's frame sits at the
     # T's area centroid (no depth here: the visual hull of three views, ground from calibration)
     out = tmp_path / "scene"

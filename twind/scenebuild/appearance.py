@@ -6,8 +6,11 @@ L1 + ``ssim_weight`` * D-SSIM between the renders and the training views:
 
 * each masked body: mean offsets (bounded, body frame, so they follow the pose), log-scales,
   rotations, opacity and colour logits;
-* the table, the robot links and the pusher: colour logits (one robot pose shows each link
-  from one side only; their shapes need views at several poses);
+* the table: scales, opacity and colour logits;
+* the robot links and the pusher: colour logits; with views of the arm at two or more poses
+  (each view's ``robot_q``, else ``AppearanceOptions.robot_q``), which show each link from
+  several sides, also their mean offsets, log-scales, rotations and opacity, in the link's
+  frame, as for the bodies (``fit_links``);
 * the background: a sphere of Gaussians around the cell (world frame, colours fitted). A
   per-view background image would fit the training views exactly but says nothing about any
   other camera, and the twin's renderers would need a new input; Gaussians are one more
@@ -49,7 +52,10 @@ class AppearanceOptions:
 
     iters: int = 300
     holdout: list[str] = field(default_factory=list)  # views never trained on (reported)
-    robot_q: np.ndarray | None = None  # the arm's joints in the capture; None: q_init
+    robot_q: np.ndarray | None = None  # the arm's joints where a view names none; None: q_init
+    # fit the links' shapes too (offsets, scales, rotations, opacity): None = when the views
+    # show the arm at two or more poses (one pose shows each link from one side only)
+    fit_links: bool | None = None
     ssim_weight: float = 0.2
     max_offset: float = 0.003  # how far a body Gaussian's mean may move from its start
     lr_color: float = 0.05  # Adam steps (colour/opacity logits, log-scales, ...)
@@ -99,6 +105,7 @@ class AppearanceFit:
     after: dict[str, np.ndarray]  # view name -> fitted render, uint8
     loss: list[float]  # training loss per iteration
     shown: dict[str, float]  # part -> fraction of its Gaussians the training views show
+    links_fitted: bool = False  # the links' shapes were fitted (views at several arm poses)
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -320,23 +327,30 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     fresh_backdrop = BACKGROUND not in g.parts
     g = with_backdrop(g, np.array([*gr.center, gr.z]), opts.backdrop_radius,
                       opts.backdrop_spacing, opts.density)
-    xpos, xquat = twin_poses(scene, model, idx, opts.robot_q)
+    # each view's robot pose (the bodies rest at their scene poses in every view)
+    qs = {v.name: opts.robot_q if v.robot_q is None else v.robot_q for v in capture.views}
+    poses = {n: twin_poses(scene, model, idx, q) for n, q in qs.items()}
+    distinct = {tuple(np.round(np.asarray(scene.robot.q_init if q is None else q), 4))
+                for n, q in qs.items() if n in train}
+    fit_links = len(distinct) >= 2 if opts.fit_links is None else bool(opts.fit_links)
+    links = [n for n in g.parts if n not in ("table", BACKGROUND, *body_names)]
 
     def T(a):
         return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=dev)
 
-    bp, bq = T(xpos[g.body]), T(xquat[g.body])
-    # "geo": Gaussians with their scales and opacities fitted (the masked bodies, and the
-    # table, whose disks otherwise let a lattice of the background through); of those the
-    # bodies' also move and turn
-    geo = np.concatenate([np.arange(len(g))[g.parts[n]] for n in ["table", *fitted_bodies]])
+    bpv = {n: (T(xp[g.body]), T(xq[g.body])) for n, (xp, xq) in poses.items()}
+    # "geo": Gaussians with their scales and opacities fitted (the masked bodies, the table,
+    # whose disks otherwise let a lattice of the background through, and the links when
+    # several arm poses show them); of those the bodies' and links' also move and turn
+    geo_parts = ["table", *fitted_bodies, *(links if fit_links else [])]
+    geo = np.concatenate([np.arange(len(g))[g.parts[n]] for n in geo_parts])
     moves = T(np.isin(geo, np.arange(len(g))[g.parts["table"]], invert=True))
     fixed = np.setdiff1d(np.arange(len(g)), geo)
     gi, fi = torch.as_tensor(geo, device=dev), torch.as_tensor(fixed, device=dev)
     mean0, quat0 = T(g.mean), T(g.quat)
-    # the Gaussians whose pose is not fitted are posed once
-    means_fixed = bp[fi] + _qrot(bq[fi], mean0[fi])
-    quats_fixed = _qmul(bq[fi], quat0[fi])
+    # the Gaussians whose pose is not fitted are posed once per view
+    fixed_pose = {n: (bp[fi] + _qrot(bq[fi], mean0[fi]), _qmul(bq[fi], quat0[fi]))
+                  for n, (bp, bq) in bpv.items()}
     color_logit = T(_logit(g.color)).requires_grad_()
     off_raw = torch.zeros((len(geo), 3), device=dev, requires_grad=True)
     quat_g = quat0[gi].clone().requires_grad_()
@@ -353,8 +367,11 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     def local_offset():
         return opts.max_offset * torch.tanh(off_raw / max(opts.max_offset, 1e-9))
 
-    def assemble():
+    def assemble(view: str):
+        """Every Gaussian's world parameters as ``view`` saw the cell."""
         G = len(g)
+        bp, bq = bpv[view]
+        means_fixed, quats_fixed = fixed_pose[view]
         q = quat_g / torch.linalg.norm(quat_g, dim=1, keepdim=True)
         means = torch.zeros((G, 3), device=dev).index_put((fi,), means_fixed)
         quats = torch.zeros((G, 4), device=dev).index_put((fi,), quats_fixed)
@@ -383,11 +400,11 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     bg_idx = np.arange(len(g))[g.parts[BACKGROUND]]
     with torch.no_grad():
         keep = torch.as_tensor(np.setdiff1d(np.arange(len(g)), bg_idx), device=dev)
-        pm = bp[keep] + _qrot(bq[keep], mean0[keep])
-        pq = _qmul(bq[keep], quat0[keep])
-        proc = (pm, pq, T(g.scale)[keep], T(g.opacity)[keep], T(g.color)[keep])
         before, beyond = {}, {}
         for n in names:
+            bp, bq = bpv[n]
+            proc = (bp[keep] + _qrot(bq[keep], mean0[keep]), _qmul(bq[keep], quat0[keep]),
+                    T(g.scale)[keep], T(g.opacity)[keep], T(g.color)[keep])
             W, H = views[n].size
             rgb, alpha, _ = rasterize_torch(*proc, *cams[n], W, H,
                                             background=torch.full((3,), 0.9, device=dev))
@@ -401,8 +418,8 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     # still gets a gradient through the last bit of transmittance, and Adam scales any
     # gradient up to a full step: such Gaussians keep their start values instead.
     seen, alone = torch.zeros(len(g), device=dev), torch.zeros(len(g), device=dev)
-    p = [a.detach() for a in assemble()]
     for n in train:
+        p = [a.detach() for a in assemble(n)]
         probe = p[4].clone().requires_grad_()
         render(n, (*p[:4], probe)).sum().backward()
         seen += probe.grad[:, 0]
@@ -424,10 +441,9 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     history = []
     for it in range(opts.iters):
         opt.zero_grad()
-        params = assemble()
         loss = torch.zeros((), device=dev)
         for n in train:
-            img = render(n, params)
+            img = render(n, assemble(n))
             loss = loss + (img - obs[n]).abs().mean()
             if opts.ssim_weight > 0:
                 loss = loss + opts.ssim_weight * (1 - _ssim(img, obs[n])) / 2
@@ -438,7 +454,7 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
         bar.update(it, history[-1])
 
     with torch.no_grad():
-        params = assemble()
+        params = {n: assemble(n) for n in names}
         color = torch.sigmoid(color_logit).cpu().numpy().astype(np.float64)
         off = local_offset().cpu().numpy().astype(np.float64)
         q = (quat_g / torch.linalg.norm(quat_g, dim=1, keepdim=True)).cpu().numpy()
@@ -451,11 +467,11 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
     quat[geo], scale[geo], opac[geo] = q, sc, op
     color = fill_unseen(dataclasses.replace(g, mean=mean, quat=quat), color, shown_np)
     with torch.no_grad():
-        final = (*params[:4], T(color))  # what the appearance file will hold
-        after = {n: to_u8(render(n, final)) for n in names}
+        # what the appearance file will hold
+        after = {n: to_u8(render(n, (*params[n][:4], T(color)))) for n in names}
         # each pixel's share of Gaussians the training views show: render "shown" as colour
-        cover = {n: render(n, (*params[:4], shown[:, None].expand(-1, 3)))[..., 0].cpu().numpy()
-                 > 0.5 for n in names}
+        cover = {n: render(n, (*params[n][:4], shown[:, None].expand(-1, 3)))[..., 0]
+                 .cpu().numpy() > 0.5 for n in names}
     parts = {n: PartAppearance(mean[s], quat[s], scale[s], opac[s], color[s])
              for n, s in g.parts.items()}
     rgb = {n: v.rgb for n, v in views.items()}
@@ -466,4 +482,5 @@ def _fit(capture: Capture, scene: Scene, opts: AppearanceOptions) -> AppearanceF
                                     for n in names},
                          seen_fraction={n: float(cover[n].mean()) for n in names},
                          views=rgb, before=before, after=after, loss=history,
-                         shown={n: float(shown_np[s].mean()) for n, s in g.parts.items()})
+                         shown={n: float(shown_np[s].mean()) for n, s in g.parts.items()},
+                         links_fitted=fit_links)

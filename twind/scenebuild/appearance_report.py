@@ -24,7 +24,7 @@ def psnr_table(fit: AppearanceFit) -> dict:
                           "psnr_after_db": round(fit.psnr_after[n], 2),
                           "psnr_seen_db": round(fit.psnr_seen[n], 2),
                           "seen_fraction": round(fit.seen_fraction[n], 3)} for n in fit.views},
-            "iterations": len(fit.loss),
+            "iterations": len(fit.loss), "links_fitted": bool(fit.links_fitted),
             "final_loss": round(fit.loss[-1], 5) if fit.loss else None,
             "shown_fraction": {k: round(v, 3) for k, v in fit.shown.items()}}
 
