@@ -13,7 +13,8 @@
    x repeats the arm drives home, the block is teleported in the lab and then in the twin,
    and the policy runner of ``realissim-policy`` (the same ``PolicyRunner``, in this process)
    acts until its progress passes 0.9 or ``--max-s``. Success is the LAB's ground truth:
-   block within 1 cm / 5 deg of the goal 0.3 s after the runner stopped on progress > 0.9.
+   block within 1 cm / 5 deg of the goal after the runner stopped on progress > 0.9 and the
+   twin ran its last chunk out, 0.3 s later (as ``twind eval`` scores).
    ``--deploy offline`` instead runs ``twind eval --checkpoint`` (no Zenoh, the twin's own
    physics, ground-truth success): the quick check of the policy itself.
 
@@ -273,6 +274,8 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                                                    flow_steps=args.flow_steps))
                 res = runner.run()
                 s1 = link.wait_state(timeout=60)
+                while not s1.traj_done and s1.sim_time < s0.sim_time + args.max_s + 2.0:
+                    s1 = link.wait_state(timeout=60, after_seq=s1.seq)  # the last chunk runs out
                 while link.wait_state(timeout=60).sim_time < s1.sim_time + 0.3:
                     time.sleep(0.01)  # the block comes to rest
                 t_truth, lab_pose = truth.pose()
