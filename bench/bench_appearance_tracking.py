@@ -23,7 +23,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,30 +31,17 @@ sys.path.insert(0, str(ROOT))  # tests/ is a package: the loop lives there
 
 def lab_capture(width: int, height: int, block_offset):
     """The lab's views at its start (block offset as in the loop), and the block's pose."""
-    import mujoco
-
     from realissim.clients.lab import Lab
     from realissim.clients.lab.config import load_config
     from realissim.twind.scene import yaw_from_quat
-    from realissim.twind.scenebuild.capture import Capture, View
 
     cfg = load_config().with_overrides(width=width, height=height, shadows=False,
                                        block_offset=tuple(block_offset))
-    lab = Lab(cfg)
-    try:
+    with Lab(cfg) as lab:
         tr = lab.truth()
         pos, quat = tr.bodies.pos[0], tr.bodies.quat[0]
-        m = lab.world.model
-        d = lab._view_now()
-        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tblock")
-        block = [i for i in range(m.ngeom) if m.geom_bodyid[i] == bid]
-        views = [View(c.name, np.array(c.K), np.array(c.T_world_cam),
-                      lab.renderer.render(d, c.name),
-                      masks={"tblock": np.isin(lab.renderer.render_geom_ids(d, c.name), block)})
-                 for c in cfg.cameras]
-    finally:
-        lab.close()
-    return Capture(views), (float(pos[0]), float(pos[1]), float(yaw_from_quat(quat)))
+        cap = lab.capture()
+    return cap, (float(pos[0]), float(pos[1]), float(yaw_from_quat(quat)))
 
 
 def fitted_scene(folder: Path, width: int, height: int, iters: int, device: str,

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import mujoco
 import numpy as np
 import pytest
 import yaml
@@ -39,19 +38,12 @@ def lab_capture(pose) -> Capture:
     hold = CameraCal("hold", c0.width, c0.height, np.array(c0.K), T)
     cfg = dataclasses.replace(cfg, cameras=cfg.cameras + (hold,))
     cfg = cfg.with_overrides(width=W, height=H, shadows=False)
-    lab = Lab(cfg)
-    try:
+    with Lab(cfg) as lab:
         lab.world.set_block_pose(pose[:2], pose[2])
-        m = lab.world.model
-        d = lab._view_now()
-        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tblock")
-        block = [i for i in range(m.ngeom) if m.geom_bodyid[i] == bid]
-        views = [View(c.name, np.array(c.K), np.array(c.T_world_cam),
-                      lab.renderer.render(d, c.name),
-                      masks={"tblock": np.isin(lab.renderer.render_geom_ids(d, c.name), block)})
-                 for c in cfg.cameras]
-    finally:
-        lab.close()
+        views = lab.capture().views
+    # as a camera stream delivers it: no segmentation beyond the block's mask, no arm state
+    for v in views:
+        v.known, v.robot_q = None, None
     return Capture(views)
 
 
@@ -108,23 +100,12 @@ def arm_poses_capture(qs, tag: str, w: int = 160, h: int = 90) -> list[View]:
     """The lab's three cameras with the arm teleported to each of ``qs`` (views named
     ``<camera><tag><k>``, each with its ``robot_q``), the block at POSE."""
     cfg = load_config().with_overrides(width=w, height=h, shadows=False)
-    lab = Lab(cfg)
     views = []
-    try:
+    with Lab(cfg) as lab:
         lab.world.set_block_pose(POSE[:2], POSE[2])
-        m = lab.world.model
-        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tblock")
-        block = [i for i in range(m.ngeom) if m.geom_bodyid[i] == bid]
         for k, q in enumerate(qs):
-            lab.world.data.qpos[lab.world._q] = q  # a teleport: the lab's arm at rest there
-            d = lab._view_now()
-            for c in cfg.cameras:
-                ids = lab.renderer.render_geom_ids(d, c.name)
-                views.append(View(f"{c.name}{tag}{k}", np.array(c.K), np.array(c.T_world_cam),
-                                  lab.renderer.render(d, c.name),
-                                  masks={"tblock": np.isin(ids, block)}, robot_q=np.array(q)))
-    finally:
-        lab.close()
+            lab.world.set_arm_q(q)
+            views += lab.capture(tag=f"{tag}{k}").views
     return views
 
 

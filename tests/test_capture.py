@@ -7,7 +7,6 @@ import math
 import subprocess
 import sys
 
-import mujoco
 import numpy as np
 import pytest
 import yaml
@@ -28,16 +27,12 @@ def test_hue_mask_matches_the_lab_segmentation():
     cfg = load_config().with_overrides(width=240, height=135, shadows=False)
     with Lab(cfg) as lab:
         lab.world.set_block_pose((0.55, 0.02), math.radians(30))
-        d = lab._view_now()
-        m = lab.world.model
-        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tblock")
-        block = [i for i in range(m.ngeom) if m.geom_bodyid[i] == bid]
-        mask = parse_mask(f"tblock={BLOCK}", 15.0)
-        for c in cfg.cameras:
-            truth = np.isin(lab.renderer.render_geom_ids(d, c.name), block)
-            got = mask(lab.renderer.render(d, c.name))
-            iou = (got & truth).sum() / (got | truth).sum()
-            assert truth.sum() > 50 and iou >= 0.85, (c.name, iou)
+        cap = lab.capture()  # masks from the lab renderer's segmentation
+    mask = parse_mask(f"tblock={BLOCK}", 15.0)
+    for v in cap.views:
+        truth, got = v.masks["tblock"], mask(v.rgb)
+        iou = (got & truth).sum() / (got | truth).sum()
+        assert truth.sum() > 50 and iou >= 0.85, (v.name, iou)
 
 
 @pytest.mark.parametrize("text, why", [

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 import pytest
 import yaml
@@ -32,34 +31,9 @@ def lab_capture(pose, width=480, height=270, seed=0) -> Capture:
     """The lab's views of the block at ``pose``: RGB and masks from its renderer, depth
     ray-cast on its visual geoms (with sensor noise), robot pixels marked unknown."""
     cfg = load_config().with_overrides(width=width, height=height, shadows=False)
-    lab = Lab(cfg)
-    rng = np.random.default_rng(seed)
-    try:
+    with Lab(cfg) as lab:
         lab.world.set_block_pose(pose[:2], pose[2])
-        m = lab.world.model
-        d = lab._view_now()
-        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tblock")
-        block = [i for i in range(m.ngeom) if m.geom_bodyid[i] == bid]
-        static = [i for i in range(m.ngeom) if m.geom_bodyid[i] == 0]
-        views = []
-        for c in cfg.cameras:
-            ids = lab.renderer.render_geom_ids(d, c.name)
-            v = View(c.name, np.array(c.K), np.array(c.T_world_cam), lab.renderer.render(d, c.name),
-                     masks={"tblock": np.isin(ids, block)},
-                     known=np.isin(ids, block + static) | (ids < 0))
-            vv, uu = np.mgrid[0:height, 0:width]
-            o, dirs = v.rays_world(np.column_stack([uu.ravel(), vv.ravel()]).astype(float))
-            n = len(dirs)
-            gid, dist = np.zeros(n, np.int32), np.zeros(n)
-            mujoco.mj_multiRay(m, d, o, dirs.ravel(), np.array([1, 1, 1, 0, 0, 0], np.uint8), 1,
-                               -1, gid, dist, None, n, 10.0)
-            z = dist * (dirs @ v.T_world_cam[:3, 2])
-            z = np.where(dist > 0, z + rng.normal(0, DEPTH_NOISE, n), 0.0)
-            v.depth = z.reshape(height, width)
-            views.append(v)
-    finally:
-        lab.close()
-    return Capture(views)
+        return lab.capture(depth_noise=DEPTH_NOISE, seed=seed)
 
 
 def true_t(pts_world: np.ndarray, pose, cfg) -> np.ndarray:

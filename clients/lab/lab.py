@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
+from realissim.protocol.capture import Capture, View
 from realissim.protocol.messages import CameraInfo, LabTruth
 
 from .config import CameraCal, LabConfig, load_config
@@ -119,6 +120,43 @@ class Lab:
         """One image per real camera, all of the same instant."""
         imgs = self.renderer.render_all(self._view_now())
         return {c: self.sensor.expose(imgs[c]) for c in self.camera_names}
+
+    def capture(self, depth_noise: float | None = None, seed: int = 0, tag: str = "") -> Capture:
+        """Every camera's view now as a scene-build capture: the render, the block's mask and
+        what the scene's own geoms show (``known``; the arm hides the rest) from the
+        renderer's segmentation, the arm's q, and with ``depth_noise`` (m) a depth image
+        ray-cast on the visual geoms with that sensor noise. Views are named
+        ``<camera><tag>``."""
+        m, d = self.world.model, self._view_now()
+        block = np.nonzero(m.geom_bodyid == self.world.block_body)[0]
+        static = np.nonzero(m.geom_bodyid == 0)[0]
+        q, _ = self.world.joint_state()
+        rng = np.random.default_rng(seed)
+        views = []
+        for c in self.cfg.cameras:
+            ids = self.renderer.render_geom_ids(d, c.name)
+            v = View(f"{c.name}{tag}", np.array(c.K), np.array(c.T_world_cam),
+                     self.sensor.expose(self.renderer.render(d, c.name)),
+                     masks={self.cfg.block.name: np.isin(ids, block)},
+                     known=np.isin(ids, np.concatenate([block, static])) | (ids < 0),
+                     robot_q=q.copy())
+            if depth_noise is not None:
+                v.depth = self._depth(v, d, rng, depth_noise)
+            views.append(v)
+        return Capture(views)
+
+    def _depth(self, v: View, d: mujoco.MjData, rng, noise: float) -> np.ndarray:
+        """Depth along the optical axis of every pixel of ``v`` (0: no hit), plus noise."""
+        w, h = v.size
+        vv, uu = np.mgrid[0:h, 0:w]
+        o, dirs = v.rays_world(np.column_stack([uu.ravel(), vv.ravel()]).astype(float))
+        n = len(dirs)
+        gid, dist = np.zeros(n, np.int32), np.zeros(n)
+        mujoco.mj_multiRay(self.world.model, d, o, dirs.ravel(),
+                           np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, gid, dist, None, n,
+                           10.0)
+        z = dist * (dirs @ v.T_world_cam[:3, 2])
+        return np.where(dist > 0, z + rng.normal(0, noise, n), 0.0).reshape(h, w)
 
     def close(self) -> None:
         """Free the renderer (call from the thread that rendered)."""

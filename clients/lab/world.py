@@ -384,6 +384,17 @@ class LabWorld:
             mujoco.mj_kinematics(self.model, d)  # after mj_step2 the poses are one step old
         return d.xpos[b] + d.xmat[b].reshape(3, 3) @ np.array([0, 0, self.cfg.robot.tool.length])
 
+    def set_arm_q(self, q) -> None:
+        """Teleport the arm to rest at joints ``q`` (7,), its target there too (captures)."""
+        q = np.asarray(q, np.float64)
+        if q.shape != (DOF,) or not np.isfinite(q).all():
+            raise CommandError(f"arm q: need {DOF} finite joint angles, got {q.shape}")
+        with self._lock:
+            self.data.qpos[self._q] = q
+            self.data.qvel[self._v] = 0
+            self._target = (q.copy(), np.zeros(DOF))
+            mujoco.mj_forward(self.model, self.data)
+
     def set_block_pose(self, pos, yaw: float) -> None:
         """Teleport the block to rest on the table at ``pos`` (x, y) with heading ``yaw`` rad."""
         with self._lock:
