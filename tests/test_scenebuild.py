@@ -161,3 +161,17 @@ def test_cli_builds_a_loadable_scene(capture, tmp_path):
     s = load_scene(tmp_path / "out" / "scene.yaml")
     assert len(s.body("tblock").spheres) <= 60 and s.robot.q_init.shape == (7,)
     assert main(["scene", "build", str(tmp_path / "none"), "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_cli_build_with_appearance_writes_a_scene_that_names_it(tmp_path):
+    """scene build --appearance: geometry, then the fit, into one folder the twin loads."""
+    from realissim.twind.cli import main
+    from realissim.twind.render.gaussians import load_appearance
+
+    save_capture(lab_capture(POSE, width=160, height=90), tmp_path / "cap")
+    out = tmp_path / "out"
+    assert main(["scene", "build", str(tmp_path / "cap"), "--out", str(out), "--max-spheres",
+                 "60", "--min-radius", "0.004", "--appearance", "--iters", "2"]) == 0
+    s = load_scene(out / "scene.yaml")
+    assert s.appearance and {"tblock", "table", "background"} <= set(load_appearance(s.appearance))
+    assert (out / "appearance_report" / "psnr.yaml").is_file()
