@@ -270,23 +270,17 @@ _PLAIN = {name: tuple(f[0] for f in _REALISSIM[name.split(".")[1]]
           for name in ("realissim.Sync", "realissim.Event", "realissim.SceneDescription")}
 
 
+_TOPIC_SCHEMA = {"state": "realissim.State", "sync": "realissim.Sync",
+                 "cmd/trajectory": "realissim.Trajectory", "events": "realissim.Event",
+                 "robot/measured": "realissim.RobotMeasured",
+                 "scene/description": "realissim.SceneDescription"}
+
+
 def realissim_schema(topic: str) -> str:
     """The ``realissim.*`` schema of a non-image topic."""
-    if topic == "state":
-        return "realissim.State"
-    if topic == "sync":
-        return "realissim.Sync"
-    if topic == "cmd/trajectory":
-        return "realissim.Trajectory"
-    if topic == "events":
-        return "realissim.Event"
-    if topic == "robot/measured":
-        return "realissim.RobotMeasured"
-    if topic == "scene/description":
-        return "realissim.SceneDescription"
     if topic.startswith("meta/"):
         return "realissim.Meta"
-    return "realissim.Message"
+    return _TOPIC_SCHEMA.get(topic, "realissim.Message")
 
 
 def _is_image_topic(topic: str) -> bool:

@@ -337,11 +337,11 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                 break
         due = [k for k, per in enumerate(periods) if tick % per == 0]
         if due:
+            asking = active & ~passed  # past its progress a world only runs its chunk out
             obs = st.observe()
             views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
             for k in due:
                 p, sl = groups[k]
-                asking = active & ~passed  # past its progress a world only runs its chunk out
                 if asking[sl].any():
                     images = _images(model, policies[p], obs, n, renderers, views)
                     _ask(model, policies[p], st, obs, pts, asking, sl,
