@@ -35,10 +35,10 @@ from .policy_demos import record_expert_demos
 STARTS = [(0.50, 0.05, 0.3), (0.58, 0.14, 1.2), (0.52, 0.16, 0.6), (0.60, 0.05, 0.9)]
 SMALL = dict(channels=(32, 64), cond_dim=64, batch=64, lr=2e-3)
 STEPS, EVERY = 400, 20
-# the runner's stop threshold here: 400 steps on 4 demos give a policy whose progress plateaus
-# at 0.87-0.93 from STARTS[0] (offline and online), so the default 0.9 would test the policy's
-# training, not the runner stopping on progress
-STOP = 0.75
+# the runner's stop threshold here: 400 steps on 4 demos give a policy whose own progress
+# plateaus anywhere in 0.75-0.93 from STARTS[0] depending on the machine (CI's reached 0.748),
+# so a threshold near the plateau would test the policy's training, not the runner stopping
+STOP = 0.5
 
 
 @pytest.fixture(scope="module")
