@@ -204,6 +204,53 @@ def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path
         assert d.stop() == 0, d.output()[-2000:]
 
 
+def test_the_expert_demonstrates_from_each_saved_failure_state(model, tmp_path):
+    """The augmentation loop: stuck states of one eval -> `twind serve --start-from` ->
+    `realissim-teleop --expert --from-starts --record` -> one demo per state, starting there."""
+    import json
+
+    from realissim.clients.teleop.main import main as teleop_main
+    from realissim.protocol import request
+    from realissim.protocol.recording import load_recording
+
+    from .conftest import Daemon
+
+    res = evaluate(model, HoldStill(), episodes_for(STARTS[:2], 1), nworld=2,
+                   config=EvalConfig(max_sim_s=1.0, stuck_s=0.3))
+    path = tmp_path / "stuck.npz"
+    assert save_failures(model, res, path) == 2
+    saved = load_state(model, path).observe()
+    d = Daemon("--start-from", str(path), "--mode", "offline", "--record-dir", str(tmp_path))
+    out = tmp_path / "virtual.json"
+    try:
+        s = d.client()
+        d.wait_ready(s)
+        assert request(s, d.keys.info, None)["starts"] == 2
+        args = ["--connect", d.endpoint, "--twin", d.twin, "--expert", "--from-starts"]
+        assert teleop_main(args + ["--episodes", "3"]) == 2  # more than the twin holds
+        rc = teleop_main(args + ["--record", "virtual", "--timeout", "40", "--json", str(out)])
+        s.close()
+    finally:
+        assert d.stop() == 0, d.output()[-2000:]
+    rep = json.loads(out.read_text())
+    assert rep["episodes"] == 2 and rc == (0 if rep["successes"] == 2 else 1)
+    files = sorted((tmp_path / "virtual").glob("*.mcap"))
+    assert [str(f) for f in files] == [r["recording"] for r in rep["runs"]]
+    for k, f in enumerate(files):
+        rec = load_recording(f)
+        assert rec.success is rep["runs"][k]["success"]
+        # each demo starts where the policy got stuck, arm included (not teleported home)
+        assert np.abs(rec.body_pos[0, 0] - saved.body_pos[k, 0]).max() < 1e-3
+        assert np.abs(rec.q[0] - saved.q[k]).max() < 1e-3
+    plain = Daemon("--mode", "offline")
+    try:
+        plain.wait_ready(plain.client())
+        assert teleop_main(["--connect", plain.endpoint, "--twin", plain.twin, "--expert",
+                            "--from-starts"]) == 2  # a twin without start states
+    finally:
+        plain.stop()
+
+
 def test_the_expert_as_a_policy_reaches_its_known_rate(model):
     """The scripted expert, wrapped as a batched policy on 20 worlds of the core, succeeds
     as often as it does on its own in-process Twin (test_expert: >= 90 % over random

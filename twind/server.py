@@ -378,6 +378,7 @@ class TwinServer:
                 "seq": self.twin.seq, "sim_time": self.twin.sim_time(),
                 "lockstep": self.pacing.lag, "uptime_s": time.time() - self.started,
                 "overruns": self.loop.overruns, "id": self.ident,
+                "starts": 0 if self.twin.starts is None else int(self.twin.starts.nworld),
                 "renders": self.renders.stats.as_dict() if self.renders is not None else None,
                 "versions": {p: _version(p) for p in ("realissim", "eclipse-zenoh", "mujoco",
                                                        "mujoco-warp", "warp-lang", "numpy")}}

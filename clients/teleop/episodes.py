@@ -1,5 +1,9 @@
 """Expert demonstrations over Zenoh: N episodes from seeded random starts, one recording each.
 
+Or one episode from each saved start state of the twin (``twind serve --start-from
+STATES``, e.g. the states where a policy got stuck in ``twind eval --save-failures``):
+the paper's offline augmentation, the expert demonstrating exactly where the policy fails.
+
 Between episodes the twin (and the lab, when one is attached) is reset to the next
 start. With nothing physical attached (no lab, no follower) the robot is teleported
 home with the block; otherwise a teleport would make the real or lab robot jump, so
@@ -96,6 +100,28 @@ def _follow(link: TwinLink, traj: Trajectory, timeout: float):
     return st
 
 
+def saved_starts(link: TwinLink) -> int:
+    """How many start states the twin can return to (its ``info`` answer's ``starts``)."""
+    ans = link.query(link.keys.info, None).result(link.query_timeout + 1)
+    if not ans.get("ok"):
+        raise EpisodeError(f"the twin's info query failed: {ans.get('reason')}")
+    return int(ans.get("starts", 0) or 0)
+
+
+def reset_to_saved(link: TwinLink, k: int) -> int:
+    """Return the twin to its saved start state ``k``; returns the last seq before it."""
+    ans = link.query(link.keys.ctl_reset, ResetRequest(start=k)).result(link.query_timeout + 1)
+    if not ans.get("ok"):
+        raise EpisodeError(f"the twin refused start state {k}: {ans.get('reason')}")
+    return int(ans.get("seq", -1))
+
+
+def _planar(st, body: str) -> np.ndarray:
+    """(x, y, yaw rad) of ``body`` in a state message."""
+    i = st.bodies.names.index(body)
+    return np.array([st.bodies.pos[i, 0], st.bodies.pos[i, 1], yaw_from_quat(st.bodies.quat[i])])
+
+
 def reset_to(link: TwinLink, body: str, start: np.ndarray, q_home: np.ndarray,
              teleport_robot: bool, lab: bool, z: float = 0.0) -> int:
     """Put ``body`` at ``start`` (lab first, then twin); returns the last seq before it."""
@@ -147,17 +173,19 @@ class EpisodesReport:
                 "runs": [asdict(e) for e in self.episodes]}
 
 
-def run_episodes(link: TwinLink, scene: SceneDescription, n: int, record_dir: str,
+def run_episodes(link: TwinLink, scene: SceneDescription, n: int | None, record_dir: str,
                  seed: int = 0, timeout: float = 60.0, rate: float = 30.0, m: int = 4,
                  config: ExpertConfig | None = None, lab: bool | None = None,
-                 teleport_robot: bool | None = None,
+                 teleport_robot: bool | None = None, from_saved: bool = False,
                  out: Callable[[str], None] = print) -> EpisodesReport:
-    """``n`` expert episodes from seeded random starts, each recorded as its own MCAP file.
+    """``n`` expert episodes, each recorded as its own MCAP file.
 
-    ``lab`` / ``teleport_robot`` default to what is attached (a lab; no lab and no
-    follower). A failed episode's recording is kept, marked failed (the trainer skips it).
+    From seeded random starts, or with ``from_saved`` from the twin's saved start states
+    0..n-1 (all of them when ``n`` is None). ``lab`` / ``teleport_robot`` default to what
+    is attached (a lab; no lab and no follower). A failed episode's recording is kept,
+    marked failed (the trainer skips it).
     """
-    if n < 1:
+    if n is not None and n < 1:
         raise ValueError(f"episodes must be >= 1, got {n}")
     body = "tblock"
     b = scene.body(body)
@@ -171,17 +199,41 @@ def run_episodes(link: TwinLink, scene: SceneDescription, n: int, record_dir: st
     q_home = np.asarray(scene.robot.q_init, np.float64)
     z = float(b.init.pos[2])
     report = EpisodesReport(seed, lab, teleport_robot)
-    starts = random_starts(n, seed, goal, rho=cfg.rho)
-    out(f"{n} expert episodes, seed {seed}, {'with' if lab else 'no'} lab, robot "
-        f"{'teleported' if teleport_robot else 'driven'} home between episodes")
+    if from_saved:
+        if lab or not teleport_robot:
+            # a saved state puts the twin's robot where it was saved: the lab's or the
+            # real robot would have to jump there
+            raise EpisodeError("saved start states need a twin with nothing attached (no lab, "
+                               "no follower): run `twind serve --start-from STATES --mode "
+                               "offline` on its own")
+        saved = saved_starts(link)
+        if saved == 0:
+            raise EpisodeError("the twin has no saved start states (start it with "
+                               "`twind serve --start-from STATES`)")
+        if n is not None and n > saved:
+            raise EpisodeError(f"--episodes {n}: the twin has only {saved} saved start states")
+        n = saved if n is None else n
+        starts = np.zeros((n, 3))
+        out(f"{n} expert episodes from the twin's saved start states, seed {seed}")
+    else:
+        if n is None:
+            raise ValueError("episodes from random starts need a count")
+        starts = random_starts(n, seed, goal, rho=cfg.rho)
+        out(f"{n} expert episodes, seed {seed}, {'with' if lab else 'no'} lab, robot "
+            f"{'teleported' if teleport_robot else 'driven'} home between episodes")
     expert0 = PushTExpert(scene, body, config=cfg, seed=seed)
     for i, start in enumerate(starts):
         t_wall = time.monotonic()
-        if not teleport_robot:
-            move_home(link, TipDriver(expert0.ik), q_home, scene.ground.z)
-        after = reset_to(link, body, start, q_home, teleport_robot, lab, z)
-        link.wait_state(after_seq=after)
-        ans = link.record("start", note=f"expert episode {i} seed {seed}",
+        if from_saved:
+            after = reset_to_saved(link, i)
+            start = _planar(link.wait_state(after_seq=after), body)
+        else:
+            if not teleport_robot:
+                move_home(link, TipDriver(expert0.ik), q_home, scene.ground.z)
+            after = reset_to(link, body, start, q_home, teleport_robot, lab, z)
+            link.wait_state(after_seq=after)
+        what = f"saved start {i}" if from_saved else f"expert episode {i} seed {seed}"
+        ans = link.record("start", note=what,
                           path=record_dir).result(link.query_timeout + 1)
         if not ans.get("ok"):
             raise EpisodeError(f"ctl/record start refused: {ans.get('reason')}")

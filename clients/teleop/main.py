@@ -3,6 +3,7 @@
     realissim-teleop --connect tcp/127.0.0.1:7457 --twin twin [--device keyboard]
     realissim-teleop --expert [--start 0.6,-0.1,30]      # scripted PushT expert over Zenoh
     realissim-teleop --expert --episodes 30 --record demos [--seed 1]   # 30 recorded demos
+    realissim-teleop --expert --from-starts --record virtual   # one demo per saved start state
 
 The scene (robot, tool, bodies, goal) comes from the twin's ``scene`` queryable, so
 teleop always agrees with the daemon; ``--scene demo.mcap`` takes it from a
@@ -66,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     g.add_argument("--episodes", type=int, default=None, metavar="N",
                    help="with --expert: N episodes from random starts, each one recording")
+    g.add_argument("--from-starts", action="store_true",
+                   help="with --expert: one recorded episode from each saved start state of the "
+                   "twin (twind serve --start-from STATES --mode offline, nothing attached; "
+                   "--episodes N: the first N)")
     g.add_argument("--record", nargs="?", const="", default=None, metavar="DIR",
                    help="expert: record the run (with --episodes: every episode) on the twin, "
                    "ended with success true or false; DIR: a sub-folder of the twin's record "
@@ -92,7 +97,7 @@ def _write_json(path: str | None, obj: dict) -> None:
 
 
 def cmd_episodes(args, scene, link) -> int:
-    """N recorded expert episodes from seeded random starts."""
+    """N recorded expert episodes from seeded random starts or the twin's saved states."""
     from realissim.policy.expert import ExpertConfig
 
     from .episodes import EpisodeError, run_episodes
@@ -101,7 +106,7 @@ def cmd_episodes(args, scene, link) -> int:
     try:
         rep = run_episodes(link, scene, args.episodes, args.record or args.record_dir,
                            seed=args.seed, timeout=args.timeout, rate=args.rate,
-                           m=args.waypoints, config=cfg,
+                           m=args.waypoints, config=cfg, from_saved=args.from_starts,
                            out=lambda msg: print(msg, flush=True))
     except EpisodeError as e:
         print(f"realissim-teleop: {e}", file=sys.stderr)
@@ -213,6 +218,10 @@ def main(argv: list[str] | None = None) -> int:
         print("realissim-teleop: --episodes N (>= 1) needs --expert and excludes --start",
               file=sys.stderr)
         return 2
+    if args.from_starts and (not args.expert or args.start):
+        print("realissim-teleop: --from-starts needs --expert and excludes --start",
+              file=sys.stderr)
+        return 2
     scene = None
     if args.scene:
         try:
@@ -236,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             except ProtocolError as e:
                 print(f"realissim-teleop: the twin's scene is unusable: {e}", file=sys.stderr)
                 return 2
-        if args.episodes is not None:
+        if args.episodes is not None or args.from_starts:
             return cmd_episodes(args, scene, link)
         if args.expert:
             return cmd_expert(args, scene, link)
