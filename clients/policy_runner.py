@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from realissim.policy.base import STOP_PROGRESS
 from realissim.policy.cfm import CheckpointMismatch, Policy
 from realissim.protocol.cli import add_common, entry
 from realissim.protocol.codec import decode
@@ -44,7 +45,7 @@ class RunnerConfig:
     """How the runner replans and when it stops."""
 
     period_s: float = 0.5  # sim time between chunks; below the chunk's horizon, so no gap
-    stop_progress: float = 0.9
+    stop_progress: float = STOP_PROGRESS
     twin_timeout_s: float = 3.0  # wall time without a state before the twin counts as gone
     max_s: float | None = None  # sim time after the first chunk before giving up
     flow_steps: int | None = None  # None: the checkpoint's

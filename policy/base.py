@@ -10,6 +10,10 @@ import numpy as np
 
 from realissim.protocol.messages import State
 
+# a policy is done once its own progress passes this (the paper's success criterion);
+# the runner and the offline evaluation stop asking it there
+STOP_PROGRESS = 0.9
+
 
 @dataclass
 class Chunk:

@@ -170,6 +170,9 @@ def test_shipped_starts_and_cli_report(tmp_path):
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--starts", str(bad)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "starts[0] must be [x, y, yaw_deg]" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--stop-progress",
+                        "0"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--stop-progress 0.0 must lie in (0, 1]" in r.stderr
 
 
 def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path):

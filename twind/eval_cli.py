@@ -10,6 +10,7 @@ from pathlib import Path
 
 import yaml
 
+from realissim.policy.base import STOP_PROGRESS
 from realissim.protocol.strict import yaml_error
 
 STARTS_SUFFIX = ".starts"
@@ -87,6 +88,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="worlds stepped together; a sweep's policies share them (default 20)")
     e.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     e.add_argument("--max-sim-s", type=float, default=30.0, help="episode length (sim s)")
+    e.add_argument("--stop-progress", type=float, default=STOP_PROGRESS,
+                   help="a world stops asking its policy once the policy's own progress "
+                   "passes this (the runner's --stop-progress; default 0.9, the paper's)")
     e.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default="mujoco")
     e.add_argument("--device", default="cpu", help="warp device of mujoco-warp / the policy")
     e.add_argument("--out", default="eval-out", help="report folder (default ./eval-out)")
@@ -113,6 +117,10 @@ def cmd_eval(args) -> int:
     if args.repeats < 1 or args.envs < 1 or args.max_sim_s <= 0:
         print("twind eval: --repeats and --envs must be >= 1, --max-sim-s > 0", file=sys.stderr)
         return 2
+    if not 0 < args.stop_progress <= 1:
+        print(f"twind eval: --stop-progress {args.stop_progress} must lie in (0, 1]",
+              file=sys.stderr)
+        return 2
     try:
         scene = load_scene(args.scene)
         starts = load_starts(args.starts)
@@ -120,7 +128,7 @@ def cmd_eval(args) -> int:
         print(f"twind eval: {e}", file=sys.stderr)
         return 2
     episodes = episodes_for(starts, args.repeats, args.seed)
-    cfg = EvalConfig(max_sim_s=args.max_sim_s)
+    cfg = EvalConfig(max_sim_s=args.max_sim_s, stop_progress=args.stop_progress)
     specs = args.policies or ["hold"]
     if args.ray or args.ray_address:
         from .eval_ray import INSTALL_HINT, available, evaluate_on_ray

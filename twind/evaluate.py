@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from realissim.policy.base import ArrayPolicy, Chunk, Policy
+from realissim.policy.base import STOP_PROGRESS, ArrayPolicy, Chunk, Policy
 from realissim.protocol.messages import BodyState, State
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
@@ -70,7 +70,7 @@ class EvalConfig:
     pos_tol: float = 0.01
     yaw_tol_deg: float = 5.0
     settle_s: float = 0.3
-    stop_progress: float = 0.9
+    stop_progress: float = STOP_PROGRESS
     stuck_s: float = 8.0  # no improvement of the pose error for this long = stuck
     stuck_far: float = 0.02  # ... while farther than this (m, pose cost) from the goal
     # after progress passed: run the last chunk out and settle before scoring (the robot
