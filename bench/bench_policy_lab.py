@@ -12,9 +12,10 @@
    ``realissim-follower --lab``; for each of the shipped starts (``twind/scenes/pusht.starts``)
    x repeats the arm drives home, the block is teleported in the lab and then in the twin,
    and the policy runner of ``realissim-policy`` (the same ``PolicyRunner``, in this process)
-   acts until its progress passes 0.9 or ``--max-s``. Success is the LAB's ground truth:
-   block within 1 cm / 5 deg of the goal after the runner stopped on progress > 0.9 and the
-   twin ran its last chunk out, 0.3 s later (as ``twind eval`` scores).
+   acts until its progress passes ``--stop-progress`` (0.9) or ``--max-s``. Success is the
+   LAB's ground truth: block within 1 cm / 5 deg of the goal after the runner stopped and
+   the twin ran its last chunk out, 0.3 s later (as ``twind eval`` scores); whether the
+   policy's own progress passed is reported beside it.
    ``--deploy offline`` instead runs ``twind eval --checkpoint`` (no Zenoh, the twin's own
    physics, ground-truth success): the quick check of the policy itself.
 
@@ -270,6 +271,7 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                     time.sleep(0.01)  # the correction settles on the new frames
                 runner = PolicyRunner(st.session, keys, policy,
                                       RunnerConfig(period_s=args.period, max_s=args.max_s,
+                                                   stop_progress=args.stop_progress,
                                                    twin_timeout_s=30.0, seed=1000 * rep + i,
                                                    flow_steps=args.flow_steps))
                 res = runner.run()
@@ -284,10 +286,13 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                                       yaw_from_quat(st_twin.bodies.quat[0])])
                 dp, dy = errors(lab_pose, goal)
                 tp, ty = errors(twin_pose, goal)
-                ok = res.reason == "progress" and dp < POS_TOL and dy < YAW_TOL_DEG
+                # success by ground truth, as twind eval scores it; the policy's own
+                # progress criterion is kept beside it
+                ok = dp < POS_TOL and dy < YAW_TOL_DEG
                 runs.append({"start": i, "repeat": rep, "pose": [start[0], start[1],
                                                                    math.degrees(start[2])],
-                             "success": ok, "reason": res.reason, "progress": res.progress,
+                             "success": ok, "progress_success": res.reason == "progress",
+                             "reason": res.reason, "progress": res.progress,
                              "chunks": res.chunks, "sim_s": st_twin.sim_time - s0.sim_time,
                              "lab_err_mm": 1e3 * dp, "lab_err_deg": dy,
                              "twin_err_mm": 1e3 * tp, "twin_err_deg": ty,
@@ -312,7 +317,8 @@ def stage_deploy_offline(args, ckpt: Path, out: Path) -> dict:
     ev = out / "eval-offline"
     cmd = [PY, "-m", "realissim.twind.cli", "eval", "--checkpoint", str(ckpt), "--starts",
            "pusht", "--repeats", str(args.repeats), "--envs", "20", "--max-sim-s",
-           str(args.max_s), "--out", str(ev), "--no-progress"]
+           str(args.max_s), "--stop-progress", str(args.stop_progress), "--out", str(ev),
+           "--no-progress"]
     t0 = time.monotonic()
     print("deploy offline:", " ".join(cmd[2:]), flush=True)
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1"} if args.device == "cpu" else {}))
@@ -356,6 +362,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-s", type=float, default=40.0, help="sim s per deploy episode")
     p.add_argument("--period", type=float, default=0.5, help="replanning period (sim s)")
+    p.add_argument("--stop-progress", type=float, default=0.9,
+                   help="the runner stops once the policy's progress passes this (1: never)")
     p.add_argument("--flow-steps", type=int, default=None)
     p.add_argument("--device", default="cpu", help="training and inference device")
     p.add_argument("--width", type=int, default=192, help="lab camera width")
