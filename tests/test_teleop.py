@@ -481,6 +481,8 @@ def test_cli_expert_episodes_record_one_demo_each(tmp_path):
         assert np.min(np.abs(shipped[:, :2] - start[:2]).sum(1)) > 1e-3
     assert teleop_main(["--expert", "--episodes", "0"]) == 2
     assert teleop_main(["--episodes", "2"]) == 2
+    assert teleop_main(["--from-starts"]) == 2  # needs --expert
+    assert teleop_main(["--expert", "--from-starts", "--start", "0.5,0,0"]) == 2
 
 
 def test_lab_block_reset_over_zenoh():
