@@ -272,14 +272,23 @@ def test_opencv_file_publishes_its_frames(router, tmp_path):
              "--twin", twin, "--connect", endpoint, "--calib", str(tmp_path / "calib.yaml"))
     try:
         assert p.wait(60) == 0, p.output()  # the end of the file ends the process
+        # a frame the publisher had not taken when the next was read is replaced, not
+        # queued (latest-only, as for a live camera), and counted: on a loaded machine
+        # some are; every frame read is published or counted as dropped
+        stats = wait_event(events, "stopped:").detail
+        assert stats["captured"] == 20 and stats["published"] + stats["dropped"] == 20, stats
+        frames.wait_for(lambda f: len(frames.snapshot()) >= stats["published"], 10)
         got = frames.snapshot()
-        assert len(got) == 20
+        assert len(got) == stats["published"] >= 10, ([f.seq for f in got], stats)
         assert all((f.width, f.height, f.encoding) == (64, 48, "rgb8") for f in got)
-        assert [f.seq for f in got] == list(range(20))
-        for f, want in zip(got, imgs):
-            assert np.abs(f.image().astype(int) - want).mean() < 6  # MJPG is lossy
-        gaps = np.diff([f.stamp for f in got])
-        assert 0.8 * 19 / 20 <= gaps.sum() <= 19 / 20 + 0.6  # paced at the file's 20 fps
+        seqs = [f.seq for f in got]
+        assert seqs == sorted(set(seqs)) and set(seqs) <= set(range(20))
+        assert seqs[-1] == 19  # the last frame is never replaced
+        for f in got:
+            assert np.abs(f.image().astype(int) - imgs[f.seq]).mean() < 6  # MJPG is lossy
+        span = (got[-1].seq - got[0].seq) / 20
+        # paced at the file's 20 fps
+        assert 0.8 * span <= got[-1].stamp - got[0].stamp <= span + 0.6
         info = infos.wait_for(lambda i: True, 5)
         assert (info.width, info.height) == (64, 48)
         assert np.allclose(info.K, [[100, 0, 31.5], [0, 101, 23.5], [0, 0, 1]])
