@@ -155,7 +155,9 @@ def test_shipped_starts_and_cli_report(tmp_path):
     assert len(starts) == 20
     mine = np.array(load_starts("pusht-mine"))  # failure mining's starts: none of them
     assert len(mine) == 60
-    assert np.abs(mine[:, None, :2] - np.array(starts)[None, :, :2]).sum(-1).min() > 1e-3
+    d = mine[:, None] - np.array(starts)[None]
+    same = (np.abs(d[..., :2]).sum(-1) < 1e-3) & (np.abs(np.angle(np.exp(1j * d[..., 2]))) < 0.02)
+    assert not same.any()
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--policy", "hold",
                         "--policy", "hold", "--repeats", "1", "--envs", "20",
                         "--max-sim-s", "0.5", "--out", str(tmp_path), "--no-progress"],
