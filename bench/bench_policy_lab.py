@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from realissim.policy.base import STOP_PROGRESS
 from realissim.protocol import Keys
 from realissim.protocol.messages import LabTruth, ProtocolError
 from realissim.protocol.poses import yaw_from_quat
@@ -362,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-s", type=float, default=40.0, help="sim s per deploy episode")
     p.add_argument("--period", type=float, default=0.5, help="replanning period (sim s)")
-    p.add_argument("--stop-progress", type=float, default=0.9,
+    p.add_argument("--stop-progress", type=float, default=STOP_PROGRESS,
                    help="the runner stops once the policy's progress passes this (1: never)")
     p.add_argument("--flow-steps", type=int, default=None)
     p.add_argument("--device", default="cpu", help="training and inference device")

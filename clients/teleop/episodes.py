@@ -213,25 +213,28 @@ def run_episodes(link: TwinLink, scene: SceneDescription, n: int | None, record_
         if n is not None and n > saved:
             raise EpisodeError(f"--episodes {n}: the twin has only {saved} saved start states")
         n = saved if n is None else n
-        starts = np.zeros((n, 3))
         out(f"{n} expert episodes from the twin's saved start states, seed {seed}")
+
+        def begin(i: int) -> np.ndarray:
+            after = reset_to_saved(link, i)
+            return _planar(link.wait_state(after_seq=after), body)
     else:
         if n is None:
             raise ValueError("episodes from random starts need a count")
         starts = random_starts(n, seed, goal, rho=cfg.rho)
         out(f"{n} expert episodes, seed {seed}, {'with' if lab else 'no'} lab, robot "
             f"{'teleported' if teleport_robot else 'driven'} home between episodes")
-    expert0 = PushTExpert(scene, body, config=cfg, seed=seed)
-    for i, start in enumerate(starts):
-        t_wall = time.monotonic()
-        if from_saved:
-            after = reset_to_saved(link, i)
-            start = _planar(link.wait_state(after_seq=after), body)
-        else:
+        driver0 = TipDriver(PushTExpert(scene, body, config=cfg, seed=seed).ik)
+
+        def begin(i: int) -> np.ndarray:
             if not teleport_robot:
-                move_home(link, TipDriver(expert0.ik), q_home, scene.ground.z)
-            after = reset_to(link, body, start, q_home, teleport_robot, lab, z)
-            link.wait_state(after_seq=after)
+                move_home(link, driver0, q_home, scene.ground.z)
+            link.wait_state(after_seq=reset_to(link, body, starts[i], q_home, teleport_robot,
+                                               lab, z))
+            return starts[i]
+    for i in range(n):
+        t_wall = time.monotonic()
+        start = begin(i)  # the block's (x, y, yaw) where the episode begins
         what = f"saved start {i}" if from_saved else f"expert episode {i} seed {seed}"
         ans = link.record("start", note=what,
                           path=record_dir).result(link.query_timeout + 1)
