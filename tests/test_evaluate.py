@@ -227,7 +227,14 @@ def test_the_expert_demonstrates_from_each_saved_failure_state(model, tmp_path):
                    config=EvalConfig(max_sim_s=1.0, stuck_s=0.3))
     path = tmp_path / "stuck.npz"
     assert save_failures(model, res, path) == 2
+    # the arm away from home in the saved states, so that "starts there" can tell it apart
+    # from a teleport home
+    st = load_state(model, path)
+    for k in range(2):
+        st.reset_world(k, q=SCENE.robot.q_init + np.array([0.12, 0, 0, 0, 0, 0.1, 0]))
+    st.save(path)
     saved = load_state(model, path).observe()
+    assert np.abs(saved.q - SCENE.robot.q_init).max() > 0.1
     d = Daemon("--start-from", str(path), "--mode", "offline", "--record-dir", str(tmp_path))
     out = tmp_path / "virtual.json"
     try:
