@@ -51,9 +51,53 @@ def push_trajectory(scene) -> Trajectory:
     return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), 10.0, id="push")
 
 
-def run_loop(tmp_path, correction: bool) -> dict:
-    """Run the three processes for SIM_S of sim time; errors of the twin vs lab truth."""
-    scene_path = small_scene(tmp_path)
+def lab_capture(width: int, height: int, block_offset):
+    """The lab's views at its start (block offset as in the loop), and the block's pose."""
+    from realissim.clients.lab import Lab
+    from realissim.clients.lab.config import load_config
+
+    cfg = load_config().with_overrides(width=width, height=height, shadows=False,
+                                       block_offset=tuple(block_offset))
+    with Lab(cfg) as lab:
+        tr = lab.truth()
+        pos, quat = tr.bodies.pos[0], tr.bodies.quat[0]
+        cap = lab.capture()
+    return cap, (float(pos[0]), float(pos[1]), float(yaw_from_quat(quat)))
+
+
+def fitted_scene(folder, width: int = W, height: int = H, iters: int = 150,
+                 device: str = "cpu", block_offset=BLOCK_OFFSET) -> str:
+    """Fit the appearance to the lab's views; write the loop's scene naming it; its path."""
+    import yaml
+
+    from realissim.clients.lab.config import load_config
+    from realissim.twind.render.gaussians import save_appearance
+    from realissim.twind.scenebuild.appearance import AppearanceOptions, fit_appearance
+
+    cap, pose = lab_capture(width, height, block_offset)
+    base = yaml.safe_load(load_scene("pusht").source)
+    t = load_config().table
+    d = dict(base, ground=dict(base["ground"], center=list(t.center), size=[s / 2 for s in t.size]))
+    d["bodies"] = [dict(base["bodies"][0], init_pose={"pos": [pose[0], pose[1], 0.0],
+                                                        "yaw_deg": math.degrees(pose[2])})]
+    fit = fit_appearance(cap, parse_scene(yaml.safe_dump(d), "fit.yaml"),
+                         AppearanceOptions(iters=iters, device=device))
+    print("fit PSNR (train):", {n: round(v, 2) for n, v in fit.psnr_after.items()})
+    npz = save_appearance(fit.parts, folder / "appearance" / "lab.npz")
+    loop = yaml.safe_load(with_real_cameras(load_scene("pusht").source, width, height))
+    loop["appearance"] = os.path.abspath(npz)
+    out = folder / "pusht_fitted.yaml"
+    out.write_text(yaml.safe_dump(loop, sort_keys=False))
+    return str(out)
+
+
+def run_loop(tmp_path, correction: bool, scene_path: str | None = None) -> dict:
+    """Run the three processes for SIM_S of sim time; errors of the twin vs lab truth.
+
+    Besides medians: ``rest_before_mm`` (median over 1-3 s in, the block corrected and not
+    yet touched) and ``rest_after_mm`` (the last 3 s, at rest after the push): a bias that
+    depends on the pose shows as the two differing."""
+    scene_path = scene_path or small_scene(tmp_path)
     scene = parse_scene(open(scene_path).read())
     extra = ["--lockstep"] + ([] if correction else ["--no-correction"])
     d = Daemon(*extra, scene=scene_path)
@@ -83,7 +127,7 @@ def run_loop(tmp_path, correction: bool) -> dict:
             assert p.poll() is None, f"a client died:\n{open(logs['lab'].name).read()[-2000:]}"
         tr = sorted(truth.snapshot(), key=lambda m: m.sim_time)
         tt = np.array([m.sim_time for m in tr])
-        dp, dyaw, moved = [], [], []
+        dp, dyaw, moved, ts = [], [], [], []
         for m in states.snapshot():
             if m.sim_time < t0:
                 continue
@@ -95,9 +139,15 @@ def run_loop(tmp_path, correction: bool) -> dict:
             e = yaw_from_quat(m.bodies.quat[0]) - yaw_from_quat(lab_q)
             dyaw.append(abs(math.degrees(math.atan2(math.sin(e), math.cos(e)))))
             moved.append(np.linalg.norm(lab_p[:2] - tr[0].bodies.pos[0, :2]))
+            ts.append(m.sim_time - t0)
+        dp, ts, moved = np.array(dp), np.array(ts), np.array(moved)
+        before = (ts > 1.0) & (ts < 3.0) & (moved < 1e-3)
+        after = ts > ts[-1] - 3.0
         every = max(len(dp) // 15, 1)  # a coarse error history, for the printout
         return {"median_mm": 1e3 * float(np.median(dp)), "median_deg": float(np.median(dyaw)),
                 "final_mm": 1e3 * float(dp[-1]), "lab_moved_mm": 1e3 * float(max(moved)),
+                "rest_before_mm": 1e3 * float(np.median(dp[before])) if before.any() else None,
+                "rest_after_mm": 1e3 * float(np.median(dp[after])),
                 "n": len(dp), "history_mm": [round(1e3 * float(x), 1) for x in dp[::every]],
                 "lab_moved_history_mm": [round(1e3 * float(x), 1) for x in moved[::every]]}
     finally:
@@ -125,3 +175,17 @@ def test_online_loop_tracks_the_lab_block(tmp_path):
     # ~0.7 px at 6 mm/px). The limit is 1.3 px; without corrections the twin is 20-70 mm off.
     assert on["median_mm"] <= 8.0 and on["median_deg"] <= 3.0, on
     assert off["median_mm"] > 3 * on["median_mm"], (on, off)
+
+
+def test_the_fitted_appearance_tracks_the_lab_block_within_2_mm(tmp_path):
+    """Issue 14: the appearance fitted to the lab's views (not the procedural one) tracks."""
+    scene = fitted_scene(tmp_path, iters=150)
+    r = run_loop(tmp_path, correction=True, scene_path=scene)
+    print(f"\nfitted appearance: {r}")
+    assert r["lab_moved_mm"] > 20, f"the lab's block was not pushed: {r}"
+    assert r["median_mm"] <= 2.0 and r["median_deg"] <= 1.0, r
+    # the fit saw the block only at its start pose; at rest after a 7 cm push (another
+    # pose, the table it hid now in view) the estimate must sit as close
+    assert r["rest_before_mm"] is not None and r["rest_before_mm"] <= 2.0, r
+    assert r["rest_after_mm"] <= 2.0, r
+    assert abs(r["rest_after_mm"] - r["rest_before_mm"]) <= 1.0, r
