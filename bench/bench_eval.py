@@ -15,6 +15,10 @@ c. world-ticks/s with the policy in the loop at N = 20, 256, 1024, 4096 worlds (
    of N episodes of ``--scale-sim-s`` s), GPU memory in use; the C engine at N <= 1024.
 d. a 20-checkpoint sweep (the shipped checkpoints cycled) x 60 episodes, all pairs sharing
    the worlds in one batch of 1200, on the GPU.
+e. the wrist-camera policy (default image net, 96x96 renders of the wrist camera, one
+   batched rasterizer call for all worlds per decision tick): world-ticks/s at N = 20, 256,
+   1024 (``--wrist-worlds``), the C engine at N <= 256. Its weights are a few steps of
+   training on synthetic data: the cost per tick is the same as a trained one's.
 
 The policy runs on ``--device`` in both engines' runs, so (b) compares physics only.
 World-ticks count the ticks of worlds whose episode is still running.
@@ -172,6 +176,49 @@ class Bench:
                     if "error" not in row else row["error"]), flush=True)
         return out
 
+    def wrist_checkpoint(self) -> Path:
+        """A wrist-camera checkpoint of the default image net for this scene (timing only)."""
+        import dataclasses
+        import tempfile
+
+        from bench_policy import synthetic
+
+        from realissim.policy.cfm import PolicyConfig, train
+
+        cfg = PolicyConfig(repr="wrist")
+        data = dataclasses.replace(synthetic(cfg, 256), scene_hash=self.scene.hash)
+        out = Path(tempfile.mkdtemp(prefix="bench_eval_wrist_"))
+        dev = self.args.device
+        train(cfg, data, out, 5, 5, dev, progress=None)
+        return sorted(out.glob("ckpt-*.pt"))[-1]
+
+    def part_e(self) -> dict:
+        from realissim.twind.evaluate import episodes_for
+
+        ckpt = self.wrist_checkpoint()
+        out = []
+        self.doc["parts"]["e"] = out
+        for be in self.engines():  # warm-up: kernels, the batched renderer, torch
+            self.run(be, [ckpt], episodes_for(self.starts[:2], 1), 2, 0.6)
+        for n in self.args.wrist_worlds:
+            reps = -(-n // len(self.starts))
+            eps = episodes_for(self.starts, reps, seed=2000)[:n]
+            for be in self.engines():
+                if be == "mujoco" and n > self.args.cpu_max_wrist:
+                    continue
+                try:
+                    _, row = self.run(be, [ckpt], eps, n, self.args.scale_sim_s)
+                except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size
+                    row = {"backend": be, "worlds": n, "error": repr(e)}
+                row["policy"] = "wrist"
+                out.append(row)
+                self.save()
+                print(f"e {be:12s} wrist N={n:5d}: " + (
+                    f"{row['world_ticks_per_s'] / 1e3:8.1f} k world-ticks/s, "
+                    f"{row['x_realtime']:7.0f}x real time, GPU {row['gpu_mib_after']} MiB"
+                    if "error" not in row else row["error"]), flush=True)
+        return out
+
     def part_d(self) -> dict:
         from realissim.twind.evaluate import episodes_for
 
@@ -197,14 +244,17 @@ def _plain(o):
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cuda")
-    p.add_argument("--parts", default="abcd")
+    p.add_argument("--parts", default="abcde")
     p.add_argument("--max-sim-s", type=float, default=30.0, help="episode length of a, b, d")
     p.add_argument("--scale-sim-s", type=float, default=5.0, help="episode length of c")
     p.add_argument("--worlds", default="20,256,1024,4096")
     p.add_argument("--cpu-max-worlds", type=int, default=1024)
+    p.add_argument("--wrist-worlds", default="20,256,1024")
+    p.add_argument("--cpu-max-wrist", type=int, default=256)
     p.add_argument("--out", default="bench/out/eval.json")
     a = p.parse_args()
     a.worlds = [int(w) for w in a.worlds.split(",")]
+    a.wrist_worlds = [int(w) for w in a.wrist_worlds.split(",")]
     if not CKPTS:
         print("no checkpoints in bench/data/eval-ckpt (bench/make_eval_checkpoints.py)",
               file=sys.stderr)
