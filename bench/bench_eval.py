@@ -153,28 +153,33 @@ class Bench:
               flush=True)
         return out
 
-    def part_c(self) -> dict:
+    def scale_rows(self, part: str, ckpt: Path, worlds: list[int], cpu_max: int,
+                   seed: int) -> list[dict]:
+        """One batch of N episodes per N and engine (the C engine up to ``cpu_max``)."""
         from realissim.twind.evaluate import episodes_for
 
         out = []
-        self.doc["parts"]["c"] = out
-        for n in self.args.worlds:
+        self.doc["parts"][part] = out
+        for n in worlds:
             reps = -(-n // len(self.starts))
-            eps = episodes_for(self.starts, reps, seed=1000)[:n]
+            eps = episodes_for(self.starts, reps, seed=seed)[:n]
             for be in self.engines():
-                if be == "mujoco" and n > self.args.cpu_max_worlds:
+                if be == "mujoco" and n > cpu_max:
                     continue
                 try:
-                    _, row = self.run(be, CKPTS[-1:], eps, n, self.args.scale_sim_s)
+                    _, row = self.run(be, [ckpt], eps, n, self.args.scale_sim_s)
                 except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size
                     row = {"backend": be, "worlds": n, "error": repr(e)}
                 out.append(row)
                 self.save()
-                print(f"c {be:12s} N={n:5d}: " + (
+                print(f"{part} {be:12s} N={n:5d}: " + (
                     f"{row['world_ticks_per_s'] / 1e3:8.1f} k world-ticks/s, "
                     f"{row['x_realtime']:7.0f}x real time, GPU {row['gpu_mib_after']} MiB"
                     if "error" not in row else row["error"]), flush=True)
         return out
+
+    def part_c(self) -> list[dict]:
+        return self.scale_rows("c", CKPTS[-1], self.args.worlds, self.args.cpu_max_worlds, 1000)
 
     def wrist_checkpoint(self) -> Path:
         """A wrist-camera checkpoint of the default image net for this scene (timing only)."""
@@ -192,32 +197,13 @@ class Bench:
         train(cfg, data, out, 5, 5, dev, progress=None)
         return sorted(out.glob("ckpt-*.pt"))[-1]
 
-    def part_e(self) -> dict:
+    def part_e(self) -> list[dict]:
         from realissim.twind.evaluate import episodes_for
 
         ckpt = self.wrist_checkpoint()
-        out = []
-        self.doc["parts"]["e"] = out
         for be in self.engines():  # warm-up: kernels, the batched renderer, torch
             self.run(be, [ckpt], episodes_for(self.starts[:2], 1), 2, 0.6)
-        for n in self.args.wrist_worlds:
-            reps = -(-n // len(self.starts))
-            eps = episodes_for(self.starts, reps, seed=2000)[:n]
-            for be in self.engines():
-                if be == "mujoco" and n > self.args.cpu_max_wrist:
-                    continue
-                try:
-                    _, row = self.run(be, [ckpt], eps, n, self.args.scale_sim_s)
-                except Exception as e:  # noqa: BLE001 - e.g. out of memory at one size
-                    row = {"backend": be, "worlds": n, "error": repr(e)}
-                row["policy"] = "wrist"
-                out.append(row)
-                self.save()
-                print(f"e {be:12s} wrist N={n:5d}: " + (
-                    f"{row['world_ticks_per_s'] / 1e3:8.1f} k world-ticks/s, "
-                    f"{row['x_realtime']:7.0f}x real time, GPU {row['gpu_mib_after']} MiB"
-                    if "error" not in row else row["error"]), flush=True)
-        return out
+        return self.scale_rows("e", ckpt, self.args.wrist_worlds, self.args.cpu_max_wrist, 2000)
 
     def part_d(self) -> dict:
         from realissim.twind.evaluate import episodes_for
