@@ -12,6 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..render.gaussians import _qmul_wxyz as qmul  # the one quaternion product kernel
+from ..render.photometric import photometric_pixel
 
 
 # ---------------------------------------------------------------- rotations
@@ -170,33 +171,19 @@ def photometric(render: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.vec3), n
                  mask: wp.array(dtype=float), gain: wp.array2d(dtype=float),
                  weight: wp.array(dtype=float), loss_kind: int, huber: float,
                  grad: wp.array(dtype=wp.vec3), loss: wp.array(dtype=float)):
+    """Loss per camera and its gradient image (the unfused path; the fused one computes
+    both in ``Rasterizer.backward_photometric``)."""
     c, t = wp.tid()
     total = float(0.0)  # noqa: UP018 - warp needs a typed mutable local
+    a = wp.vec3(gain[c, 0], gain[c, 1], gain[c, 2])
     i = t
     while i < npix:
         k = c * npix + i
         m = mask[k]
-        w = weight[c] * m / float(npix)
-        r = render[k]
-        o = obs[k]
-        g = wp.vec3(0.0)
-        for j in range(3):
-            a = gain[c, j]
-            e = a * r[j] - o[j]
-            if loss_kind == 0:  # L1
-                total += m * wp.abs(e)
-                g[j] = a * wp.sign(e)
-            elif loss_kind == 1:  # L2
-                total += m * e * e
-                g[j] = 2.0 * a * e
-            else:  # Huber
-                if wp.abs(e) < huber:
-                    total += m * 0.5 * e * e / huber
-                    g[j] = a * e / huber
-                else:
-                    total += m * (wp.abs(e) - 0.5 * huber)
-                    g[j] = a * wp.sign(e)
-        grad[k] = g * w
+        val, g = photometric_pixel(render[k], obs[k], m, a, weight[c] * m / float(npix),
+                                   loss_kind, huber)
+        total += val
+        grad[k] = g
         i += REDUCE_THREADS
     wp.atomic_add(loss, c, total / float(npix))
 
