@@ -239,3 +239,42 @@ def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=i
             tile_end[tp] = k
     if k == n - 1:
         tile_end[t] = n
+
+
+@wp.kernel
+def tile_ranges_active_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=int),
+                              last: int, capacity: int, ntiles_total: int,
+                              tile_start: wp.array(dtype=int), tile_end: wp.array(dtype=int),
+                              active: wp.array(dtype=int)):
+    """``tile_ranges_kernel`` that also marks every tile with a run (``active`` zeroed
+    before), the input of the scan that orders the tiles."""
+    k = wp.tid()
+    n = wp.min(offsets[last], capacity)
+    if k >= n:
+        return
+    t = int(keys[k] // wp.int64(_KEY_SHIFT))
+    if t >= ntiles_total:
+        return
+    if k == 0:
+        tile_start[t] = 0
+        active[t] = 1
+    else:
+        tp = int(keys[k - 1] // wp.int64(_KEY_SHIFT))
+        if tp != t:
+            tile_start[t] = k
+            tile_end[tp] = k
+            active[t] = 1
+    if k == n - 1:
+        tile_end[t] = n
+
+
+@wp.kernel
+def tile_order_kernel(active: wp.array(dtype=int), scan: wp.array(dtype=int), ntiles: int,
+                      order: wp.array(dtype=int)):
+    """A stable partition of the tiles, those with a run first: ``scan`` is the inclusive
+    scan of ``active``, so ``scan[ntiles - 1]`` tiles are active."""
+    t = wp.tid()
+    if active[t] != 0:
+        order[scan[t] - 1] = t
+    else:
+        order[scan[ntiles - 1] + t - scan[t]] = t

@@ -19,7 +19,10 @@ low-pass dilation; a tile rectangle per Gaussian covering exactly the pixels whe
 its alpha can reach 1/255; one (tile, depth) key per overlap, radix-sorted; per
 tile front-to-back compositing (alpha clamped at 0.99, skipped below 1/255, stop
 when transmittance would fall below 1e-4); backward by hand for compositing and by
-warp's generated adjoint for the projection.
+warp's generated adjoint for the projection. Optionally (``cull_tiles``) the tiles are
+ordered on the device after the sort, those with Gaussians first, and the backward's
+blocks for the others exit at once; ``backward_photometric`` computes the photometric
+loss of the render inside the compositing backward (the correction's one pass per step).
 
 Several worlds in one call: ``world_offsets`` (W+1,) splits the Gaussians into
 worlds and ``cam_world`` (C,) says which world each camera sees.
@@ -33,7 +36,13 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from .composite import raster_bwd_kernel, raster_fwd_kernel
+from .composite import (
+    raster_bwd_culled_kernel,
+    raster_bwd_kernel,
+    raster_bwd_photometric_kernel,
+    raster_fwd_kernel,
+    raster_fwd_ordered_kernel,
+)
 from .projection import (
     _KEY_SHIFT,
     BLOCK,
@@ -43,8 +52,11 @@ from .projection import (
     footprint_kernel,
     pad_keys_kernel,
     project_kernel,
+    tile_order_kernel,
+    tile_ranges_active_kernel,
     tile_ranges_kernel,
 )
+from .scratch import ZeroGroup
 
 __all__ = ["Rasterizer", "RasterizerError", "rasterize"]
 
@@ -76,12 +88,20 @@ class Rasterizer:
     with ``wp.ScopedCapture``; the sort then always runs over ``capacity`` keys and an
     overflow only sets a flag (:meth:`overflowed`). Otherwise each forward reads the
     overlap count back (one small sync) and the key buffer grows as needed.
+
+    ``cull_tiles``: each forward orders the tiles on the device, those some Gaussian
+    touches first, and the backward passes launch only their blocks' work (the blocks of
+    the others exit at once); worth it where the Gaussians cover few tiles (the
+    correction's bodies), not for a whole scene. ``batch_zero``: the buffers cleared per
+    pass are one allocation each for the forward and the backward, one memset apiece
+    (off: one memset per buffer, the reference path).
     """
 
     def __init__(self, num_gaussians: int, num_cameras: int, width: int, height: int, *,
                  device: Any = None, world_offsets: np.ndarray | None = None,
                  cam_world: np.ndarray | None = None, near: float = 0.01, far: float = 100.0,
-                 capacity: int | None = None, capturable: bool = False):
+                 capacity: int | None = None, capturable: bool = False,
+                 cull_tiles: bool = False, batch_zero: bool = True):
         for name, v in (("num_gaussians", num_gaussians), ("num_cameras", num_cameras),
                         ("width", width), ("height", height)):
             if not isinstance(v, int | np.integer) or v < 1:
@@ -93,6 +113,7 @@ class Rasterizer:
         self.W, self.H = int(width), int(height)
         self.near, self.far = float(near), float(far)
         self.capturable = capturable
+        self.cull_tiles, self.batch_zero = bool(cull_tiles), bool(batch_zero)
         offsets, cams = self._check_worlds(world_offsets, cam_world)
         self.num_worlds = len(offsets) - 1
         self.gmax = int(np.diff(offsets).max())
@@ -119,26 +140,42 @@ class Rasterizer:
         self.depth, self.opac, self.rgb = z(P, float), z(P, float), z(P, wp.vec3)
         self.valid, self.rect = z(P, int), z(P, wp.vec4i)
         self.ntile, self.offsets = z(P, int), z(P, int)
-        self.v_xy, self.v_conic = z(P, wp.vec2), z(P, wp.vec3)
-        self.v_depth, self.v_opac, self.v_rgb = z(P, float), z(P, float), z(P, wp.vec3)
         # intersections
         if capacity is None:
             capacity = max(1 << 16, 8 * P)
         self._alloc_keys(int(capacity))
-        self.overflow = z(1, int)
-        self.tile_start, self.tile_end = z(self.ntiles, int), z(self.ntiles, int)
+        self._alloc_tiles()
         # per pixel
         self.bg, self.bg_depth = z(npix, wp.vec3), wp.full(npix, math.inf, dtype=float, device=d)
         self.out_rgb = z(npix, wp.vec3)
         self.out_alpha, self.out_depth = z(npix, float), z(npix, float)
         self.t_final, self.last_k = z(npix, float), z(npix, int)
         self.g_alpha_zero, self.g_depth_zero = z(npix, float), z(npix, float)
-        # per Gaussian gradients
+        # gradients per record and per Gaussian, zeroed before every backward
         G = self.G
-        self.grad_means, self.grad_quats = z(G, wp.vec3), z(G, wp.vec4)
-        self.grad_scales, self.grad_colors = z(G, wp.vec3), z(G, wp.vec3)
-        self.grad_opacities = z(G, float)
+        self._grads = ZeroGroup([(P, wp.vec2), (P, wp.vec3), (P, float), (P, float),
+                                 (P, wp.vec3), (G, wp.vec3), (G, wp.vec4), (G, wp.vec3),
+                                 (G, float), (G, wp.vec3)], d, self.batch_zero)
+        (self.v_xy, self.v_conic, self.v_depth, self.v_opac, self.v_rgb, self.grad_means,
+         self.grad_quats, self.grad_scales, self.grad_opacities,
+         self.grad_colors) = self._grads.arrays
         self._inputs: tuple | None = None
+
+    def _alloc_tiles(self) -> None:
+        """Per-tile buffers: the list ranges and the overflow flag (zeroed every forward)
+        and, when culling, the active marks, their scan and the tile order."""
+        n, d = self.ntiles, self.device
+        parts = [(n, int), (n, int), (1, int)] + ([(n, int)] if self.cull_tiles else [])
+        self._tile_bufs = ZeroGroup(parts, d, self.batch_zero)
+        self.tile_start, self.tile_end, self.overflow = self._tile_bufs.arrays[:3]
+        if self.cull_tiles:
+            self.tile_active = self._tile_bufs.arrays[3]
+            self.tile_scan = wp.zeros(n, dtype=int, device=d)
+            self.tile_order = wp.zeros(n, dtype=int, device=d)
+            self.num_active = self.tile_scan[n - 1:]  # the inclusive scan's total
+        else:  # every tile, in index order (what the fused backward runs over then)
+            self.tile_order = wp.array(np.arange(n, dtype=np.int32), dtype=int, device=d)
+            self.num_active = wp.array([n], dtype=int, device=d)
 
     # ------------------------------------------------------------ configuration
     def _check_worlds(self, world_offsets, cam_world) -> tuple[np.ndarray, np.ndarray]:
@@ -261,21 +298,23 @@ class Rasterizer:
             count = int(self.offsets[self.P - 1 : self.P].numpy()[0])
             if count > self.capacity:
                 self._alloc_keys(int(count * 1.5) + 1024)
-        self.overflow.zero_()
+        self._tile_bufs.zero()  # overflow, tile ranges (and active marks)
         wp.launch(emit_kernel, dim=self.P, device=d,
                   inputs=[self.rect, self.ntile, self.offsets, self.depth, self.gmax,
                           self.tiles_x, self.tiles_per_cam, self.near, self.far, self.capacity],
                   outputs=[self.keys, self.vals, self.overflow])
         if count > 0:
             wp.utils.radix_sort_pairs(self.keys, self.vals, count, 0, self._end_bit)
-        self.tile_start.zero_()
-        self.tile_end.zero_()
-        if count > 0:
-            wp.launch(tile_ranges_kernel, dim=count, device=d,
-                      inputs=[self.keys, self.offsets, self.P - 1, self.capacity, self.ntiles],
-                      outputs=[self.tile_start, self.tile_end])
-        wp.launch(raster_fwd_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK, device=d,
-                  inputs=[self.tile_start, self.tile_end, self.vals, self.xy, self.conic,
+            self._tile_ranges(count)
+        if self.cull_tiles:
+            wp.utils.array_scan(self.tile_active, self.tile_scan, inclusive=True)
+            wp.launch(tile_order_kernel, dim=self.ntiles, device=d,
+                      inputs=[self.tile_active, self.tile_scan, self.ntiles],
+                      outputs=[self.tile_order])
+        fwd, order = ((raster_fwd_ordered_kernel, [self.tile_order]) if self.cull_tiles
+                      else (raster_fwd_kernel, []))
+        wp.launch(fwd, dim=(self.ntiles, BLOCK), block_dim=BLOCK, device=d,
+                  inputs=[*order, self.tile_start, self.tile_end, self.vals, self.xy, self.conic,
                           self.opac, self.rgb, self.depth, self.bg, self.bg_depth,
                           self.W, self.H, self.tiles_x, self.tiles_per_cam],
                   outputs=[self.out_rgb, self.out_alpha, self.out_depth, self.t_final,
@@ -283,6 +322,16 @@ class Rasterizer:
         shape = (self.C, self.H, self.W)
         return (self.out_rgb.reshape(shape), self.out_alpha.reshape(shape),
                 self.out_depth.reshape(shape))
+
+    def _tile_ranges(self, count: int) -> None:
+        """Every tile's [start, end) in the sorted keys (and, culling, its active mark)."""
+        ins = [self.keys, self.offsets, self.P - 1, self.capacity, self.ntiles]
+        if self.cull_tiles:
+            wp.launch(tile_ranges_active_kernel, dim=count, device=self.device, inputs=ins,
+                      outputs=[self.tile_start, self.tile_end, self.tile_active])
+        else:
+            wp.launch(tile_ranges_kernel, dim=count, device=self.device, inputs=ins,
+                      outputs=[self.tile_start, self.tile_end])
 
     def backward(self, grad_rgb: wp.array, grad_alpha: wp.array | None = None,
                  grad_depth: wp.array | None = None) -> None:
@@ -298,17 +347,63 @@ class Rasterizer:
                    else self._flat_grad("grad_alpha", grad_alpha, wp.float32, npix))
         g_depth = (self.g_depth_zero if grad_depth is None
                    else self._flat_grad("grad_depth", grad_depth, wp.float32, npix))
-        d = self.device
-        for a in (self.v_xy, self.v_conic, self.v_depth, self.v_opac, self.v_rgb,
-                  self.grad_means, self.grad_quats, self.grad_scales, self.grad_opacities,
-                  self.grad_colors):
-            a.zero_()
-        wp.launch(raster_bwd_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK, device=d,
-                  inputs=[self.tile_start, self.tile_end, self.vals, self.xy, self.conic,
-                          self.opac, self.rgb, self.depth, self.bg, self.bg_depth,
-                          self.W, self.H, self.tiles_x, self.tiles_per_cam, self.out_alpha,
-                          self.out_depth, self.t_final, self.last_k, g_rgb, g_alpha, g_depth],
+        self._grads.zero()
+        v = [self.v_xy, self.v_conic, self.v_opac, self.v_rgb, self.v_depth]
+        common = [self.vals, self.xy, self.conic, self.opac, self.rgb, self.depth, self.bg,
+                  self.bg_depth, self.W, self.H, self.tiles_x, self.tiles_per_cam]
+        if self.cull_tiles:
+            wp.launch(raster_bwd_culled_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK,
+                      device=self.device,
+                      inputs=[self.tile_order, self.num_active, self.tile_start, *common,
+                              self.out_depth, self.t_final, self.last_k, g_rgb, g_alpha,
+                              g_depth], outputs=v)
+        else:
+            wp.launch(raster_bwd_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK,
+                      device=self.device,
+                      inputs=[self.tile_start, self.tile_end, *common, self.out_alpha,
+                              self.out_depth, self.t_final, self.last_k, g_rgb, g_alpha,
+                              g_depth], outputs=v)
+        self._project_backward()
+
+    def backward_photometric(self, obs: wp.array, mask: wp.array, gain: wp.array,
+                             weight: wp.array, loss_kind: int, huber: float,
+                             loss: wp.array) -> None:
+        """The photometric loss of the last forward's rgb against ``obs`` and its gradients
+        in one pass: the loss of each camera is *added* to ``loss`` (C,), zero it first;
+        the gradients land where :meth:`backward` puts them.
+
+        Per pixel, as ``correction.kernels.photometric``: ``gain`` (C, 3) scales the
+        render, ``mask`` (C*H*W,) selects the compared pixels, ``weight`` (C,) scales a
+        camera's gradient (not its loss); ``loss_kind`` 0 L1, 1 L2, 2 Huber (``huber``
+        its threshold). The per-pixel gradient is made in the compositing backward that
+        consumes it, so no gradient image is written or read."""
+        if self._inputs is None:
+            raise RasterizerError("backward_photometric: call forward first")
+        npix = self.C * self.H * self.W
+        for name, a, dt, n in (("obs", obs, wp.vec3, npix), ("mask", mask, wp.float32, npix),
+                               ("gain", gain, wp.float32, 3 * self.C),
+                               ("weight", weight, wp.float32, self.C),
+                               ("loss", loss, wp.float32, self.C)):
+            if not isinstance(a, wp.array) or a.dtype != dt or a.size != n:
+                raise RasterizerError(f"{name}: need a wp.array of {n} {dt.__name__}")
+            if a.device != self.device:
+                raise RasterizerError(f"{name}: on {a.device}, rasterizer on {self.device}")
+        if gain.ndim != 2:
+            raise RasterizerError(f"gain: need a ({self.C}, 3) array")
+        self._grads.zero()
+        wp.launch(raster_bwd_photometric_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK,
+                  device=self.device,
+                  inputs=[self.tile_order, self.num_active, self.tile_start, self.vals,
+                          self.xy, self.conic, self.opac, self.rgb, self.depth, self.bg,
+                          self.bg_depth, self.W, self.H, self.tiles_x, self.tiles_per_cam,
+                          self.out_rgb, self.t_final, self.last_k, obs.flatten(),
+                          mask.flatten(), gain, weight, int(loss_kind), float(huber), loss],
                   outputs=[self.v_xy, self.v_conic, self.v_opac, self.v_rgb, self.v_depth])
+        self._project_backward()
+
+    def _project_backward(self) -> None:
+        """The projection's adjoint: record gradients to the Gaussians' parameters."""
+        d = self.device
         means, quats, scales, opacities, colors = self._inputs
         wp.launch(project_kernel, dim=(self.C, self.gmax), device=d, adjoint=True,
                   inputs=[means, quats, scales, opacities, colors, self.viewmats, self.Ks,
