@@ -21,7 +21,7 @@ from realissim.protocol.messages import CameraFrame, CameraInfo
 from ..render.gaussians import GaussianDensity
 from ..scene import Scene
 from .controller import PoseController
-from .estimator import PoseEstimator
+from .estimator import PoseEstimator, TickPath
 from .frames import FrameClock, WallClock
 from .interface import Correction, CorrectionError, WorldView
 
@@ -41,10 +41,11 @@ class VisualCorrector:
 
     def __init__(self, scene: Scene, model, idx, device: str = "cpu",
                  density: GaussianDensity | None = None, clock: FrameClock | None = None,
-                 graphs: bool | None = None):
+                 graphs: bool | None = None, path: TickPath | str | None = None):
         self.scene, self.cfg = scene, scene.correction
         self.clock: FrameClock = clock if clock is not None else WallClock()
-        self.estimator = PoseEstimator(scene, model, idx, device, density, graphs)
+        # ``path``: the refinement's launch path (estimator.TickPath; default new)
+        self.estimator = PoseEstimator(scene, model, idx, device, density, graphs, path)
         e = self.estimator
         self.cams = e.cams
         self.bodies = e.bodies  # scene indices of the corrected bodies

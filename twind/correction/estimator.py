@@ -28,6 +28,7 @@ one small array, laid out by :class:`OutputLayout`.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,6 +38,7 @@ import warp as wp
 from ..physics.mujoco_backend import quat_rotate
 from ..render.gaussians import GaussianDensity, build_scene_gaussians, pose_gaussians_kernel
 from ..render.rasterizer import Rasterizer
+from ..render.scratch import ZeroGroup
 from ..scene import Scene
 from ..views import raster_intrinsics
 from . import kernels as ck
@@ -134,11 +136,63 @@ class OutputLayout:
             overflow_static=bool(flat[self.flags + 2] > 0))
 
 
+# ---------------------------------------------------------------- refinement path
+PATH_ENV = "REALISSIM_CORRECTION_PATH"  # the default path's spec, for the daemon and benches
+
+
+@dataclass(frozen=True)
+class TickPath:
+    """Which of the refinement's launch-saving changes are on (all by default; none is the
+    reference path they are tested and timed against). Results are the same either way,
+    up to the order of float sums.
+
+    ``cull_tiles``: the corrected bodies' backward runs only the tiles they touch;
+    ``fused_loss``: the photometric loss is computed in that backward (no loss kernel, no
+    gradient image); ``batch_zero``: the per-refinement buffers clear with a few memsets
+    instead of ~50."""
+
+    cull_tiles: bool = True
+    fused_loss: bool = True
+    batch_zero: bool = True
+
+    FEATURES = {"cull": "cull_tiles", "fuse": "fused_loss", "zero": "batch_zero"}
+
+    @classmethod
+    def parse(cls, spec: str) -> TickPath:
+        """``"new"`` (everything), ``"old"`` (nothing) or features joined by ``+``:
+        ``"cull"``, ``"fuse"``, ``"zero"`` (e.g. ``"cull+zero"``)."""
+        spec = spec.strip().lower()
+        if spec in ("new", "all", ""):
+            return cls()
+        if spec in ("old", "none", "reference"):
+            return cls(False, False, False)
+        names = spec.split("+")
+        bad = [n for n in names if n not in cls.FEATURES]
+        if bad:
+            raise CorrectionError(f"correction path {spec!r}: unknown {bad}; use new, old or "
+                                  f"features of {sorted(cls.FEATURES)} joined by '+'")
+        return cls(**{f: k in names for k, f in cls.FEATURES.items()})
+
+    @classmethod
+    def resolve(cls, path: TickPath | str | None) -> TickPath:
+        """A path, its spec, or None: the spec in ``$REALISSIM_CORRECTION_PATH``, else new."""
+        if isinstance(path, TickPath):
+            return path
+        return cls.parse(os.environ.get(PATH_ENV, "new") if path is None else path)
+
+    @property
+    def name(self) -> str:
+        """The spec that parses back to this path."""
+        on = [k for k, f in self.FEATURES.items() if getattr(self, f)]
+        return "new" if len(on) == 3 else "old" if not on else "+".join(on)
+
+
 # ---------------------------------------------------------------- the estimator
 class PoseEstimator:
     """Device buffers, static layer, rasterizers, graph capture and growth, the refinement."""
 
     LOSSES = {"l1": 0, "l2": 1, "huber": 2}
+    HUBER = 0.05  # the Huber loss's threshold (colour units)
     TRUST_M, TRUST_RAD = 0.04, float(np.deg2rad(25.0))
     # initial Gaussian-tile overlaps per (camera, Gaussian) of the fixed-capacity sorts
     DYN_CAPACITY_PER_RECORD = 16
@@ -147,8 +201,10 @@ class PoseEstimator:
     STATIC_REDRAW_RAD = 2e-3
 
     def __init__(self, scene: Scene, model, idx, device: str = "cpu",
-                 density: GaussianDensity | None = None, graphs: bool | None = None):
+                 density: GaussianDensity | None = None, graphs: bool | None = None,
+                 path: TickPath | str | None = None):
         self.cfg = scene.correction
+        self.path = TickPath.resolve(path)
         self.cams = [c for c in scene.cameras if c.real]
         if not self.cams:
             raise CorrectionError("scene has no real camera: nothing to correct from")
@@ -204,9 +260,11 @@ class PoseEstimator:
         # capacity (grown, and the graphs re-captured, when a tick reports an overflow)
         self._use_graphs = self.device.is_cuda if graphs is None else graphs
         self._fixed = self._use_graphs  # stays set if a capture fails and graphs go off
+        # the static layer covers most tiles: only the corrected bodies' rasterizer culls
         self.r_static = self._rasterizer(max(ns, 1), self.STATIC_CAPACITY_PER_RECORD
-                                         * self.C * max(ns, 1))
-        self.r_dyn = self._rasterizer(nd, self.DYN_CAPACITY_PER_RECORD * self.C * nd)
+                                         * self.C * max(ns, 1), cull=False)
+        self.r_dyn = self._rasterizer(nd, self.DYN_CAPACITY_PER_RECORD * self.C * nd,
+                                      cull=self.path.cull_tiles)
         # host inputs go through pinned staging buffers: one async copy each per tick
         pinned = self.device.is_cuda
         self.raw = wp.zeros(self.C * self.npix * 3, dtype=wp.uint8, device=d)  # newest frames
@@ -229,19 +287,21 @@ class PoseEstimator:
         self.user_mask = arr(np.concatenate([camera_mask(self.cfg.masks.get(c.name), self.W,
                                                          self.H).ravel() for c in self.cams]),
                              float)
-        self.grad_img = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
+        # the fused path makes each pixel's gradient where it is used: no gradient image
+        self.grad_img = (None if self.path.fused_loss
+                         else wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d))
         # online appearance refinement (off at rate 0): the static render and its residual
         self.appearance_rate = float(self.cfg.appearance_rate)
         if self.appearance_rate > 0:
             self.bg_base = wp.full(self.C * self.npix, wp.vec3(-1.0, -1.0, -1.0),
                                    dtype=wp.vec3, device=d)
             self.bg_resid = wp.zeros(self.C * self.npix, dtype=wp.vec3, device=d)
-        self.loss = wp.zeros(self.C, dtype=float, device=d)
-        self.ro = wp.zeros((self.C, 3), dtype=float, device=d)
-        self.rr = wp.zeros((self.C, 3), dtype=float, device=d)
+        # the sums every refinement iteration starts from zero (one memset when batched)
+        self._sums = ZeroGroup([(self.C, float), ((self.C, 3), float), ((self.C, 3), float),
+                                ((nb, 6), float)], d, self.path.batch_zero)
+        self.loss, self.ro, self.rr, self.pose_grad = self._sums.arrays
         self.gain = wp.ones((self.C, 3), dtype=float, device=d)
         self.weight = wp.zeros(self.C, dtype=float, device=d)
-        self.pose_grad = wp.zeros((nb, 6), dtype=float, device=d)
         # the estimate lives on the device; the host gets a copy once per tick
         self.est_com, self.twin_com = (wp.zeros(nb, dtype=wp.vec3, device=d) for _ in "ab")
         self.est_quat, self.twin_quat = (wp.zeros(nb, dtype=wp.vec4, device=d) for _ in "ab")
@@ -331,11 +391,12 @@ class PoseEstimator:
                   inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask],
                   outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
 
-    def _rasterizer(self, n: int, capacity: int) -> Rasterizer:
+    def _rasterizer(self, n: int, capacity: int, cull: bool) -> Rasterizer:
         """A rasterizer of ``n`` Gaussians (fixed capacity when graphs are used)."""
         return Rasterizer(n, self.C, self.W, self.H, device=self.device,
                           capacity=max(capacity, 1 << 16) if self._fixed else None,
-                          capturable=self._fixed)
+                          capturable=self._fixed, cull_tiles=cull,
+                          batch_zero=self.path.batch_zero)
 
     def _grow(self, which: str) -> None:
         """Replace a rasterizer by one with room for the last tick's overlaps."""
@@ -343,7 +404,7 @@ class PoseEstimator:
         need = old.num_intersections()
         log.warning("correction: %d Gaussian-tile overlaps exceeded the capacity %d; "
                     "growing it and re-capturing", need, old.capacity)
-        new = self._rasterizer(old.G, 2 * max(need, old.capacity))
+        new = self._rasterizer(old.G, 2 * max(need, old.capacity), cull=old.cull_tiles)
         new.set_cameras(old.viewmats, old.Ks)
         wp.copy(new.bg, old.bg)
         wp.copy(new.bg_depth, old.bg_depth)
@@ -388,6 +449,8 @@ class PoseEstimator:
         kind = self.LOSSES[cfg.loss]
         b1, b2 = 0.6, 0.9
         for it in range(cfg.iterations):
+            if self.path.batch_zero:
+                self._sums.zero()  # loss, exposure sums, pose gradient: one memset
             wp.launch(ck.pose_gaussians, dim=len(self.dyn_idx), device=d,
                       inputs=[self.w_slot, self.w_mean_local, self.w_quat_local, self.est_com,
                               self.est_quat], outputs=[self.means_d, self.quats_d])
@@ -395,20 +458,23 @@ class PoseEstimator:
                                                self.w_opac_d, self.w_col_d)
             flat = rgb.flatten()
             if it == 0:  # exposure compensation from the first render of the tick
-                self.ro.zero_()
-                self.rr.zero_()
+                self._zero(self.ro, self.rr)
                 wp.launch(ck.gain_sums, dim=(self.C, ck.REDUCE_THREADS), device=d,
                           inputs=[flat, self.obs, self.npix, self.mask],
                           outputs=[self.ro, self.rr])
                 wp.launch(ck.exposure_gain, dim=(self.C, 3), device=d,
                           inputs=[self.ro, self.rr], outputs=[self.gain])
-            self.loss.zero_()
-            wp.launch(ck.photometric, dim=(self.C, ck.REDUCE_THREADS), device=d,
-                      inputs=[flat, self.obs, self.npix, self.mask, self.gain, self.weight,
-                              kind, 0.05],
-                      outputs=[self.grad_img, self.loss])
-            self.r_dyn.backward(self.grad_img)
-            self.pose_grad.zero_()
+            self._zero(self.loss)
+            if self.path.fused_loss:
+                self.r_dyn.backward_photometric(self.obs, self.mask, self.gain, self.weight,
+                                                kind, self.HUBER, self.loss)
+            else:
+                wp.launch(ck.photometric, dim=(self.C, ck.REDUCE_THREADS), device=d,
+                          inputs=[flat, self.obs, self.npix, self.mask, self.gain,
+                                  self.weight, kind, self.HUBER],
+                          outputs=[self.grad_img, self.loss])
+                self.r_dyn.backward(self.grad_img)
+            self._zero(self.pose_grad)
             wp.launch(ck.pose_grad, dim=len(self.dyn_idx), device=d,
                       inputs=[self.w_slot, self.means_d, self.quats_d, self.r_dyn.grad_means,
                               self.r_dyn.grad_quats, self.est_com], outputs=[self.pose_grad])
@@ -425,6 +491,13 @@ class PoseEstimator:
                               self.npix, self.appearance_rate, self.bg_base, self.bg_resid],
                       outputs=[self.r_dyn.bg])
         self._pack_ops()
+
+    def _zero(self, *arrays: wp.array) -> None:
+        """Zero the refinement sums one by one (the reference path); batched, they were
+        all cleared at the iteration's start."""
+        if not self.path.batch_zero:
+            for a in arrays:
+                a.zero_()
 
     def _replay(self, name: str, ops: Callable[[], None]) -> None:
         """Run ``ops`` as a captured CUDA graph (captured on first use), else as launches."""
