@@ -9,6 +9,11 @@ floor of the correction (bytes moved per tick / memory bandwidth).
     python bench/bench_online.py --device cuda --backends mujoco,mujoco-warp
     python bench/bench_online.py --device cuda --move-robot   # arm moving: static redraws
     python bench/bench_online.py --device cpu --width 96 --height 54 --ticks 20   # smoke
+    python bench/bench_online.py --device cuda --paths old,new   # before/after, one call
+
+``--paths`` times the refinement's launch paths one after the other in the same process
+(``old``: the reference path; ``new``: tile culling, fused loss, batched memsets; or
+features joined by ``+``, see ``estimator.TickPath``).
 """
 
 from __future__ import annotations
@@ -48,8 +53,8 @@ def floor_model(nd: int, ns: int, C: int, npix: int, iters: int, bw: float,
             "flops_per_tick": fl, "flop_floor_us": fl / flops * 1e6}
 
 
-def run(backend: str, device: str, args) -> dict:
-    """Time ``args.ticks`` online ticks; returns phase statistics."""
+def run(backend: str, device: str, args, path: str = "new") -> dict:
+    """Time ``args.ticks`` online ticks on the refinement ``path``; returns phase statistics."""
     from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest
     from realissim.twind.correction import VisualCorrector
     from realissim.twind.physics.mujoco_backend import MujocoPhysics
@@ -63,7 +68,8 @@ def run(backend: str, device: str, args) -> dict:
     lp, lq = truth.link_poses()
     imgs = SceneRenderer(scene, truth.model, truth.idx, real, device=device).render(lp[0], lq[0])
     twin = Twin(scene, backend=backend, device=device if backend == "mujoco-warp" else "cpu")
-    twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx, device=device)
+    twin.corrector = VisualCorrector(scene, twin.physics.model, twin.physics.idx, device=device,
+                                     path=path)
     twin.apply_reset(ResetRequest({"tblock": BodyPose(np.array([0.565, 0.012, 0.0]),
                                                       quat_from_yaw(np.deg2rad(8)))}))
     phases: dict[str, list[float]] = {}
@@ -94,7 +100,7 @@ def run(backend: str, device: str, args) -> dict:
                      args.iterations, args.bw, corr.r_dyn.tile_pairs(),
                      corr.r_static.tile_pairs(), args.flops)
     st = twin.physics.state()
-    return {"backend": backend, "device": device, "ticks": args.ticks,
+    return {"backend": backend, "device": device, "path": corr.path.name, "ticks": args.ticks,
             "width": args.width, "height": args.height, "iterations": args.iterations,
             "move_robot": args.move_robot, "static_redraws": int(redraws),
             "tick_ms": float(np.mean(total)), "tick_p99_ms": float(np.percentile(total, 99)),
@@ -103,7 +109,13 @@ def run(backend: str, device: str, args) -> dict:
             "correct_parts_ms": parts,
             "gaussians_dynamic": len(corr.dyn_idx), "gaussians_static": len(corr.static_idx),
             "final_error_mm": float(np.linalg.norm(st.body_pos[0, 0, :2] - [0.55, 0.0]) * 1e3),
-            **fl}
+            "active_tiles": active_tiles(corr.r_dyn), "tiles": corr.r_dyn.ntiles, **fl}
+
+
+def active_tiles(r) -> int:
+    """Tiles the corrected bodies touched in the last forward (reads back)."""
+    s, e = r.tile_start.numpy(), r.tile_end.numpy()
+    return int((e > s).sum())
 
 
 def breakdown(twin, real, imgs, seq0: int, n: int = 100) -> dict[str, float]:
@@ -156,22 +168,26 @@ def main() -> None:
                     help="sway the arm so the static layer is redrawn every tick")
     ap.add_argument("--bw", type=float, default=3.35e12, help="memory bandwidth for the floor")
     ap.add_argument("--flops", type=float, default=67e12, help="fp32 FLOP/s for the floor")
+    ap.add_argument("--paths", default="new",
+                    help="refinement paths to time in turn, e.g. old,new (estimator.TickPath)")
     ap.add_argument("--out", default="bench/out/online.json")
     a = ap.parse_args()
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING if hasattr(wp, "LOG_WARNING") else 0
-    res = [run(b, a.device, a) for b in a.backends.split(",")]
-    print(f"{'backend':12s} {'device':6s} {'size':>8s} {'it':>3s} {'tick ms':>8s} {'Hz':>7s} "
-          f"{'floor us':>9s}  phases (mean ms)")
+    res = [run(b, a.device, a, p) for b in a.backends.split(",") for p in a.paths.split(",")]
+    print(f"{'backend':12s} {'path':9s} {'device':6s} {'size':>8s} {'it':>3s} {'tick ms':>8s} "
+          f"{'Hz':>7s} {'floor us':>9s}  phases (mean ms)")
     for r in res:
         ph = " ".join(f"{k}={v:.3f}" for k, v in r["phases_ms"].items())
-        print(f"{r['backend']:12s} {r['device']:6s} {r['width']:>4d}x{r['height']:<4d}"
+        print(f"{r['backend']:12s} {r['path']:9s} {r['device']:6s} "
+              f"{r['width']:>4d}x{r['height']:<4d}"
               f"{r['iterations']:3d} {r['tick_ms']:8.2f} {r['rate_hz']:7.1f} "
               f"{r['floor_us']:9.1f}  {ph}  (err {r['final_error_mm']:.2f} mm)")
         print(f"  floor: {r['bytes_per_tick'] / 1e6:.1f} MB -> {r['floor_us']:.1f} us, "
               f"{r['flops_per_tick'] / 1e9:.2f} GFLOP -> {r['flop_floor_us']:.1f} us")
-        print(f"  static layer redrawn on {r['static_redraws']}/{r['ticks']} ticks; "
+        print(f"  corrected bodies on {r['active_tiles']}/{r['tiles']} tiles; "
+              f"static layer redrawn on {r['static_redraws']}/{r['ticks']} ticks; "
               "correct phase, median ms: " + " ".join(
             f"{k}={v:.3f}" for k, v in r["correct_parts_ms"].items()))
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
