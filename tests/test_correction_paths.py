@@ -33,10 +33,12 @@ G = 60
 PATHS = ["new", "cull", "fuse", "zero", "cull+fuse"]
 
 
-def same(a: np.ndarray, b: np.ndarray, device: str, rtol: float = 1e-5, atol: float = 1e-7
-         ) -> bool:
-    """Bit for bit on the CPU; on CUDA the atomics sum in a varying order."""
-    return np.array_equal(a, b) if device == "cpu" else np.allclose(a, b, rtol=rtol, atol=atol)
+def same(a: np.ndarray, b: np.ndarray, device: str, tol: float = 1e-4) -> bool:
+    """Bit for bit on the CPU; on CUDA the gradient atomics sum in a varying order (run to
+    run, either path), so within ``tol`` of the largest magnitude."""
+    if device == "cpu":
+        return np.array_equal(a, b)
+    return bool(np.abs(a - b).max() <= tol * max(float(np.abs(a).max()), 1e-12))
 
 
 # ---------------------------------------------------------------- the rasterizer alone
@@ -215,7 +217,11 @@ def refine(scene, imgs, path: str, device: str, graphs: bool = False, ticks: int
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_refinement_paths_match_the_reference(setup, device):
+    """Four ticks on each path. On CUDA the reference differs from itself run to run (the
+    gradient atomics), and that feeds back through the estimate tick to tick: the
+    tolerances there are test_correction_graph's for the graph replay."""
     scene, imgs = setup
+    gpu = device != "cpu"
     ref_traj, ref, e0 = refine(scene, imgs, "old", device)
     assert e0.grad_img is not None and not e0.r_dyn.cull_tiles
     assert np.abs(ref["pose_grad"]).max() > 0 and np.linalg.norm(ref_traj[-1, :3]
@@ -227,12 +233,17 @@ def test_refinement_paths_match_the_reference(setup, device):
         if p.cull_tiles:  # the block covers a few tiles
             assert 0 < e.r_dyn.num_active.numpy()[0] < e.r_dyn.ntiles // 4
         for k in ("render", "alpha", "gain"):
-            assert same(ref[k], got[k], device), (path, k)
+            assert same(ref[k], got[k], device, 1e-3), (path, k)
         # the loss sums its pixels in another order when fused
-        assert np.allclose(got["loss"], ref["loss"], rtol=1e-5, atol=0), (path, got["loss"])
+        assert np.allclose(got["loss"], ref["loss"], rtol=1e-3 if gpu else 1e-5, atol=0), (
+            path, got["loss"], ref["loss"])
         for k in ("pose_grad", "grad_means", "grad_quats"):
-            assert same(ref[k], got[k], device, rtol=1e-4, atol=1e-6), (path, k)
-        assert same(ref_traj, traj, device, rtol=1e-4, atol=1e-6), path
+            assert same(ref[k], got[k], device, 2e-2), (path, k)
+        if gpu:
+            assert np.allclose(traj[:, :7], ref_traj[:, :7], atol=1e-5), path
+            assert np.allclose(traj[:, 7:], ref_traj[:, 7:], rtol=1e-3, atol=1e-3), path
+        else:
+            assert np.array_equal(traj, ref_traj), path
 
 
 def test_new_path_replays_as_a_graph(setup):
