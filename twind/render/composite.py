@@ -178,123 +178,11 @@ def raster_fwd_ordered_kernel(
                     out_depth, t_final, last_k)
 
 
-@wp.kernel
-def raster_bwd_kernel(
-    tile_start: wp.array(dtype=int),
-    tile_end: wp.array(dtype=int),
-    vals: wp.array(dtype=int),
-    xy: wp.array(dtype=wp.vec2),
-    conic: wp.array(dtype=wp.vec3),
-    opac: wp.array(dtype=float),
-    rgb: wp.array(dtype=wp.vec3),
-    depth: wp.array(dtype=float),
-    bg: wp.array(dtype=wp.vec3),
-    bg_depth: wp.array(dtype=float),
-    width: int,
-    height: int,
-    tiles_x: int,
-    tiles_per_cam: int,
-    out_alpha: wp.array(dtype=float),
-    out_depth: wp.array(dtype=float),
-    t_final: wp.array(dtype=float),
-    last_k: wp.array(dtype=int),
-    g_rgb: wp.array(dtype=wp.vec3),
-    g_alpha: wp.array(dtype=float),
-    g_depth: wp.array(dtype=float),
-    # gradients per record (accumulated)
-    v_xy: wp.array(dtype=wp.vec2),
-    v_conic: wp.array(dtype=wp.vec3),
-    v_opac: wp.array(dtype=float),
-    v_rgb: wp.array(dtype=wp.vec3),
-    v_depth: wp.array(dtype=float),
-):
-    tile, lane = wp.tid()
-    c = tile // tiles_per_cam
-    t = tile - c * tiles_per_cam
-    ty = t // tiles_x
-    px = (t - ty * tiles_x) * TILE + lane % TILE
-    py = ty * TILE + lane // TILE
-    inside = px < width and py < height
-    # Every thread of the block must reach the tile reductions below, so pixels
-    # outside the image stay in the loop and contribute zeros.
-    last = int(-1)
-    T = float(1.0)
-    grgb = wp.vec3(0.0, 0.0, 0.0)
-    gz = float(0.0)  # d loss / d (sum w_i z_i + T z_b h)
-    gone = float(0.0)  # d loss / d (sum w_i), both the alpha and the depth normaliser
-    buf = float(0.0)  # g . (sum_{j > i} w_j f_j + T_N f_bg), filled back to front
-    fpx = float(px) + 0.5
-    fpy = float(py) + 0.5
-    if inside:
-        pix = (c * height + py) * width + px
-        last = last_k[pix]
-        T = t_final[pix]
-        grgb = g_rgb[pix]
-        zb = bg_depth[pix]
-        h = float(0.0)
-        zbh = float(0.0)
-        if zb < wp.inf:
-            h = 1.0
-            zbh = zb
-        den = 1.0 - T + T * h
-        gtot = float(0.0)
-        if den > DEPTH_EPS:
-            gz = g_depth[pix] / den
-            gtot = -g_depth[pix] * out_depth[pix] / den
-        gone = g_alpha[pix] + gtot
-        buf = T * (wp.dot(grgb, bg[pix]) + h * (gz * zbh + gtot))
-    kmax = wp.tile_max(wp.tile(last))[0]
-    k = kmax
-    start = tile_start[tile]
-    while k >= start:
-        p = vals[k]
-        gv = vec10()
-        if k <= last:
-            m = xy[p]
-            q = conic[p]
-            sigma = splat_sigma(m, q, fpx, fpy)
-            o = opac[p]
-            gauss = wp.exp(-sigma)
-            a_raw = o * gauss
-            a = wp.min(ALPHA_MAX, a_raw)
-            if sigma >= 0.0 and a >= ALPHA_MIN:
-                T = T / (1.0 - a)
-                wgt = a * T
-                col = rgb[p]
-                z = depth[p]
-                fg = wp.dot(grgb, col) + gz * z + gone
-                v_a = T * fg - buf / (1.0 - a)
-                buf += wgt * fg
-                gv[5] = wgt * grgb[0]
-                gv[6] = wgt * grgb[1]
-                gv[7] = wgt * grgb[2]
-                gv[8] = wgt * gz
-                if a_raw < ALPHA_MAX:
-                    gv[9] = v_a * gauss
-                    v_s = -v_a * a_raw
-                    dx = m[0] - fpx
-                    dy = m[1] - fpy
-                    gv[0] = v_s * (q[0] * dx + q[1] * dy)
-                    gv[1] = v_s * (q[1] * dx + q[2] * dy)
-                    gv[2] = v_s * 0.5 * dx * dx
-                    gv[3] = v_s * dx * dy
-                    gv[4] = v_s * 0.5 * dy * dy
-        s = wp.tile_sum(wp.tile(gv, preserve_type=True))[0]
-        if lane % wp.block_dim() == 0 and wp.length_sq(s) > 0.0:
-            wp.atomic_add(v_xy, p, wp.vec2(s[0], s[1]))
-            wp.atomic_add(v_conic, p, wp.vec3(s[2], s[3], s[4]))
-            wp.atomic_add(v_rgb, p, wp.vec3(s[5], s[6], s[7]))
-            wp.atomic_add(v_depth, p, s[8])
-            wp.atomic_add(v_opac, p, s[9])
-        k -= 1
-
-
-# ---------------------------------------------------------------- culled / fused backward
-# The kernels below take the tile order of ``tile_order_kernel`` (tiles with Gaussians
-# first, ``num_active[0]`` of them): the blocks past that count hold no Gaussian, so they
-# have nothing to differentiate and leave before any pixel load or block reduction. The
-# per-Gaussian arithmetic is ``raster_bwd_kernel``'s, in functions; that kernel stays as
-# written, the reference path these are tested and timed against.
+# ---------------------------------------------------------------- backward
+# One pixel's backward in functions, shared by the reference kernel (every tile) and the
+# culled / fused ones, which take the tile order of ``tile_order_kernel`` (tiles with
+# Gaussians first, ``num_active[0]`` of them): the blocks past that count hold no Gaussian,
+# so they have nothing to differentiate and leave before any pixel load or block reduction.
 @wp.func
 def tile_pixel(tile: int, lane: int, width: int, height: int, tiles_x: int,
                tiles_per_cam: int):
@@ -393,6 +281,58 @@ def bwd_walk(tile: int, lane: int, last: int, T_in: float, grgb: wp.vec3, gz: fl
             wp.atomic_add(v_depth, p, s[8])
             wp.atomic_add(v_opac, p, s[9])
         k -= 1
+
+
+@wp.kernel
+def raster_bwd_kernel(
+    tile_start: wp.array(dtype=int),
+    tile_end: wp.array(dtype=int),
+    vals: wp.array(dtype=int),
+    xy: wp.array(dtype=wp.vec2),
+    conic: wp.array(dtype=wp.vec3),
+    opac: wp.array(dtype=float),
+    rgb: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+    bg: wp.array(dtype=wp.vec3),
+    bg_depth: wp.array(dtype=float),
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_per_cam: int,
+    out_alpha: wp.array(dtype=float),
+    out_depth: wp.array(dtype=float),
+    t_final: wp.array(dtype=float),
+    last_k: wp.array(dtype=int),
+    g_rgb: wp.array(dtype=wp.vec3),
+    g_alpha: wp.array(dtype=float),
+    g_depth: wp.array(dtype=float),
+    # gradients per record (accumulated)
+    v_xy: wp.array(dtype=wp.vec2),
+    v_conic: wp.array(dtype=wp.vec3),
+    v_opac: wp.array(dtype=float),
+    v_rgb: wp.array(dtype=wp.vec3),
+    v_depth: wp.array(dtype=float),
+):
+    tile, lane = wp.tid()
+    c, px, py = tile_pixel(tile, lane, width, height, tiles_x, tiles_per_cam)
+    # Every thread of the block must reach the tile reductions of bwd_walk, so pixels
+    # outside the image stay in the loop and contribute zeros.
+    last = int(-1)
+    T = float(1.0)
+    grgb = wp.vec3(0.0, 0.0, 0.0)
+    gz = float(0.0)  # d loss / d (sum w_i z_i + T z_b h)
+    gone = float(0.0)  # d loss / d (sum w_i), both the alpha and the depth normaliser
+    buf = float(0.0)  # g . (sum_{j > i} w_j f_j + T_N f_bg), filled back to front
+    if px < width and py < height:
+        pix = (c * height + py) * width + px
+        last = last_k[pix]
+        T = t_final[pix]
+        grgb = g_rgb[pix]
+        gz, gone, buf = bwd_pixel_terms(T, grgb, g_alpha[pix], g_depth[pix], out_depth[pix],
+                                        bg_depth[pix], bg[pix])
+    bwd_walk(tile, lane, last, T, grgb, gz, gone, buf, float(px) + 0.5, float(py) + 0.5,
+             tile_start, vals, xy, conic, opac, rgb, depth, v_xy, v_conic, v_opac, v_rgb,
+             v_depth)
 
 
 @wp.kernel
