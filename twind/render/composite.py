@@ -121,34 +121,6 @@ def composite_pixel(
 
 @wp.kernel
 def raster_fwd_kernel(
-    tile_start: wp.array(dtype=int),
-    tile_end: wp.array(dtype=int),
-    vals: wp.array(dtype=int),
-    xy: wp.array(dtype=wp.vec2),
-    conic: wp.array(dtype=wp.vec3),
-    opac: wp.array(dtype=float),
-    rgb: wp.array(dtype=wp.vec3),
-    depth: wp.array(dtype=float),
-    bg: wp.array(dtype=wp.vec3),
-    bg_depth: wp.array(dtype=float),
-    width: int,
-    height: int,
-    tiles_x: int,
-    tiles_per_cam: int,
-    out_rgb: wp.array(dtype=wp.vec3),
-    out_alpha: wp.array(dtype=float),
-    out_depth: wp.array(dtype=float),
-    t_final: wp.array(dtype=float),
-    last_k: wp.array(dtype=int),
-):
-    tile, lane = wp.tid()
-    composite_pixel(tile, lane, tile_start, tile_end, vals, xy, conic, opac, rgb, depth, bg,
-                    bg_depth, width, height, tiles_x, tiles_per_cam, out_rgb, out_alpha,
-                    out_depth, t_final, last_k)
-
-
-@wp.kernel
-def raster_fwd_ordered_kernel(
     order: wp.array(dtype=int),
     tile_start: wp.array(dtype=int),
     tile_end: wp.array(dtype=int),
@@ -285,58 +257,6 @@ def bwd_walk(tile: int, lane: int, last: int, T_in: float, grgb: wp.vec3, gz: fl
 
 @wp.kernel
 def raster_bwd_kernel(
-    tile_start: wp.array(dtype=int),
-    tile_end: wp.array(dtype=int),
-    vals: wp.array(dtype=int),
-    xy: wp.array(dtype=wp.vec2),
-    conic: wp.array(dtype=wp.vec3),
-    opac: wp.array(dtype=float),
-    rgb: wp.array(dtype=wp.vec3),
-    depth: wp.array(dtype=float),
-    bg: wp.array(dtype=wp.vec3),
-    bg_depth: wp.array(dtype=float),
-    width: int,
-    height: int,
-    tiles_x: int,
-    tiles_per_cam: int,
-    out_alpha: wp.array(dtype=float),
-    out_depth: wp.array(dtype=float),
-    t_final: wp.array(dtype=float),
-    last_k: wp.array(dtype=int),
-    g_rgb: wp.array(dtype=wp.vec3),
-    g_alpha: wp.array(dtype=float),
-    g_depth: wp.array(dtype=float),
-    # gradients per record (accumulated)
-    v_xy: wp.array(dtype=wp.vec2),
-    v_conic: wp.array(dtype=wp.vec3),
-    v_opac: wp.array(dtype=float),
-    v_rgb: wp.array(dtype=wp.vec3),
-    v_depth: wp.array(dtype=float),
-):
-    tile, lane = wp.tid()
-    c, px, py = tile_pixel(tile, lane, width, height, tiles_x, tiles_per_cam)
-    # Every thread of the block must reach the tile reductions of bwd_walk, so pixels
-    # outside the image stay in the loop and contribute zeros.
-    last = int(-1)
-    T = float(1.0)
-    grgb = wp.vec3(0.0, 0.0, 0.0)
-    gz = float(0.0)  # d loss / d (sum w_i z_i + T z_b h)
-    gone = float(0.0)  # d loss / d (sum w_i), both the alpha and the depth normaliser
-    buf = float(0.0)  # g . (sum_{j > i} w_j f_j + T_N f_bg), filled back to front
-    if px < width and py < height:
-        pix = (c * height + py) * width + px
-        last = last_k[pix]
-        T = t_final[pix]
-        grgb = g_rgb[pix]
-        gz, gone, buf = bwd_pixel_terms(T, grgb, g_alpha[pix], g_depth[pix], out_depth[pix],
-                                        bg_depth[pix], bg[pix])
-    bwd_walk(tile, lane, last, T, grgb, gz, gone, buf, float(px) + 0.5, float(py) + 0.5,
-             tile_start, vals, xy, conic, opac, rgb, depth, v_xy, v_conic, v_opac, v_rgb,
-             v_depth)
-
-
-@wp.kernel
-def raster_bwd_culled_kernel(
     order: wp.array(dtype=int),
     num_active: wp.array(dtype=int),
     tile_start: wp.array(dtype=int),
@@ -364,7 +284,8 @@ def raster_bwd_culled_kernel(
     v_rgb: wp.array(dtype=wp.vec3),
     v_depth: wp.array(dtype=float),
 ):
-    """``raster_bwd_kernel`` over the tiles in ``order``; blocks of empty tiles exit at once."""
+    """The compositing backward over the tiles in ``order``; blocks past ``num_active[0]``
+    (tiles no Gaussian touches, when the order is culled) exit at once."""
     b, lane = wp.tid()
     if b >= num_active[0]:
         return  # the whole block: no Gaussian touches this tile

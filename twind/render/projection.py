@@ -219,35 +219,13 @@ def pad_keys_kernel(offsets: wp.array(dtype=int), last: int, sentinel: wp.int64,
 
 
 @wp.kernel
-def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=int), last: int,
-                       capacity: int, ntiles_total: int,
-                       tile_start: wp.array(dtype=int), tile_end: wp.array(dtype=int)):
-    """[start, end) of every tile's run in the sorted keys (tiles left zeroed are empty)."""
-    k = wp.tid()
-    n = wp.min(offsets[last], capacity)
-    if k >= n:
-        return
-    t = int(keys[k] // wp.int64(_KEY_SHIFT))
-    if t >= ntiles_total:
-        return
-    if k == 0:
-        tile_start[t] = 0
-    else:
-        tp = int(keys[k - 1] // wp.int64(_KEY_SHIFT))
-        if tp != t:
-            tile_start[t] = k
-            tile_end[tp] = k
-    if k == n - 1:
-        tile_end[t] = n
-
-
-@wp.kernel
-def tile_ranges_active_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=int),
+def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=int),
                               last: int, capacity: int, ntiles_total: int,
                               tile_start: wp.array(dtype=int), tile_end: wp.array(dtype=int),
                               active: wp.array(dtype=int)):
-    """``tile_ranges_kernel`` that also marks every tile with a run (``active`` zeroed
-    before), the input of the scan that orders the tiles."""
+    """[start, end) of every tile's run in the sorted keys (tiles left zeroed are empty), and
+    a mark on every tile with a run (``active`` zeroed before: the scan that orders the
+    tiles reads it)."""
     k = wp.tid()
     n = wp.min(offsets[last], capacity)
     if k >= n:

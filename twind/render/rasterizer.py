@@ -37,11 +37,9 @@ import numpy as np
 import warp as wp
 
 from .composite import (
-    raster_bwd_culled_kernel,
     raster_bwd_kernel,
     raster_bwd_photometric_kernel,
     raster_fwd_kernel,
-    raster_fwd_ordered_kernel,
 )
 from .projection import (
     _KEY_SHIFT,
@@ -53,7 +51,6 @@ from .projection import (
     pad_keys_kernel,
     project_kernel,
     tile_order_kernel,
-    tile_ranges_active_kernel,
     tile_ranges_kernel,
 )
 from .scratch import ZeroGroup
@@ -165,11 +162,9 @@ class Rasterizer:
         """Per-tile buffers: the list ranges and the overflow flag (zeroed every forward)
         and, when culling, the active marks, their scan and the tile order."""
         n, d = self.ntiles, self.device
-        parts = [(n, int), (n, int), (1, int)] + ([(n, int)] if self.cull_tiles else [])
-        self._tile_bufs = ZeroGroup(parts, d, self.batch_zero)
-        self.tile_start, self.tile_end, self.overflow = self._tile_bufs.arrays[:3]
+        self._tile_bufs = ZeroGroup([(n, int), (n, int), (1, int), (n, int)], d, self.batch_zero)
+        self.tile_start, self.tile_end, self.overflow, self.tile_active = self._tile_bufs.arrays
         if self.cull_tiles:
-            self.tile_active = self._tile_bufs.arrays[3]
             self.tile_scan = wp.zeros(n, dtype=int, device=d)
             self.tile_order = wp.zeros(n, dtype=int, device=d)
             self.num_active = self.tile_scan[n - 1:]  # the inclusive scan's total
@@ -311,11 +306,9 @@ class Rasterizer:
             wp.launch(tile_order_kernel, dim=self.ntiles, device=d,
                       inputs=[self.tile_active, self.tile_scan, self.ntiles],
                       outputs=[self.tile_order])
-        fwd, order = ((raster_fwd_ordered_kernel, [self.tile_order]) if self.cull_tiles
-                      else (raster_fwd_kernel, []))
-        wp.launch(fwd, dim=(self.ntiles, BLOCK), block_dim=BLOCK, device=d,
-                  inputs=[*order, self.tile_start, self.tile_end, self.vals, self.xy, self.conic,
-                          self.opac, self.rgb, self.depth, self.bg, self.bg_depth,
+        wp.launch(raster_fwd_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK, device=d,
+                  inputs=[self.tile_order, self.tile_start, self.tile_end, self.vals, self.xy,
+                          self.conic, self.opac, self.rgb, self.depth, self.bg, self.bg_depth,
                           self.W, self.H, self.tiles_x, self.tiles_per_cam],
                   outputs=[self.out_rgb, self.out_alpha, self.out_depth, self.t_final,
                            self.last_k])
@@ -325,13 +318,9 @@ class Rasterizer:
 
     def _tile_ranges(self, count: int) -> None:
         """Every tile's [start, end) in the sorted keys (and, culling, its active mark)."""
-        ins = [self.keys, self.offsets, self.P - 1, self.capacity, self.ntiles]
-        if self.cull_tiles:
-            wp.launch(tile_ranges_active_kernel, dim=count, device=self.device, inputs=ins,
-                      outputs=[self.tile_start, self.tile_end, self.tile_active])
-        else:
-            wp.launch(tile_ranges_kernel, dim=count, device=self.device, inputs=ins,
-                      outputs=[self.tile_start, self.tile_end])
+        wp.launch(tile_ranges_kernel, dim=count, device=self.device,
+                  inputs=[self.keys, self.offsets, self.P - 1, self.capacity, self.ntiles],
+                  outputs=[self.tile_start, self.tile_end, self.tile_active])
 
     def backward(self, grad_rgb: wp.array, grad_alpha: wp.array | None = None,
                  grad_depth: wp.array | None = None) -> None:
@@ -351,18 +340,11 @@ class Rasterizer:
         v = [self.v_xy, self.v_conic, self.v_opac, self.v_rgb, self.v_depth]
         common = [self.vals, self.xy, self.conic, self.opac, self.rgb, self.depth, self.bg,
                   self.bg_depth, self.W, self.H, self.tiles_x, self.tiles_per_cam]
-        if self.cull_tiles:
-            wp.launch(raster_bwd_culled_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK,
-                      device=self.device,
-                      inputs=[self.tile_order, self.num_active, self.tile_start, *common,
-                              self.out_depth, self.t_final, self.last_k, g_rgb, g_alpha,
-                              g_depth], outputs=v)
-        else:
-            wp.launch(raster_bwd_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK,
-                      device=self.device,
-                      inputs=[self.tile_start, self.tile_end, *common, self.out_alpha,
-                              self.out_depth, self.t_final, self.last_k, g_rgb, g_alpha,
-                              g_depth], outputs=v)
+        wp.launch(raster_bwd_kernel, dim=(self.ntiles, BLOCK), block_dim=BLOCK,
+                  device=self.device,
+                  inputs=[self.tile_order, self.num_active, self.tile_start, *common,
+                          self.out_depth, self.t_final, self.last_k, g_rgb, g_alpha, g_depth],
+                  outputs=v)
         self._project_backward()
 
     def backward_photometric(self, obs: wp.array, mask: wp.array, gain: wp.array,
