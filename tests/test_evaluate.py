@@ -144,6 +144,25 @@ def test_a_policy_past_its_progress_runs_its_last_chunk_out_before_scoring(model
         assert o.sim_time < 0.1
 
 
+def test_episodes_that_stop_short_are_saved_with_save_short(model, tmp_path):
+    """A policy that claims done off the goal: its end states are kept as 'short' failures
+    only when asked, and they reload as the exact states the episodes ended in."""
+    eps = episodes_for(STARTS, 1)
+    plain = evaluate(model, ClaimsDone(horizon=0.5), eps, nworld=3,
+                     config=EvalConfig(max_sim_s=3.0))
+    assert plain.failures == []
+    res = evaluate(model, ClaimsDone(horizon=0.5), eps, nworld=3,
+                   config=EvalConfig(max_sim_s=3.0, save_short=True))
+    assert all(o.progress_success and not o.success and not o.stuck for o in res.outcomes)
+    assert [f["kind"] for f in res.failure_info] == ["short"] * 3
+    assert sorted(f["start"] for f in res.failure_info) == [0, 1, 2]
+    for f, o in zip(sorted(res.failure_info, key=lambda f: f["start"]), res.outcomes):
+        assert f["sim_time"] == pytest.approx(o.sim_time)
+    path = tmp_path / "short.npz"
+    assert save_failures(model, res, path) == 3
+    assert np.array_equal(load_state(model, path).physics.get_exact(), np.array(res.failures))
+
+
 def test_wilson_interval():
     lo, hi = wilson(57, 100)
     assert lo == pytest.approx(0.472, abs=1e-3) and hi == pytest.approx(0.662, abs=1e-3)
@@ -178,6 +197,9 @@ def test_shipped_starts_and_cli_report(tmp_path):
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--stop-progress",
                         "0"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--stop-progress 0.0 must lie in (0, 1]" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--save-short"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--save-short needs --save-failures FILE" in r.stderr
 
 
 def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path):

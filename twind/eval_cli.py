@@ -97,6 +97,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--save-failures", metavar="FILE", default=None,
                    help="write the states where episodes got stuck (start states for "
                    "`twind serve --start-from`)")
+    e.add_argument("--save-short", action="store_true",
+                   help="with --save-failures: also the end states of episodes that stopped "
+                   "on their own progress off the goal (demonstrations from there teach the "
+                   "last centimetres)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.add_argument("--ray", action="store_true",
                    help="spread the policies over a Ray cluster, one worker per GPU (pip "
@@ -117,6 +121,9 @@ def cmd_eval(args) -> int:
     if args.repeats < 1 or args.envs < 1 or args.max_sim_s <= 0:
         print("twind eval: --repeats and --envs must be >= 1, --max-sim-s > 0", file=sys.stderr)
         return 2
+    if args.save_short and not args.save_failures:
+        print("twind eval: --save-short needs --save-failures FILE", file=sys.stderr)
+        return 2
     if not 0 < args.stop_progress <= 1:
         print(f"twind eval: --stop-progress {args.stop_progress} must lie in (0, 1]",
               file=sys.stderr)
@@ -128,7 +135,8 @@ def cmd_eval(args) -> int:
         print(f"twind eval: {e}", file=sys.stderr)
         return 2
     episodes = episodes_for(starts, args.repeats, args.seed)
-    cfg = EvalConfig(max_sim_s=args.max_sim_s, stop_progress=args.stop_progress)
+    cfg = EvalConfig(max_sim_s=args.max_sim_s, stop_progress=args.stop_progress,
+                     save_short=args.save_short)
     specs = args.policies or ["hold"]
     if args.ray or args.ray_address:
         from .eval_ray import INSTALL_HINT, available, evaluate_on_ray
@@ -167,6 +175,9 @@ def cmd_eval(args) -> int:
     print(f"wrote {paths['json']} and {paths['png']}")
     if args.save_failures and failures is not None:
         n = save_failures(model, failures, args.save_failures)
-        print(f"saved {n} stuck states to {args.save_failures}" if n else
-              "no episode got stuck: no failure states saved")
+        kinds = [f.get("kind", "stuck") for f in failures.failure_info]
+        print(f"saved {n} failure states ({kinds.count('stuck')} stuck, "
+              f"{kinds.count('short')} short) to {args.save_failures}" if n else
+              "no episode got stuck" + (" or stopped short" if args.save_short else "") +
+              ": no failure states saved")
     return 0

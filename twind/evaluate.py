@@ -76,11 +76,14 @@ class EvalConfig:
     # after progress passed: run the last chunk out and settle before scoring (the robot
     # does); False scores at the tick progress passed
     finish_chunk: bool = True
+    # also keep the end state of every episode that stopped on its progress off the goal
+    # ("short": the last centimetres a demonstration from there teaches)
+    save_short: bool = False
 
 
 @dataclass
 class EvalResult:
-    """Outcomes of all episodes and the states where some got stuck."""
+    """Outcomes of all episodes and the states where some got stuck (or stopped short)."""
 
     outcomes: list[Outcome]
     wall_s: float
@@ -292,6 +295,13 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
     ended: list[Outcome | None] = [None] * n
     failures = []
     pts = st.traj.at(st.times())  # the q' in force before the first tick
+
+    def failure_info(w: int, kind: str) -> dict:
+        e = eps[w]
+        return {"kind": kind, "start": e.start, "repeat": e.repeat, "seed": e.seed,
+                "sim_time": float(ps.time[w]),
+                "pose": [*ps.body_pos[w, b, :2].tolist(), float(yaw[w])], "cost": float(cost[w])}
+
     for tick in range(ticks_max + 1):
         ps = st.physics.state()  # the full observation only when a policy asks
         bq = ps.body_quat[:, b]
@@ -312,11 +322,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             for w in np.nonzero(newly)[0]:
                 stuck[w] = True
                 e = eps[w]
-                failures.append((int(w), exact[w].copy(),
-                                 {"start": e.start, "repeat": e.repeat, "seed": e.seed,
-                                  "sim_time": float(ps.time[w]),
-                                  "pose": [*ps.body_pos[w, b, :2].tolist(), float(yaw[w])],
-                                  "cost": float(cost[w])}))
+                failures.append((int(w), exact[w].copy(), failure_info(w, "stuck")))
         passed = max_prog > cfg.stop_progress
         if cfg.finish_chunk:
             finished = np.where(active & passed & pts.done & (finished < 0), tick, finished)
@@ -325,6 +331,8 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             scored = passed
         done = active & ((held > settle) | scored | (tick >= ticks_max))
         if done.any():
+            short = done & passed & ~((held > settle) | within) if cfg.save_short else None
+            exact = st.physics.get_exact() if short is not None and short.any() else None
             for w in np.nonzero(done)[0]:
                 active[w] = False
                 e = eps[w]
@@ -332,6 +340,8 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                                    bool(max_prog[w] > cfg.stop_progress), float(ps.time[w]),
                                    float(dp[w]), float(math.degrees(dy[w])),
                                    float(max_prog[w]), bool(stuck[w]))
+                if exact is not None and short[w]:
+                    failures.append((int(w), exact[w].copy(), failure_info(w, "short")))
             bar.update(int(done.sum()))
             if not active.any():
                 break
@@ -418,7 +428,7 @@ class HoldStill:
 
 
 def save_failures(model: TwinModel, result: EvalResult, path) -> int:
-    """Write the stuck states as one multi-world state file (start states of later runs)."""
+    """Write the failure states as one multi-world state file (start states of later runs)."""
     if not result.failures:
         return 0
     st = make_state(model, len(result.failures))
