@@ -7,13 +7,13 @@ nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
 f() { grep -v "^Module\|^Warp\|^   "; }
 lat() {
-  timeout $(($2 + 100)) python bench/bench_latency.py --device cuda --rate "$1" --width 480 \
+  timeout $(($2 + $3)) python bench/bench_latency.py --device cuda --rate "$1" --width 480 \
     --height 270 --seconds "$2" --lab-fps 60 --lab-renderer warp --configs shm-corr \
     --out "$OUT/online-$1.json" 2>&1 | f | tail -4
 }
-lat 240 60
-timeout 170 python bench/bench_online.py --device cuda --backends mujoco --ticks 300 \
+lat 240 60 120  # the first run also compiles the kernels
+timeout 130 python bench/bench_online.py --device cuda --backends mujoco --ticks 200 \
   --paths old,new,old,new --out $OUT/online-paths.json 2>&1 | f | tail -12
-lat 500 20
-lat 60 20
+lat 500 20 60
+lat 60 20 60
 for l in /tmp/lat*.log; do [ -f "$l" ] && tail -c 3000 "$l" > "$OUT/$(basename "$l")"; done
