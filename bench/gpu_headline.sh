@@ -14,6 +14,6 @@ lat() {
 lat 240 60 120  # the first run also compiles the kernels
 timeout 130 python bench/bench_online.py --device cuda --backends mujoco --ticks 200 \
   --paths old,new,old,new --out $OUT/online-paths.json 2>&1 | f | tail -12
-lat 500 20 60
-lat 60 20 60
+# the other rates when there is time: SHORT=1 skips them
+if [ -z "$SHORT" ]; then lat 500 20 60; lat 60 20 60; fi
 for l in /tmp/lat*.log; do [ -f "$l" ] && tail -c 3000 "$l" > "$OUT/$(basename "$l")"; done
