@@ -94,3 +94,22 @@ def test_train_cli_mixes_virtual_demos(tmp_path):
     r = subprocess.run(base + ["--out", str(tmp_path / "run2"), "--virtual-weight", "0.5"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "--virtual-weight needs --virtual-demos" in r.stderr
+
+
+def test_goal_hold_puts_progress_0_9_after_the_goal_is_reached():
+    """Each demo gets a hold at its last state: the pair at the state where the demo reached
+    its goal is labelled 1 / (1 + hold), and the appended pairs repeat that state, still."""
+    d = demo(601, 0)  # 10 s at 60 Hz
+    plain = build_dataset([d], CFG)
+    held = build_dataset([d], PolicyConfig(channels=(16, 32), cond_dim=32, goal_hold=0.15))
+    assert len(plain) == 601 and len(held) == 601 + 90
+    # the first waypoint of the chunk at the goal state: (10 s + H/m) of the 11.5 s demo
+    first = (10.0 + CFG.horizon / CFG.chunk) / 11.5
+    assert held.actions[600, 0, 7] == pytest.approx(first, abs=1e-6)
+    assert plain.actions[600, 0, 7] == pytest.approx(1.0)
+    assert held.actions[600, 0, 7] < 0.9 < held.actions[600 + 30, 0, 7]
+    assert np.array_equal(held.obs[601:], np.repeat(held.obs[600:601], 90, axis=0))
+    assert np.allclose(held.actions[601:, :, :7], 0.0)  # q' held: no offsets
+    assert np.array_equal(held.obs[:601], plain.obs)
+    with pytest.raises(ValueError, match="goal_hold 1.5 must lie in"):
+        PolicyConfig(goal_hold=1.5)

@@ -38,6 +38,9 @@ class PolicyConfig:
     vision_width: int = 64  # ResNet-18's first width (64 = torchvision's)
     vision_dim: int = 64  # the image feature the denoiser is conditioned on
     aug_shift: int = 4  # random-shift augmentation in pixels at training (0: none)
+    # every demo gets this fraction of its length appended as a hold at its last state (the
+    # goal), so that progress 0.9 falls where the block is at the goal, not a second before
+    goal_hold: float = 0.0
 
     def __post_init__(self) -> None:
         if self.repr not in REPRESENTATIONS:
@@ -63,6 +66,9 @@ class PolicyConfig:
             raise ValueError(f"horizon {self.horizon} s must lie in (0, 60]")
         if not self.channels or min(self.channels) < 8 or any(c % 8 for c in self.channels):
             raise ValueError(f"channels {self.channels} must be multiples of 8 (GroupNorm)")
+        if not 0.0 <= self.goal_hold <= 1.0:
+            raise ValueError(f"goal_hold {self.goal_hold} must lie in [0, 1] (a fraction of "
+                             "each demo's length)")
         if self.flow_steps < 1 or self.batch < 1 or not 0 <= self.ema_decay < 1:
             raise ValueError("flow_steps and batch must be >= 1, ema_decay in [0, 1)")
 

@@ -5,6 +5,8 @@ waypoints at t + (k+1)·H/m (the times the twin reaches them), as offsets from t
 q' in force at t: the twin starts a new trajectory from that q', so a chunk continues
 the command without a jump (the measured joints lag q' by centimetres in fast moves).
 Progress is elapsed time over the demo's length: every demo ends at 1, at its goal.
+``PolicyConfig.goal_hold`` appends a hold at the last state (the goal) to every demo first,
+so that the progress the runner stops at (0.9) falls where the block is already there.
 """
 
 from __future__ import annotations
@@ -103,6 +105,27 @@ def _interp(t: np.ndarray, tq: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def with_goal_hold(demo: DemoArrays, frac: float) -> DemoArrays:
+    """The demo with ``frac`` of its length appended at its last state, held still."""
+    if frac <= 0:
+        return demo
+    dt = float(np.median(np.diff(demo.t)))
+    k = int(round(frac * float(demo.t[-1] - demo.t[0]) / dt))
+    if k < 1:
+        return demo
+
+    def hold(a: np.ndarray) -> np.ndarray:
+        return np.concatenate([a, np.repeat(a[-1:], k, axis=0)])
+
+    images = demo.images
+    if images is not None:
+        images = dataclasses.replace(images, index=hold(images.index))
+    t = np.concatenate([demo.t, demo.t[-1] + dt * np.arange(1, k + 1)])
+    return dataclasses.replace(demo, t=t, q=hold(demo.q), q_des=hold(demo.q_des),
+                               body_pos=hold(demo.body_pos), body_quat=hold(demo.body_quat),
+                               images=images)
+
+
 def demo_chunks(demo: DemoArrays, cfg: PolicyConfig) -> tuple[np.ndarray, np.ndarray]:
     """Observations (T, obs_dim) and action chunks (T, chunk, 8) of one demo."""
     if cfg.images:
@@ -128,6 +151,7 @@ def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig) -> ChunkDatase
     obs, act, src, imgs, iidx = [], [], [], [], []
     base = 0
     for k, d in enumerate(demos):
+        d = with_goal_hold(d, cfg.goal_hold)
         o, a = demo_chunks(d, cfg)
         obs.append(o)
         act.append(a)
