@@ -449,8 +449,8 @@ class PoseEstimator:
         kind = self.LOSSES[cfg.loss]
         b1, b2 = 0.6, 0.9
         for it in range(cfg.iterations):
-            if self.path.batch_zero:
-                self._sums.zero()  # loss, exposure sums, pose gradient: one memset
+            # loss, exposure sums, pose gradient (one memset when batched)
+            self._sums.zero()
             wp.launch(ck.pose_gaussians, dim=len(self.dyn_idx), device=d,
                       inputs=[self.w_slot, self.w_mean_local, self.w_quat_local, self.est_com,
                               self.est_quat], outputs=[self.means_d, self.quats_d])
@@ -458,13 +458,11 @@ class PoseEstimator:
                                                self.w_opac_d, self.w_col_d)
             flat = rgb.flatten()
             if it == 0:  # exposure compensation from the first render of the tick
-                self._zero(self.ro, self.rr)
                 wp.launch(ck.gain_sums, dim=(self.C, ck.REDUCE_THREADS), device=d,
                           inputs=[flat, self.obs, self.npix, self.mask],
                           outputs=[self.ro, self.rr])
                 wp.launch(ck.exposure_gain, dim=(self.C, 3), device=d,
                           inputs=[self.ro, self.rr], outputs=[self.gain])
-            self._zero(self.loss)
             if self.path.fused_loss:
                 self.r_dyn.backward_photometric(self.obs, self.mask, self.gain, self.weight,
                                                 kind, self.HUBER, self.loss)
@@ -474,7 +472,6 @@ class PoseEstimator:
                                   self.weight, kind, self.HUBER],
                           outputs=[self.grad_img, self.loss])
                 self.r_dyn.backward(self.grad_img)
-            self._zero(self.pose_grad)
             wp.launch(ck.pose_grad, dim=len(self.dyn_idx), device=d,
                       inputs=[self.w_slot, self.means_d, self.quats_d, self.r_dyn.grad_means,
                               self.r_dyn.grad_quats, self.est_com], outputs=[self.pose_grad])
@@ -491,13 +488,6 @@ class PoseEstimator:
                               self.npix, self.appearance_rate, self.bg_base, self.bg_resid],
                       outputs=[self.r_dyn.bg])
         self._pack_ops()
-
-    def _zero(self, *arrays: wp.array) -> None:
-        """Zero the refinement sums one by one (the reference path); batched, they were
-        all cleared at the iteration's start."""
-        if not self.path.batch_zero:
-            for a in arrays:
-                a.zero_()
 
     def _replay(self, name: str, ops: Callable[[], None]) -> None:
         """Run ``ops`` as a captured CUDA graph (captured on first use), else as launches."""

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import warp as wp
 
-LOSS_L1, LOSS_L2, LOSS_HUBER = 0, 1, 2  # ``loss_kind`` codes (``PoseEstimator.LOSSES``)
-
 
 @wp.func
 def photometric_pixel(r: wp.vec3, o: wp.vec3, m: float, a: wp.vec3, w: float, loss_kind: int,
@@ -15,7 +13,8 @@ def photometric_pixel(r: wp.vec3, o: wp.vec3, m: float, a: wp.vec3, w: float, lo
     """Masked loss of render ``r`` (after the per-channel gain ``a``) against frame ``o``,
     summed over the channels, and its gradient d loss / d r scaled by ``w``.
 
-    ``m`` is the pixel's mask, ``w`` the camera's weight times ``m`` over the pixel count."""
+    ``m`` is the pixel's mask, ``w`` the camera's weight times ``m`` over the pixel count;
+    ``loss_kind`` 0 L1, 1 L2, 2 Huber (the codes of ``PoseEstimator.LOSSES``)."""
     total = float(0.0)  # noqa: UP018 - warp needs a typed mutable local
     g = wp.vec3(0.0)
     for j in range(3):

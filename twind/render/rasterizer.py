@@ -159,8 +159,8 @@ class Rasterizer:
         self._inputs: tuple | None = None
 
     def _alloc_tiles(self) -> None:
-        """Per-tile buffers: the list ranges and the overflow flag (zeroed every forward)
-        and, when culling, the active marks, their scan and the tile order."""
+        """Per-tile buffers: the list ranges, the overflow flag and the active marks (zeroed
+        every forward) and the tile order (when culling, from the marks' scan)."""
         n, d = self.ntiles, self.device
         self._tile_bufs = ZeroGroup([(n, int), (n, int), (1, int), (n, int)], d, self.batch_zero)
         self.tile_start, self.tile_end, self.overflow, self.tile_active = self._tile_bufs.arrays
@@ -317,7 +317,7 @@ class Rasterizer:
                 self.out_depth.reshape(shape))
 
     def _tile_ranges(self, count: int) -> None:
-        """Every tile's [start, end) in the sorted keys (and, culling, its active mark)."""
+        """Every tile's [start, end) in the sorted keys and its active mark."""
         wp.launch(tile_ranges_kernel, dim=count, device=self.device,
                   inputs=[self.keys, self.offsets, self.P - 1, self.capacity, self.ntiles],
                   outputs=[self.tile_start, self.tile_end, self.tile_active])
