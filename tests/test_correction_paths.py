@@ -5,9 +5,6 @@ the culled backward visits the active tiles in the same order)."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import warp as wp
@@ -22,9 +19,8 @@ from realissim.twind.scene import load_scene, parse_scene, with_real_cameras
 from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
 
-sys.path.insert(0, str(Path(__file__).parent))
-from test_correction_graph import displaced, run  # noqa: E402
-from test_rasterizer import make_cams  # noqa: E402
+from .test_correction_graph import displaced, run
+from .test_rasterizer import make_cams
 
 wp.config.quiet = True
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
