@@ -321,7 +321,6 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             exact = st.physics.get_exact()
             for w in np.nonzero(newly)[0]:
                 stuck[w] = True
-                e = eps[w]
                 failures.append((int(w), exact[w].copy(), failure_info(w, "stuck")))
         passed = max_prog > cfg.stop_progress
         if cfg.finish_chunk:
@@ -331,12 +330,13 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             scored = passed
         done = active & ((held > settle) | scored | (tick >= ticks_max))
         if done.any():
-            short = done & passed & ~((held > settle) | within) if cfg.save_short else None
+            success = (held > settle) | within
+            short = done & passed & ~success if cfg.save_short else None
             exact = st.physics.get_exact() if short is not None and short.any() else None
             for w in np.nonzero(done)[0]:
                 active[w] = False
                 e = eps[w]
-                ended[w] = Outcome(e.start, e.repeat, e.seed, bool(held[w] > settle or within[w]),
+                ended[w] = Outcome(e.start, e.repeat, e.seed, bool(success[w]),
                                    bool(max_prog[w] > cfg.stop_progress), float(ps.time[w]),
                                    float(dp[w]), float(math.degrees(dy[w])),
                                    float(max_prog[w]), bool(stuck[w]))
