@@ -219,10 +219,9 @@ def pad_keys_kernel(offsets: wp.array(dtype=int), last: int, sentinel: wp.int64,
 
 
 @wp.kernel
-def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=int),
-                              last: int, capacity: int, ntiles_total: int,
-                              tile_start: wp.array(dtype=int), tile_end: wp.array(dtype=int),
-                              active: wp.array(dtype=int)):
+def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=int), last: int,
+                       capacity: int, ntiles_total: int, tile_start: wp.array(dtype=int),
+                       tile_end: wp.array(dtype=int), active: wp.array(dtype=int)):
     """[start, end) of every tile's run in the sorted keys (tiles left zeroed are empty), and
     a mark on every tile with a run (``active`` zeroed before: the scan that orders the
     tiles reads it)."""
