@@ -21,8 +21,8 @@
 
 Writes OUT/report.json and prints a table (per start: successes / repeats).
 
-Training on another machine (only torch there): ``--export-dataset D.npz`` writes the
-chunk dataset of ``--demos-dir``; ``--train-npz D.npz --out RUN`` trains on it
+Training on another machine (only torch there): ``--export-demos D.pkl`` writes the demos
+of ``--demos-dir`` (and ``--virtual-demos``); ``--train-demos D.pkl --out RUN`` trains on them
 (``realissim-train``'s loop and checkpoints); ``--checkpoint RUN/ckpt-*.pt`` deploys it here.
 """
 
@@ -32,6 +32,7 @@ import argparse
 import json
 import math
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -157,25 +158,30 @@ def policy_config(args):
     return PolicyConfig(**json.loads(args.config_json or "{}"))
 
 
-def export_dataset(args, demos: Path, path: Path) -> None:
-    """The chunk dataset of the demos as .npz (obs, actions, demo, scene_hash)."""
+def export_demos(args, demos: Path, path: Path) -> None:
+    """The demos (and ``--virtual-demos``) as one pickle of state arrays, a few MB: the
+    training machine builds the chunk dataset itself, with its run's config."""
     from realissim.clients.train import load_demos
-    from realissim.policy.cfm import build_dataset
 
-    ds = build_dataset(load_demos(demos), policy_config(args))
-    np.savez_compressed(path, obs=ds.obs, actions=ds.actions, demo=ds.demo,
-                        scene_hash=np.array(ds.scene_hash))
-    print(f"dataset: {len(ds)} chunks of {int(ds.demo.max()) + 1} demos -> {path}")
+    virtual = load_demos(args.virtual_demos) if args.virtual_demos else []
+    real = load_demos(demos)
+    with open(path, "wb") as f:
+        pickle.dump({"real": real, "virtual": virtual}, f)
+    print(f"demos: {len(real)} real, {len(virtual)} virtual -> {path}")
 
 
-def train_npz(args, path: Path, out: Path) -> None:
-    """Train on an exported dataset (the machine needs torch and numpy only)."""
-    from realissim.policy.cfm import ChunkDataset, train
+def train_exported(args, path: Path, out: Path) -> None:
+    """Train on exported demos (the machine needs torch and numpy only), mixed as
+    realissim-train mixes them (``--virtual-weight``)."""
+    from realissim.policy.cfm import build_mixed_dataset, train
 
-    z = np.load(path)
-    ds = ChunkDataset(z["obs"], z["actions"], z["demo"], str(z["scene_hash"]))
+    with open(path, "rb") as f:
+        demos = pickle.load(f)  # noqa: S301 - written by export_demos on our own machine
+    cfg = policy_config(args)
+    ds = build_mixed_dataset(demos["real"], demos["virtual"], cfg, args.virtual_weight)
+    print(f"dataset: {len(ds)} chunks of {int(ds.demo.max()) + 1} demos", flush=True)
     t0 = time.monotonic()
-    res = train(policy_config(args), ds, out, args.steps, max(1, args.steps // 10), args.device,
+    res = train(cfg, ds, out, args.steps, max(1, args.steps // 10), args.device,
                 progress=sys.stderr)
     print(json.dumps({"step": res.step, "loss": res.losses[-1] if res.losses else None,
                       "wall_s": time.monotonic() - t0, "device": args.device}))
@@ -373,17 +379,23 @@ def main(argv: list[str] | None = None) -> int:
                    help="sim-to-real gap of the lab, e.g. --lab-args=--friction-scale=1.2")
     p.add_argument("--port", type=int, default=7731)
     p.add_argument("--config-json", default=None,
-                   help='PolicyConfig fields for --export-dataset/--train-npz, e.g. {"lr": 3e-4}')
-    p.add_argument("--export-dataset", default=None, metavar="NPZ")
-    p.add_argument("--train-npz", default=None, metavar="NPZ")
+                   help='PolicyConfig fields for --train-demos, e.g. {"goal_hold": 0.15}')
+    p.add_argument("--export-demos", default=None, metavar="PKL",
+                   help="write --demos-dir (and --virtual-demos) for --train-demos elsewhere")
+    p.add_argument("--virtual-demos", default=None, metavar="DIR",
+                   help="--export-demos: the virtual demos to mix in (realissim-train's)")
+    p.add_argument("--virtual-weight", type=float, default=None, metavar="W",
+                   help="--train-demos: a batch's share of virtual pairs (default: by count)")
+    p.add_argument("--train-demos", default=None, metavar="PKL",
+                   help="train on an --export-demos file, then stop")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if args.export_dataset:
-        export_dataset(args, Path(args.demos_dir), Path(args.export_dataset))
+    if args.export_demos:
+        export_demos(args, Path(args.demos_dir), Path(args.export_demos))
         return 0
-    if args.train_npz:
-        train_npz(args, Path(args.train_npz), out)
+    if args.train_demos:
+        train_exported(args, Path(args.train_demos), out)
         return 0
     report: dict = {"args": {k: v for k, v in vars(args).items()}, "timings_s": {}}
     t0 = time.monotonic()

@@ -1,19 +1,36 @@
 # Issue 10: train the state policy on the GPU machine (torch only: no wheels to stage).
-# Carry the exported dataset: `bench/bench_policy_lab.py --demos-dir D --export-dataset
-# .gputrain/demos30.npz` here, then in one call: `bash bench/gpu_train.sh` (checkpoints under $OUT).
+# Carry the exported demos: `bench/bench_policy_lab.py --demos-dir D --virtual-demos V
+# --export-demos .gputrain/demos_mixed.pkl` here, then in one call: `bash bench/gpu_train.sh`.
+# Both runs train with the goal hold from the start. What comes back: the logs, and the last
+# two checkpoints of each run as deploy copies (EMA weights, no optimiser state: they load
+# for eval and the runner, not to resume) in one tar split into 15 MB parts
+# (`cat ckpts.tar.part-* | tar x`).
 nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
-npz=${NPZ:-.gputrain/demos30.npz}
-steps=${STEPS:-20000}
-# the default net and a wider one, side by side on the one GPU
+demos=${DEMOS:-.gputrain/demos_mixed.pkl}
+steps=${STEPS:-60000}
 # a time cap per run (TRAIN_S) keeps the call inside the session's device budget: the
-# checkpoints written by then (every steps/10) come back under $OUT
-cap=${TRAIN_S:-600}
-timeout "$cap" python bench/bench_policy_lab.py --train-npz "$npz" --out "$OUT/run-default" --steps "$steps" \
-  --device cuda > "$OUT/train-default.log" 2>&1 &
-timeout "$cap" python bench/bench_policy_lab.py --train-npz "$npz" --out "$OUT/run-wide" --steps "$steps" \
-  --device cuda --config-json '{"channels": [128, 256, 512], "cond_dim": 256}' \
-  > "$OUT/train-wide.log" 2>&1 &
+# checkpoints written by then (every steps/10) are what comes back
+cap=${TRAIN_S:-500}
+run() {
+  timeout "$cap" python bench/bench_policy_lab.py --train-demos "$demos" --out "$HOME/run-$1" \
+    --steps "$steps" --device cuda --config-json "$2" > "$OUT/train-$1.log" 2>&1
+}
+# the default net and a wider one, side by side on the one GPU
+run default '{"goal_hold": 0.15}' &
+run medium '{"goal_hold": 0.15, "channels": [128, 256], "cond_dim": 256}' &
 wait
-tail -c 300 "$OUT"/train-*.log
-timeout "${BENCH_S:-120}" python bench/bench_policy.py --device cuda --out "$OUT/policy-cuda.json" 2>&1 | tail -20 || true
+tail -c 400 "$OUT"/train-*.log
+python - <<'PY'
+import pathlib, torch
+home = pathlib.Path.home()
+for run in sorted(home.glob("run-*")):
+    (home / "slim" / run.name).mkdir(parents=True, exist_ok=True)
+    for p in sorted(run.glob("ckpt-*.pt"))[-2:]:
+        b = torch.load(p, map_location="cpu", weights_only=True)
+        b["model"], b["optimizer"] = b["ema"]["model"], {}
+        torch.save(b, home / "slim" / run.name / p.name)
+        print(run.name, p.name, b["step"], b["loss"])
+PY
+tar cf - -C "$HOME/slim" . | split -b 15M - "$OUT/ckpts.tar.part-"
+ls -la "$OUT"

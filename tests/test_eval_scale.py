@@ -166,3 +166,18 @@ def test_ray_work_is_split_one_part_per_gpu_in_order():
     assert sum(split(specs * 4, 8), []) == specs * 4
     assert workers({"GPU": 4.0, "CPU": 64.0}) == (4, True)
     assert workers({"CPU": 2.0}) == (2, False)
+
+
+def test_eval_takes_the_runners_period_and_flow_steps(model, ckpts):
+    from realissim.twind.eval_cli import make_policy
+
+    pol, step = make_policy(str(ckpts[0]), model, "cpu", period_s=0.25, flow_steps=3)
+    assert step == 100 and pol.period == round(0.25 / model.dt) and pol.steps == 3
+    pol, _ = make_policy(str(ckpts[0]), model, "cpu")
+    assert pol.period == round(0.5 / model.dt) and pol.steps is None
+    for bad, why in ((["--period", "1.5"], "must lie in (0, horizon"),
+                     (["--period", "0"], "--period must be > 0"),
+                     (["--flow-steps", "0"], "--flow-steps >= 1")):
+        r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--policy",
+                            str(ckpts[0]), *bad], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and why in r.stderr, r.stderr

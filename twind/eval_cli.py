@@ -47,8 +47,13 @@ def load_starts(spec: str) -> list[tuple[float, float, float]]:
     return out
 
 
-def make_policy(spec: str, model, device: str):
-    """A policy from its command-line name: ``hold``, ``expert`` or a checkpoint path."""
+def make_policy(spec: str, model, device: str, period_s: float = 0.5,
+                flow_steps: int | None = None):
+    """A policy from its command-line name: ``hold``, ``expert`` or a checkpoint path.
+
+    ``period_s`` (replanning period) and ``flow_steps`` (Euler steps per chunk, None: the
+    checkpoint's) apply to checkpoints, as the runner's ``--period`` and ``--flow-steps``.
+    """
     from .evaluate import HoldStill
 
     if spec == "hold":
@@ -65,7 +70,8 @@ def make_policy(spec: str, model, device: str):
     from realissim.policy.cfm import load_checkpoint_policy
 
     pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash,
-                                 body_names=model.body_names, tick_dt=model.dt)
+                                 body_names=model.body_names, tick_dt=model.dt,
+                                 period_s=period_s, steps=flow_steps)
     step = getattr(pol, "step", None)
     if step is None:
         m = re.search(r"(\d+)", path.stem)
@@ -91,6 +97,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--stop-progress", type=float, default=STOP_PROGRESS,
                    help="a world stops asking its policy once the policy's own progress "
                    "passes this (the runner's --stop-progress; default 0.9, the paper's)")
+    e.add_argument("--period", type=float, default=0.5,
+                   help="a checkpoint's replanning period in s of sim time (the runner's "
+                   "--period; default 0.5)")
+    e.add_argument("--flow-steps", type=int, default=None,
+                   help="Euler steps per chunk (the runner's --flow-steps; default: the "
+                   "checkpoint's)")
     e.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default="mujoco")
     e.add_argument("--device", default="cpu", help="warp device of mujoco-warp / the policy")
     e.add_argument("--out", default="eval-out", help="report folder (default ./eval-out)")
@@ -128,6 +140,9 @@ def cmd_eval(args) -> int:
         print(f"twind eval: --stop-progress {args.stop_progress} must lie in (0, 1]",
               file=sys.stderr)
         return 2
+    if args.period <= 0 or (args.flow_steps is not None and args.flow_steps < 1):
+        print("twind eval: --period must be > 0 and --flow-steps >= 1", file=sys.stderr)
+        return 2
     try:
         scene = load_scene(args.scene)
         starts = load_starts(args.starts)
@@ -146,7 +161,8 @@ def cmd_eval(args) -> int:
             return 2
         try:
             done = evaluate_on_ray(args.scene, args.backend, args.device, specs, episodes,
-                                   args.envs, cfg, args.ray_address,
+                                   args.envs, cfg, args.ray_address, args.period,
+                                   args.flow_steps,
                                    log=lambda m: print(m, file=sys.stderr))
         except (FileNotFoundError, ValueError, ImportError) as e:
             print(f"twind eval: {e}", file=sys.stderr)
@@ -158,7 +174,8 @@ def cmd_eval(args) -> int:
         pols, steps = [], []
         for spec in specs:
             try:
-                policy, step = make_policy(spec, model, args.device)
+                policy, step = make_policy(spec, model, args.device, args.period,
+                                           args.flow_steps)
             except (FileNotFoundError, ValueError, ImportError) as e:
                 print(f"twind eval: {e}", file=sys.stderr)
                 return 2

@@ -40,6 +40,8 @@ class Job:
     episodes: tuple[Episode, ...]
     nworld: int
     config: EvalConfig
+    period_s: float = 0.5  # a checkpoint's replanning period
+    flow_steps: int | None = None  # Euler steps per chunk (None: the checkpoint's)
 
 
 def run_job(job: Job) -> list[tuple[str, int | None, EvalResult]]:
@@ -58,7 +60,7 @@ def run_job(job: Job) -> list[tuple[str, int | None, EvalResult]]:
                 (Path(tmp) / f"{k:04d}").mkdir()
                 path = str(Path(tmp) / f"{k:04d}" / Path(spec).name)
                 Path(path).write_bytes(blob)
-            pol, step = make_policy(path, model, job.device)
+            pol, step = make_policy(path, model, job.device, job.period_s, job.flow_steps)
             pols.append(pol)
             steps.append(step)
         res = evaluate_sweep(model, pols, list(job.episodes), job.nworld, job.config)
@@ -87,7 +89,8 @@ def workers(resources: dict) -> tuple[int, bool]:
 
 def evaluate_on_ray(scene: str, backend: str, device: str, specs: list[str],
                     episodes: list[Episode], nworld: int, config: EvalConfig,
-                    address: str | None = None, log=None
+                    address: str | None = None, period_s: float = 0.5,
+                    flow_steps: int | None = None, log=None
                     ) -> list[tuple[str, int | None, EvalResult]]:
     """Evaluate ``specs`` on a Ray cluster (``address``, or a local one on 127.0.0.1)."""
     if not available():
@@ -117,7 +120,8 @@ def evaluate_on_ray(scene: str, backend: str, device: str, specs: list[str],
         if gpu and (backend == "mujoco-warp" or device.startswith("cuda")):
             dev = "cuda"  # each task sees its one GPU as cuda:0, whatever its index here
         refs = [task.remote(Job(scene, backend, dev, tuple(p), tuple(_blob(s) for s in p),
-                                tuple(episodes), nworld, config)) for p in parts]
+                                tuple(episodes), nworld, config, period_s, flow_steps))
+                for p in parts]
         out = []
         for part in ray.get(refs):
             out += part
