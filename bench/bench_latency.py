@@ -64,7 +64,9 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     py = sys.executable
     flag = [] if shm else ["--no-shm"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env.setdefault("MUJOCO_GL", "egl")
+    from realissim.clients.lab import headless_gl
+
+    env.setdefault("MUJOCO_GL", headless_gl())
     w, h = size
     from realissim.twind.scene import load_scene, with_real_cameras
 

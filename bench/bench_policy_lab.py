@@ -44,7 +44,7 @@ import numpy as np
 
 from realissim.policy.base import STOP_PROGRESS
 from realissim.protocol import Keys
-from realissim.protocol.messages import LabTruth, ProtocolError
+from realissim.protocol.messages import LabTruth, ProtocolError, State
 from realissim.protocol.poses import yaw_from_quat
 
 PY = sys.executable
@@ -60,7 +60,9 @@ class Stack:
         self.ep = f"tcp/127.0.0.1:{port}"
         logs.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env.setdefault("MUJOCO_GL", "egl")
+        from realissim.clients.lab import headless_gl
+
+        env.setdefault("MUJOCO_GL", headless_gl())
         common = ["--connect", self.ep, "--twin", twin]
         cmds = {"twind": [PY, "-m", "realissim.twind.cli", "serve", "--scene", "pusht.yaml",
                           "--listen", self.ep, "--twin", twin,
@@ -205,30 +207,61 @@ def stage_train(args, demos: Path, out: Path) -> Path:
     return ckpts[-1]
 
 
-class TruthTracker:
-    """The newest lab ground truth of the block."""
+class PoseLog:
+    """The block's planar pose per tick from one key (the lab's truth or the twin's state),
+    kept so that an episode's twin-vs-lab error can be read along its whole length."""
 
-    def __init__(self, session, keys: Keys):
+    def __init__(self, session, key: str, decode):
         self.lock = threading.Lock()
-        self.newest: LabTruth | None = None
-        self.sub = session.declare_subscriber(keys.lab_truth, self._on)
+        self.decode = decode
+        self.poses: dict[int, np.ndarray] = {}
+        self.newest: tuple[float, np.ndarray] | None = None
+        self.sub = session.declare_subscriber(key, self._on)
 
     def _on(self, sample) -> None:
         try:
-            tr = LabTruth.decode(sample.payload.to_bytes())
+            msg = self.decode(sample.payload.to_bytes())
         except ProtocolError:
             return
+        b = msg.bodies
+        pose = np.array([b.pos[0, 0], b.pos[0, 1], yaw_from_quat(b.quat[0])])
         with self.lock:
-            if self.newest is None or tr.sim_time >= self.newest.sim_time:
-                self.newest = tr
+            self.poses[int(round(msg.sim_time * 60.0))] = pose
+            if self.newest is None or msg.sim_time >= self.newest[0]:
+                self.newest = (msg.sim_time, pose)
 
     def pose(self) -> tuple[float, np.ndarray]:
         with self.lock:
-            tr = self.newest
-        if tr is None:
-            raise RuntimeError("no lab/truth received")
-        b = tr.bodies
-        return tr.sim_time, np.array([b.pos[0, 0], b.pos[0, 1], yaw_from_quat(b.quat[0])])
+            if self.newest is None:
+                raise RuntimeError("no pose received")
+            return self.newest
+
+    def since(self, t0: float) -> dict[int, np.ndarray]:
+        with self.lock:
+            k0 = int(round(t0 * 60.0))
+            return {k: p for k, p in self.poses.items() if k >= k0}
+
+    def forget(self) -> None:
+        with self.lock:
+            self.poses.clear()
+
+
+def tracking(lab: dict[int, np.ndarray], twin: dict[int, np.ndarray], t0: float) -> dict:
+    """The twin-vs-lab error along an episode (ticks both logged): median, p95, max and when
+    the max and the first error over 10 mm came (s after ``t0``)."""
+    ks = sorted(set(lab) & set(twin))
+    if not ks:
+        return {"ticks": 0}
+    d = np.array([twin[k] - lab[k] for k in ks])
+    mm = 1e3 * np.linalg.norm(d[:, :2], axis=1)
+    deg = np.abs(np.degrees((d[:, 2] + math.pi) % (2 * math.pi) - math.pi))
+    t = np.array(ks) / 60.0 - t0
+    over = np.nonzero(mm > 10.0)[0]
+    return {"ticks": len(ks), "median_mm": float(np.median(mm)),
+            "p95_mm": float(np.percentile(mm, 95)), "max_mm": float(mm.max()),
+            "median_deg": float(np.median(deg)), "max_deg": float(deg.max()),
+            "t_max_s": float(t[int(mm.argmax())]),
+            "t_first_10mm_s": float(t[over[0]]) if len(over) else None}
 
 
 def errors(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
@@ -250,7 +283,10 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
     from realissim.twind.eval_cli import load_starts
 
     torch.set_num_threads(1)  # as realissim-policy: a batch of one gains nothing from more
-    starts = load_starts("pusht")[:args.starts]
+    every = load_starts("pusht")
+    ids = ([int(i) for i in args.start_ids.split(",")] if args.start_ids
+           else list(range(min(args.starts, len(every)))))
+    starts = [every[i] for i in ids]
     policy = Policy.from_checkpoint(ckpt, args.device)
     st = Stack(out / "logs-deploy", args.port + 1, "benchlab", True, None, args.width,
                args.height, args.lab_args)
@@ -259,7 +295,8 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
     try:
         keys = Keys(st.twin)
         link = TwinLink(st.session, keys, query_timeout=10.0)
-        truth = TruthTracker(st.session, keys)
+        truth = PoseLog(st.session, keys.lab_truth, LabTruth.decode)
+        twin_log = PoseLog(st.session, keys.state, State.decode)
         scene = link.scene(wait=120)
         g = scene.body("tblock").goal
         goal = np.array([g.pos[0], g.pos[1], yaw_from_quat(g.quat)])
@@ -268,7 +305,7 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
         link.wait_state(timeout=180)
         k = 0
         for rep in range(args.repeats):
-            for i, start in enumerate(starts):
+            for i, start in zip(ids, starts):
                 t_wall = time.monotonic()
                 st.check()
                 move_home(link, driver, q_home, scene.ground.z, timeout=600)
@@ -276,6 +313,8 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                 s0 = link.wait_state(timeout=60, after_seq=after)
                 while link.wait_state(timeout=60).sim_time < s0.sim_time + 0.3:
                     time.sleep(0.01)  # the correction settles on the new frames
+                truth.forget()
+                twin_log.forget()
                 runner = PolicyRunner(st.session, keys, policy,
                                       RunnerConfig(period_s=args.period, max_s=args.max_s,
                                                    stop_progress=args.stop_progress,
@@ -305,13 +344,18 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                              "twin_err_mm": 1e3 * tp, "twin_err_deg": ty,
                              "latency_ms_median": float(np.median(res.latencies_ms))
                              if res.latencies_ms else None,
+                             "tracking": tracking(truth.since(s0.sim_time),
+                                                  twin_log.since(s0.sim_time), s0.sim_time),
                              "wall_s": time.monotonic() - t_wall})
                 k += 1
                 n_ok = sum(r["success"] for r in runs)
                 print(f"deploy {k}/{len(starts) * args.repeats}: start {i} rep {rep} "
                       f"{'ok  ' if ok else 'FAIL'} {res.reason:8s} progress {res.progress:.2f} "
                       f"lab {1e3 * dp:5.1f} mm {dy:5.1f} deg, twin {1e3 * tp:5.1f} mm "
-                      f"{ty:5.1f} deg, {runs[-1]['sim_s']:.1f} s sim, "
+                      f"{ty:5.1f} deg, twin-vs-lab median/max "
+                      f"{runs[-1]['tracking'].get('median_mm', math.nan):.1f}/"
+                      f"{runs[-1]['tracking'].get('max_mm', math.nan):.1f} mm, "
+                      f"{runs[-1]['sim_s']:.1f} s sim, "
                       f"{runs[-1]['wall_s']:.0f} s wall  ({n_ok}/{k})", flush=True)
         link.close()
     finally:
@@ -335,11 +379,12 @@ def stage_deploy_offline(args, ckpt: Path, out: Path) -> dict:
     return {"mode": "offline", "report": rep, "wall_s": time.monotonic() - t0}
 
 
-def table(runs: list[dict], starts: int) -> str:
+def table(runs: list[dict]) -> str:
     """Per start: successes / episodes, then the total."""
-    lines = ["| start | pose (x, y, yaw) | success | lab error (median mm / deg) |",
-             "|---|---|---|---|"]
-    for i in range(starts):
+    lines = ["| start | pose (x, y, yaw) | success | lab error (median mm / deg) | "
+             "twin vs lab along the episode (worst median / max mm) |",
+             "|---|---|---|---|---|"]
+    for i in sorted({r["start"] for r in runs}):
         rs = [r for r in runs if r["start"] == i]
         if not rs:
             continue
@@ -347,9 +392,11 @@ def table(runs: list[dict], starts: int) -> str:
         lines.append(f"| {i} | ({p[0]:.3f}, {p[1]:+.3f}, {p[2]:+.0f}) | "
                      f"{sum(r['success'] for r in rs)}/{len(rs)} | "
                      f"{np.median([r['lab_err_mm'] for r in rs]):.1f} / "
-                     f"{np.median([r['lab_err_deg'] for r in rs]):.1f} |")
+                     f"{np.median([r['lab_err_deg'] for r in rs]):.1f} | "
+                     f"{max(r.get('tracking', {}).get('median_mm', math.nan) for r in rs):.1f} / "
+                     f"{max(r.get('tracking', {}).get('max_mm', math.nan) for r in rs):.1f} |")
     n, k = len(runs), sum(r["success"] for r in runs)
-    lines.append(f"| all | | **{k}/{n} = {100 * k / max(n, 1):.0f} %** | |")
+    lines.append(f"| all | | **{k}/{n} = {100 * k / max(n, 1):.0f} %** | | |")
     return "\n".join(lines)
 
 
@@ -366,6 +413,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", default=None, help="use this checkpoint (skip stages 1-2)")
     p.add_argument("--deploy", choices=("lab", "offline", "both"), default="lab")
     p.add_argument("--starts", type=int, default=20, help="the first K shipped starts")
+    p.add_argument("--start-ids", default=None, metavar="I,J",
+                   help="deploy from these shipped starts only (instead of --starts)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-s", type=float, default=40.0, help="sim s per deploy episode")
     p.add_argument("--period", type=float, default=0.5, help="replanning period (sim s)")
@@ -420,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
         report["timings_s"]["deploy_lab"] = r["wall_s"]
         n, k = len(r["runs"]), sum(x["success"] for x in r["runs"])
         report["success_rate"] = k / max(n, 1)
-        print(table(r["runs"], args.starts))
+        print(table(r["runs"]))
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     print(f"report: {out / 'report.json'}")
     return 0

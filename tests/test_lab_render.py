@@ -337,3 +337,34 @@ def test_warp_device_errors_are_clear():
     if not wp.is_cuda_available():
         with pytest.raises(RuntimeError, match="no CUDA device"):
             WarpRenderer(world.model, BASE.cameras, device="cuda")
+
+
+def test_a_machine_without_libegl_still_imports_mujoco_and_renders_with_warp():
+    # a GPU machine with no libEGL: MUJOCO_GL=egl would make `import mujoco` itself fail, so
+    # the lab picks "disable" there; OpenGL then says why, auto renders with warp
+    code = """
+import ctypes.util, os
+ctypes.util.find_library = lambda name: None  # as on a machine without libEGL
+from realissim.clients.lab import headless_gl
+print(os.environ["MUJOCO_GL"], "PYOPENGL_PLATFORM" in os.environ, headless_gl())
+import dataclasses, mujoco
+from realissim.clients.lab.config import load_config
+from realissim.clients.lab.render import make_renderer
+from realissim.clients.lab.world import LabWorld
+cfg = load_config(None)
+world = LabWorld(cfg)
+try:
+    make_renderer(world.model, cfg.cameras, dataclasses.replace(cfg.render, backend="opengl"))
+except RuntimeError as e:
+    print("opengl:", e)
+r = make_renderer(world.model, cfg.cameras,
+                  dataclasses.replace(cfg.render, backend="auto", device="cpu"))
+print(type(r).__name__)
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.splitlines()
+    assert out[0] == "disable False disable"
+    assert "opengl: no OpenGL here (libEGL not found" in r.stdout and out[-1] == "WarpRenderer"

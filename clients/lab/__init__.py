@@ -7,19 +7,33 @@ is imported here; the world and the node (MuJoCo, Zenoh) load when first named.
 
 from __future__ import annotations
 
+import ctypes.util
 import importlib
 import os
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+def headless_gl() -> str:
+    """MUJOCO_GL for a headless process: ``egl`` where libEGL is installed, else ``disable``.
+
+    With MUJOCO_GL=egl and no libEGL (a GPU machine without OpenGL), ``import mujoco``
+    itself fails (PyOpenGL's AttributeError escapes mujoco's ImportError guard); with
+    ``disable`` it imports, the OpenGL renderer says why it is unavailable, and
+    ``--renderer auto`` falls back to warp.
+    """
+    return "egl" if ctypes.util.find_library("EGL") else "disable"
+
+
+os.environ.setdefault("MUJOCO_GL", headless_gl())
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from .config import LabConfig, LabConfigError, load_config, parse_config  # noqa: E402
 
 _LAZY = {"LabWorld": ".world", "CommandError": ".world", "LabNode": ".node",
          "LabStats": ".node", "Lab": ".lab"}
 
-__all__ = ["LabConfig", "LabConfigError", "load_config", "parse_config", *_LAZY]
+__all__ = ["LabConfig", "LabConfigError", "headless_gl", "load_config", "parse_config", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:

@@ -74,6 +74,9 @@ def _gl_context_class():
         from mujoco.osmesa import GLContext
     elif backend == "egl":
         from mujoco.egl import GLContext
+    elif backend in ("disable", "disabled", "off", "false", "0"):
+        raise RuntimeError("no OpenGL here (libEGL not found, MUJOCO_GL=disable): install "
+                           "libegl1 or render with --renderer warp")
     else:
         raise RuntimeError(f"the lab renders headless: set MUJOCO_GL=egl (or osmesa) before "
                            f"importing mujoco, not {backend!r}")
