@@ -146,8 +146,10 @@ def run_demo(args: argparse.Namespace) -> int:
     ep = f"tcp/127.0.0.1:{port}"
     twin = args.twin
     folder = Path(tempfile.mkdtemp(prefix="realissim-demo-"))
+    from .lab import headless_gl  # egl only where libEGL exists: else `import mujoco` fails
+
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("MUJOCO_GL", headless_gl())
     cmds = commands(args, ep)
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: open(folder / f"{n}.log", "w") for n in cmds}
