@@ -3,8 +3,10 @@
 Starts, as separate processes on a loopback Zenoh router: the twin (online, with
 visual correction), the lab (the stand-in real world: its own physics and OpenGL
 cameras), the follower (the lab's robot follows the twin's q), the scripted PushT
-expert (pushes through the twin), and optionally the Rerun dashboard; prints how
-well the twin tracks the lab's block, and shuts everything down on Ctrl-C.
+expert (pushes through the twin) or, with ``--policy CKPT``, a trained policy
+(``realissim-policy``), and optionally the Rerun dashboard; prints how well the
+twin tracks the lab's block (and, with a policy, where the lab's block ended up
+against its goal), and shuts everything down on Ctrl-C.
 
 On a CPU the lab renders small images and twin and lab run in lockstep (sim time);
 with ``--device cuda`` the twin corrects at full resolution in real time.
@@ -70,6 +72,29 @@ class _Tracker:
                                 abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))))
 
 
+def _report_goal(session, keys: Keys, tr: _Tracker) -> None:
+    """Print where the lab's block ended up against its goal (the policy's result)."""
+    from realissim.protocol.query import request
+    from realissim.protocol.scene import SceneDescription
+
+    try:
+        scene = SceneDescription.from_wire(request(session, keys.scene, None, 5.0))
+    except (TimeoutError, ProtocolError) as e:
+        print(f"demo: no scene to read the goal from ({e})", flush=True)
+        return
+    with tr.lock:
+        last = tr.truth[-1] if tr.truth else None
+    body = scene.bodies[0] if scene.bodies else None
+    if last is None or body is None or body.goal is None:
+        print("demo: no lab truth or no goal to compare the block with", flush=True)
+        return
+    dp = 1e3 * float(np.linalg.norm(last.bodies.pos[0, :2] - np.asarray(body.goal.pos)[:2]))
+    e = yaw_from_quat(last.bodies.quat[0]) - yaw_from_quat(body.goal.quat)
+    dy = abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))
+    print(f"demo: the lab's {body.name} ended {dp:.1f} mm / {dy:.1f} deg from its goal "
+          f"({'within' if dp < 10 and dy < 5 else 'outside'} 1 cm / 5 deg)", flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``realissim-demo`` (and ``twind demo``, which runs it)."""
     p = argparse.ArgumentParser(prog="realissim-demo", description=__doc__.split("\n")[0])
@@ -86,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=DEFAULT_PORT)
     p.add_argument("--twin", default="twin")
     p.add_argument("--record", metavar="DIR", default=None, help="record the session")
+    p.add_argument("--policy", metavar="CKPT", default=None,
+                   help="push with this realissim-train checkpoint (realissim-policy, stopping "
+                   "on its progress) instead of the scripted expert; the demo then reports "
+                   "the lab block's distance to its goal")
+    p.add_argument("--stop-progress", type=float, default=None,
+                   help="with --policy: the runner's --stop-progress (default: its 0.9; 1: "
+                   "push until --duration)")
     p.add_argument("--viz", metavar="OUT", default=None,
                    help="also run the dashboard: a .rrd path to save, or 'serve'")
     return add_common(p)
@@ -104,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--port must lie in 1..65535, got {args.port}")
     if args.fps is not None and not (math.isfinite(args.fps) and 1 <= args.fps <= 240):
         p.error(f"--fps must lie in 1..240, got {args.fps}")
+    if args.policy is not None and not Path(args.policy).is_file():
+        p.error(f"--policy {args.policy}: no such checkpoint file")
+    if args.stop_progress is not None and args.policy is None:
+        p.error("--stop-progress needs --policy")
     return run_demo(args)
 
 
@@ -131,9 +167,16 @@ def commands(args: argparse.Namespace, ep: str) -> dict[str, list[str]]:
                 "--block-offset", "0.012", "0.006", "5"],
         "follower": [py, "-m", "realissim.clients.follower.main", "--lab", *common,
                      *([] if cuda else ["--stale-ms", "2000"]), "--lab-wait-s", "60"],
-        "expert": [py, "-m", "realissim.clients.teleop.main", *common, "--expert",
-                   "--timeout", str(args.duration), "--rate", "20"],
     }
+    if getattr(args, "policy", None):
+        stop = getattr(args, "stop_progress", None)
+        cmds["policy"] = [py, "-m", "realissim.clients.policy_runner", *common, "--checkpoint",
+                          str(args.policy), "--max-s", str(args.duration), "--wait", "120",
+                          *(["--stop-progress", str(stop)] if stop is not None else []),
+                          *(["--device", "cuda"] if cuda else [])]
+    else:
+        cmds["expert"] = [py, "-m", "realissim.clients.teleop.main", *common, "--expert",
+                          "--timeout", str(args.duration), "--rate", "20"]
     if args.viz:
         cmds["viz"] = [py, "-m", "realissim.clients.viz", *common,
                        *(["--save", args.viz] if args.viz.endswith(".rrd") else [])]
@@ -186,7 +229,9 @@ def run_demo(args: argparse.Namespace) -> int:
         t_report = time.monotonic() + 5
         while not stop.is_set():
             time.sleep(0.2)
-            dead = [n for n, p in procs.items() if p.poll() is not None and n != "expert"]
+            # the pusher (expert or policy) may finish before --duration; the rest must live
+            dead = [n for n, p in procs.items()
+                    if p.poll() is not None and n not in ("expert", "policy")]
             if dead:
                 print(f"demo: {dead[0]} exited ({procs[dead[0]].returncode}); see "
                       f"{folder / (dead[0] + '.log')}", flush=True)
@@ -208,6 +253,8 @@ def run_demo(args: argparse.Namespace) -> int:
         if len(errs):
             print(f"demo: {len(errs)} ticks compared; median error {np.median(errs[:, 1]):.1f} "
                   f"mm, {np.median(errs[:, 2]):.1f} deg", flush=True)
+        if "policy" in procs:
+            _report_goal(session, keys, tr)
         return 0
     finally:
         for name in reversed(list(procs)):

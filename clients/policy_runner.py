@@ -304,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 @entry
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns 0 when progress passed the threshold or on SIGINT."""
+    """Entry point; returns 0 when progress passed the threshold or on SIGINT/SIGTERM."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.threads > 0:
@@ -341,11 +341,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"realissim-policy: {args.checkpoint}: {why}", file=sys.stderr)
             return 3
         runner = PolicyRunner(session, keys, policy, cfg)
-        prev = signal.signal(signal.SIGINT, lambda *_: runner.stop())
+        # Ctrl-C, or SIGTERM from a launcher or service manager: stop after this chunk
+        prev = {s: signal.signal(s, lambda *_: runner.stop())
+                for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             res = runner.run()
         finally:
-            signal.signal(signal.SIGINT, prev)
+            for s, h in prev.items():
+                signal.signal(s, h)
     finally:
         session.close()
     lat = np.array(res.latencies_ms) if res.latencies_ms else np.zeros(1)

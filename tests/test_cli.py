@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -87,6 +88,32 @@ def test_demo_runs_the_whole_loop_and_stops_cleanly():
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "ticks compared; median error" in r.stdout and "demo: stopped" in r.stdout
     assert "exited" not in r.stdout, r.stdout  # no process died on the way
+
+
+def test_demo_with_a_policy_drives_the_lab_through_the_twin_and_reports_the_goal(tmp_path):
+    from .test_eval_scale import make_checkpoint
+
+    ckpt = make_checkpoint(tmp_path / "ckpt-0000100.pt", seed=3, step=100)
+    port = free_port()
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "demo", "--duration", "2",
+                        "--port", str(port), "--width", "96", "--height", "54", "--policy",
+                        str(ckpt), "--stop-progress", "1"],
+                       capture_output=True, text=True, timeout=400)
+    out = r.stdout
+    assert r.returncode == 0, out[-2000:] + r.stderr[-2000:]
+    assert "started policy" in out and "started expert" not in out
+    assert "ticks compared; median error" in out and "exited" not in out, out
+    assert "demo: the lab's tblock ended " in out and "from its goal" in out, out
+    logs = out.split("realissim demo: logs in ")[1].split(";")[0]
+    with open(f"{logs}/policy.log") as f:
+        log = f.read()
+    m = re.search(r"realissim-policy: \w+: (\d+) chunks", log)
+    assert m and int(m.group(1)) >= 2, log[-2000:]  # the runner sent its chunks to the twin
+    for bad, why in ((["--policy", str(tmp_path / "none.pt")], "no such checkpoint file"),
+                     (["--stop-progress", "1"], "--stop-progress needs --policy")):
+        r = subprocess.run([sys.executable, "-m", "realissim.clients.demo", *bad],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and why in r.stderr, r.stderr
 
 
 def _modules_after_import(module: str) -> list[str]:

@@ -302,16 +302,21 @@ def test_runner_cli_stops_on_sigint_and_when_the_twin_goes_away(run):
     s = d.client()
     try:
         d.wait_ready(s)
-        states = Collector(s, d.keys.state, State.decode)
-        p = _start_cli_runner(d, ckpt)
-        try:
-            states.wait_for(lambda m: m.traj_id.startswith("cfm-"), 60)
-        finally:
-            p.send_signal(signal.SIGINT)
-            out = p.communicate(timeout=30)[0]
-        states.close()
-        assert p.returncode == 0, out
-        assert "stopped" in out and "chunks" in out
+        # Ctrl-C, and SIGTERM from a launcher (twind demo) or a service manager
+        seen = {""}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            states = Collector(s, d.keys.state, State.decode)
+            p = _start_cli_runner(d, ckpt)
+            try:  # this runner's first chunk (the last one's may still be in force)
+                m = states.wait_for(lambda m: m.traj_id.startswith("cfm-")
+                                    and m.traj_id.rsplit("-", 1)[0] not in seen, 60)
+                seen.add(m.traj_id.rsplit("-", 1)[0])  # cfm-<runner>-<chunk>
+            finally:
+                p.send_signal(sig)
+                out = p.communicate(timeout=30)[0]
+            states.close()
+            assert p.returncode == 0, out
+            assert "stopped" in out and "chunks" in out
         # a second runner: the twin goes away under it (once it reported its first chunk)
         events = Collector(s, d.keys.events, Event.decode)
         p = _start_cli_runner(d, ckpt, "--twin-timeout", "2")

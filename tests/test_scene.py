@@ -173,3 +173,19 @@ def test_per_sphere_radii_com_and_tblock_height():
     d2["robot"]["link_colors"] = {"panda_lnk3": [1, 0, 0]}
     with pytest.raises(SceneError, match="robot.link_colors.panda_lnk3: unknown robot link"):
         parse_scene(yaml.safe_dump(d2))
+
+
+def test_resizing_the_real_cameras_keeps_the_scene_identity():
+    # policies, demos and saved states of a scene file stay valid on a twin whose real
+    # cameras deliver smaller images (twind serve --real-camera-size, the demo's lab)
+    from realissim.twind.scene import with_real_camera_size
+
+    scene = load_scene("pusht")
+    small = with_real_camera_size(scene, 96, 54)
+    assert small.hash == scene.hash and small.source != scene.source
+    assert {(c.width, c.height) for c in small.cameras if c.real} == {(96, 54)}
+    assert with_real_camera_size(small, 192, 108).hash == scene.hash  # twice: still the file's
+    other = parse_scene(scene.source.replace("rate: 60", "rate: 61", 1))
+    assert other.hash != scene.hash  # anything else in the file still changes it
+    with pytest.raises(SceneError, match="real camera size must lie in 8..4096"):
+        with_real_camera_size(scene, 4, 54)

@@ -7,7 +7,6 @@ import logging
 import os
 import signal
 import sys
-from pathlib import Path
 
 from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys
@@ -19,7 +18,7 @@ from realissim.protocol.session import (
     open_session,
 )
 
-from .scene import SceneError, load_scene, parse_scene, shipped_scenes, with_real_cameras
+from .scene import SceneError, load_scene, shipped_scenes, with_real_camera_size
 
 log = logging.getLogger("twind")
 
@@ -85,11 +84,7 @@ def cmd_serve(args) -> int:
     try:
         scene = load_scene(args.scene)
         if args.real_camera_size:  # the same lenses delivering smaller images (the demo's lab)
-            w, h = args.real_camera_size
-            if not (8 <= w <= 4096 and 8 <= h <= 4096):
-                raise SceneError(f"--real-camera-size must lie in 8..4096, got {w}x{h}")
-            scene = parse_scene(with_real_cameras(scene.source, w, h), scene.path,
-                                Path(scene.path).parent)
+            scene = with_real_camera_size(scene, *args.real_camera_size)
     except SceneError as e:
         print(f"twind: {e}", file=sys.stderr)
         return 2

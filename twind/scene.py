@@ -6,6 +6,7 @@ is found by path, or by name among the shipped scenes (``--scene pusht.yaml``).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -231,13 +232,18 @@ class Scene:
     # the file holds; "" = all procedural
     appearance: str = ""
     appearance_digest: str = ""  # sha256 of the appearance file's bytes, read at load
+    # the text the identity is taken from when it is not ``source``: a scene whose real
+    # cameras were resized (``with_real_camera_size``) keeps its file's identity
+    identity_source: str = ""
 
     @property
     def hash(self) -> str:
-        """The scene's identity: its text, and the appearance file's content when it has one
-        (renders, so image policies, depend on it; scenes without one keep their hash)."""
-        text = self.source + (f"\nappearance-sha256: {self.appearance_digest}"
-                              if self.appearance_digest else "")
+        """The scene's identity: its file's text, and the appearance file's content when it has
+        one (renders, so image policies, depend on it; scenes without one keep their hash).
+        The real cameras' image size is not part of it: policies, demos and saved states of
+        one scene file stay valid when the cameras deliver smaller images."""
+        text = (self.identity_source or self.source) + (
+            f"\nappearance-sha256: {self.appearance_digest}" if self.appearance_digest else "")
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def body(self, name: str) -> BodyConfig:
@@ -619,6 +625,16 @@ def with_real_cameras(source: str, width: int, height: int) -> str:
                                    (cy + 0.5) * sy - 0.5]
             c["width"], c["height"] = width, height
     return yaml.safe_dump(d, sort_keys=False)
+
+
+def with_real_camera_size(scene: Scene, width: int, height: int) -> Scene:
+    """``scene`` with every real camera delivering ``width`` x ``height`` images (the same
+    lenses, ``with_real_cameras``), keeping the scene's identity (``Scene.hash``)."""
+    if not (8 <= width <= 4096 and 8 <= height <= 4096):
+        raise SceneError(f"real camera size must lie in 8..4096, got {width}x{height}")
+    out = parse_scene(with_real_cameras(scene.source, width, height), scene.path,
+                      Path(scene.path).parent)
+    return dataclasses.replace(out, identity_source=scene.identity_source or scene.source)
 
 
 def shipped_scenes() -> list[str]:
