@@ -13,6 +13,7 @@ of queueing them or delaying a tick.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import logging
 import threading
 from collections.abc import Callable
@@ -147,7 +148,9 @@ def private_device(device: str) -> str:
     except (RuntimeError, ValueError, KeyError):
         pass
     try:
-        core = wp.context.runtime.core
+        # warp >= 1.10 keeps its runtime in warp._src.context (no public ``wp.context``)
+        ctx_mod = getattr(wp, "context", None) or importlib.import_module("warp._src.context")
+        core = ctx_mod.runtime.core
         prev = core.wp_cuda_context_get_current()
         ctx = core.wp_cuda_context_create(d.ordinal)
         core.wp_cuda_context_set_current(prev)  # the caller's thread keeps its context
