@@ -36,6 +36,8 @@ from realissim.protocol.messages import LabTruth, ProtocolError, State
 from realissim.protocol.poses import yaw_from_quat
 from realissim.protocol.session import DEFAULT_PORT, SessionError, open_session
 
+GOAL_TOL_MM, GOAL_TOL_DEG = 10.0, 5.0  # success, as the expert and `twind eval` score it
+
 
 class _Tracker:
     """Pairs twin states with lab truth by sim time and keeps the errors."""
@@ -91,8 +93,10 @@ def _report_goal(session, keys: Keys, tr: _Tracker) -> None:
     dp = 1e3 * float(np.linalg.norm(last.bodies.pos[0, :2] - np.asarray(body.goal.pos)[:2]))
     e = yaw_from_quat(last.bodies.quat[0]) - yaw_from_quat(body.goal.quat)
     dy = abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))
+    ok = dp < GOAL_TOL_MM and dy < GOAL_TOL_DEG
     print(f"demo: the lab's {body.name} ended {dp:.1f} mm / {dy:.1f} deg from its goal "
-          f"({'within' if dp < 10 and dy < 5 else 'outside'} 1 cm / 5 deg)", flush=True)
+          f"({'within' if ok else 'outside'} {GOAL_TOL_MM / 10:g} cm / {GOAL_TOL_DEG:g} deg)",
+          flush=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -254,6 +258,12 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"demo: {len(errs)} ticks compared; median error {np.median(errs[:, 1]):.1f} "
                   f"mm, {np.median(errs[:, 2]):.1f} deg", flush=True)
         if "policy" in procs:
+            rc = procs["policy"].poll()
+            if rc is not None and rc >= 2:  # refused its checkpoint or the twin (see its log)
+                logs["policy"].flush()
+                tail = (folder / "policy.log").read_text().strip().splitlines()[-1:]
+                print(f"demo: the policy exited ({rc}): {tail[0] if tail else 'no output'}",
+                      flush=True)
             _report_goal(session, keys, tr)
         return 0
     finally:
