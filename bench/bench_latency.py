@@ -4,6 +4,9 @@
   from them; per tick, ``sync.cameras[c].age_ms`` is the age of the newest frame when
   the correction used it, and ``state.wall_time - frame stamp`` adds the rest of the
   tick (correction, physics, publish) plus the delivery of the state to a client.
+  The twin's own share, frame arrival → state, is measured beside it from the newest
+  frame's arrival at the bench's client (the same machine as the twin): the rest of
+  capture → state is the camera's (here the lab's render and publish).
 * twin tick → follower: ``robot/q`` stamped at publish, received by the follower
   (``--fake`` backend, ``robot/measured`` at 1 kHz), whose measured message names the
   newest twin seq it had taken: measured stamp − robot/q stamp of that seq (the
@@ -88,6 +91,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     n_states = [0]
     lock = threading.Lock()
     last_used: dict[str, float] = {}
+    arrived: dict[str, float] = {}  # wall time the newest frame of each camera arrived here
+    arrival_to_state: list[float] = []
 
     def on_q(smp):
         m = RobotQ.decode(smp.payload.to_bytes())
@@ -97,9 +102,11 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     def on_frame(smp):
         cam = keys.camera_from_key(str(smp.key_expr))
         f = CameraFrame.decode(smp.payload.to_bytes())
+        now = time.time()
         with lock:
             frames[(cam, f.seq)] = f.stamp
             last_used[cam] = f.stamp
+            arrived[cam] = now
 
     def on_sync(smp):
         m = Sync.decode(smp.payload.to_bytes())
@@ -118,6 +125,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
             if last_used:
                 newest = max(last_used.values())
                 cam_to_state.append((now - newest) * 1e3)
+                # the twin's share: from the newest frame's arrival here (the twin's machine)
+                arrival_to_state.append((now - max(arrived.values())) * 1e3)
         del m
 
     def on_meas(smp):
@@ -141,7 +150,7 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
                                   stdout=log, stderr=subprocess.STDOUT, env=env))
     time.sleep(5.0 if device == "cpu" else 25.0)  # start-up (CUDA: kernel builds, capture)
     with lock:
-        for a in (ages, cam_to_state, q_to_follower, ticks, overruns):
+        for a in (ages, cam_to_state, arrival_to_state, q_to_follower, ticks, overruns):
             a.clear()
         n_states[0] = 0
     time.sleep(seconds)
@@ -152,6 +161,7 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
                "overruns_in_window": (overruns[-1] - overruns[0]) if overruns else -1,
                "frame_age_at_correction_ms": _stats(ages),
                "capture_to_state_at_client_ms": _stats(cam_to_state),
+               "frame_arrival_to_state_at_client_ms": _stats(arrival_to_state),
                "twin_tick_to_follower_ms": _stats(q_to_follower)}
     for sub in subs:
         sub.undeclare()
@@ -192,6 +202,9 @@ def main() -> None:
               f"{r['overruns_in_window']} overruns in the window")
         cols = [r[k] for k in ("frame_age_at_correction_ms", "capture_to_state_at_client_ms",
                                "twin_tick_to_follower_ms")]
+        a2s = r["frame_arrival_to_state_at_client_ms"]
+        print(f"  frame arrival -> state (the twin's share): {a2s.get('p50', float('nan')):.2f} / "
+              f"{a2s.get('p99', float('nan')):.2f} ms")
         print(f"{str(r['shm']):5s} {str(r['correction']):5s} " + " ".join(
             f"{c.get('p50', float('nan')):>11.2f} / {c.get('p99', float('nan')):6.2f}"
             for c in cols))
