@@ -95,7 +95,8 @@ def test_demo_with_a_policy_drives_the_lab_through_the_twin_and_reports_the_goal
 
     ckpt = make_checkpoint(tmp_path / "ckpt-0000100.pt", seed=3, step=100)
     port = free_port()
-    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "demo", "--duration", "2",
+    # 4 s of twin time: the policy process joins a second or so in (torch's import)
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "demo", "--duration", "4",
                         "--port", str(port), "--width", "96", "--height", "54", "--policy",
                         str(ckpt), "--stop-progress", "1"],
                        capture_output=True, text=True, timeout=400)
