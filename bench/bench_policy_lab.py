@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from realissim.policy.base import STOP_PROGRESS
+from realissim.policy.pushing import wrap
 from realissim.protocol import Keys
 from realissim.protocol.messages import LabTruth, ProtocolError, State
 from realissim.protocol.poses import yaw_from_quat
@@ -254,7 +255,7 @@ def tracking(lab: dict[int, np.ndarray], twin: dict[int, np.ndarray], t0: float)
         return {"ticks": 0}
     d = np.array([twin[k] - lab[k] for k in ks])
     mm = 1e3 * np.linalg.norm(d[:, :2], axis=1)
-    deg = np.abs(np.degrees((d[:, 2] + math.pi) % (2 * math.pi) - math.pi))
+    deg = np.abs(np.degrees(wrap(d[:, 2])))
     t = np.array(ks) / 60.0 - t0
     over = np.nonzero(mm > 10.0)[0]
     return {"ticks": len(ks), "median_mm": float(np.median(mm)),
@@ -266,8 +267,7 @@ def tracking(lab: dict[int, np.ndarray], twin: dict[int, np.ndarray], t0: float)
 
 def errors(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
     """(m, deg) from the goal."""
-    dy = (pose[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi
-    return float(np.linalg.norm(pose[:2] - goal[:2])), abs(math.degrees(dy))
+    return float(np.linalg.norm(pose[:2] - goal[:2])), abs(math.degrees(wrap(pose[2] - goal[2])))
 
 
 def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:

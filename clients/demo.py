@@ -39,6 +39,12 @@ from realissim.protocol.session import DEFAULT_PORT, SessionError, open_session
 GOAL_TOL_MM, GOAL_TOL_DEG = 10.0, 5.0  # success, as the expert and `twind eval` score it
 
 
+def _yaw_deg(qa: np.ndarray, qb: np.ndarray) -> float:
+    """|yaw(a) - yaw(b)| in degrees, wrapped to [0, 180]."""
+    e = yaw_from_quat(qa) - yaw_from_quat(qb)
+    return abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))
+
+
 class _Tracker:
     """Pairs twin states with lab truth by sim time and keeps the errors."""
 
@@ -68,10 +74,9 @@ class _Tracker:
         if abs(tr.sim_time - st.sim_time) > 0.02:
             return
         dp = np.linalg.norm(st.bodies.pos[0, :2] - tr.bodies.pos[0, :2]) * 1e3
-        e = yaw_from_quat(st.bodies.quat[0]) - yaw_from_quat(tr.bodies.quat[0])
         with self.lock:
             self.errors.append((st.sim_time, float(dp),
-                                abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))))
+                                _yaw_deg(st.bodies.quat[0], tr.bodies.quat[0])))
 
 
 def _report_goal(session, keys: Keys, tr: _Tracker) -> None:
@@ -91,8 +96,7 @@ def _report_goal(session, keys: Keys, tr: _Tracker) -> None:
         print("demo: no lab truth or no goal to compare the block with", flush=True)
         return
     dp = 1e3 * float(np.linalg.norm(last.bodies.pos[0, :2] - np.asarray(body.goal.pos)[:2]))
-    e = yaw_from_quat(last.bodies.quat[0]) - yaw_from_quat(body.goal.quat)
-    dy = abs(math.degrees(math.atan2(math.sin(e), math.cos(e))))
+    dy = _yaw_deg(last.bodies.quat[0], body.goal.quat)
     ok = dp < GOAL_TOL_MM and dy < GOAL_TOL_DEG
     print(f"demo: the lab's {body.name} ended {dp:.1f} mm / {dy:.1f} deg from its goal "
           f"({'within' if ok else 'outside'} {GOAL_TOL_MM / 10:g} cm / {GOAL_TOL_DEG:g} deg)",

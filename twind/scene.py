@@ -240,8 +240,8 @@ class Scene:
     def hash(self) -> str:
         """The scene's identity: its file's text, and the appearance file's content when it has
         one (renders, so image policies, depend on it; scenes without one keep their hash).
-        The real cameras' image size is not part of it: policies, demos and saved states of
-        one scene file stay valid when the cameras deliver smaller images."""
+        A scene whose real cameras ``with_real_camera_size`` resized keeps its file's hash:
+        policies, demos and saved states of the file stay valid on it."""
         text = (self.identity_source or self.source) + (
             f"\nappearance-sha256: {self.appearance_digest}" if self.appearance_digest else "")
         return hashlib.sha256(text.encode()).hexdigest()[:16]
