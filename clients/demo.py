@@ -18,6 +18,7 @@ so it imports nothing of the daemon.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import signal
@@ -146,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--fps must lie in 1..240, got {args.fps}")
     if args.policy is not None and not Path(args.policy).is_file():
         p.error(f"--policy {args.policy}: no such checkpoint file")
+    if args.policy is not None and importlib.util.find_spec("torch") is None:
+        p.error("--policy needs torch (pip install torch==2.13.0, then '.[torch]')")
     if args.stop_progress is not None and args.policy is None:
         p.error("--stop-progress needs --policy")
     return run_demo(args)

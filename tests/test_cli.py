@@ -115,6 +115,14 @@ def test_demo_with_a_policy_drives_the_lab_through_the_twin_and_reports_the_goal
         r = subprocess.run([sys.executable, "-m", "realissim.clients.demo", *bad],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and why in r.stderr, r.stderr
+    # a [demo] install has no torch: --policy says so up front instead of a dead runner
+    code = ("import importlib.util, runpy, sys\n"
+            "real = importlib.util.find_spec\n"
+            "importlib.util.find_spec = lambda n, *a: None if n == 'torch' else real(n, *a)\n"
+            f"sys.argv = ['realissim-demo', '--policy', {str(ckpt)!r}]\n"
+            "runpy.run_module('realissim.clients.demo', run_name='__main__')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--policy needs torch" in r.stderr, r.stderr
 
 
 def _modules_after_import(module: str) -> list[str]:
