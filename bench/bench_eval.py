@@ -14,7 +14,8 @@ b. GPU vs CPU agreement of those 60 episodes: how many end the same (ground-trut
 c. world-ticks/s with the policy in the loop at N = 20, 256, 1024, 4096 worlds (one batch
    of N episodes of ``--scale-sim-s`` s), GPU memory in use; the C engine at N <= 1024.
 d. a 20-checkpoint sweep (the shipped checkpoints cycled) x 60 episodes, all pairs sharing
-   the worlds in one batch of 1200, on the GPU.
+   the worlds in one batch of 1200, on the GPU: the checkpoints stacked into one vmapped
+   call per decision tick, then one by one (the baseline), and how many outcomes agree.
 e. the wrist-camera policy (default image net, 96x96 renders of the wrist camera, one
    batched rasterizer call for all worlds per decision tick): world-ticks/s at N = 20, 256,
    1024 (``--wrist-worlds``), the C engine at N <= 256. Its weights are a few steps of
@@ -91,14 +92,15 @@ class Bench:
     def engines(self):
         return [b for b in ("mujoco-warp", "mujoco") if b in self.models]
 
-    def run(self, backend, ckpts, episodes, nworld, max_sim_s):
+    def run(self, backend, ckpts, episodes, nworld, max_sim_s, stack=True):
         from realissim.twind.evaluate import EvalConfig, evaluate_sweep
 
         model = self.models[backend]
         pols = [self.policy(model, c) for c in ckpts]
         mem0 = gpu_mem_mib()
         t0 = time.perf_counter()
-        res = evaluate_sweep(model, pols, episodes, nworld, EvalConfig(max_sim_s=max_sim_s))
+        res = evaluate_sweep(model, pols, episodes, nworld, EvalConfig(max_sim_s=max_sim_s),
+                             stack=stack)
         wall = time.perf_counter() - t0
         ticks = sum(r.world_ticks for r in res)
         sim = sum(r.sim_s for r in res)
@@ -206,17 +208,31 @@ class Bench:
         return self.scale_rows("e", ckpt, self.args.wrist_worlds, self.args.cpu_max_wrist, 2000)
 
     def part_d(self) -> dict:
+        """The sweep with the checkpoints stacked into one call, then one by one (baseline)."""
         from realissim.twind.evaluate import episodes_for
 
         eps = episodes_for(self.starts, 3, seed=0)
         ckpts = [CKPTS[i % len(CKPTS)] for i in range(20)]
         be = self.engines()[0]
-        res, row = self.run(be, ckpts, eps, len(ckpts) * len(eps), self.args.max_sim_s)
-        row["per_checkpoint_success"] = [r.summary()["success"]["k"] for r in res]
-        print(f"d {be:12s} sweep 20 x 60 episodes on {row['worlds']} worlds: "
-              f"{row['wall_s']:.1f} s wall, {row['world_ticks_per_s'] / 1e3:.1f} k world-ticks/s",
-              flush=True)
-        return row
+        rows = {}
+        for how, stack in (("stacked", True), ("one_by_one", False)):
+            res, row = self.run(be, ckpts, eps, len(ckpts) * len(eps), self.args.max_sim_s,
+                                stack)
+            row["per_checkpoint_success"] = [r.summary()["success"]["k"] for r in res]
+            row["outcomes"] = [[o.success for o in r.outcomes] for r in res]
+            rows[how] = row
+            print(f"d {be:12s} sweep 20 x 60 episodes on {row['worlds']} worlds, {how}: "
+                  f"{row['wall_s']:.1f} s wall, {row['world_ticks_per_s'] / 1e3:.1f} k "
+                  "world-ticks/s", flush=True)
+            self.doc["parts"]["d"] = rows
+            self.save()
+        same = sum(a == b for x, y in zip(rows["stacked"]["outcomes"],
+                                          rows["one_by_one"]["outcomes"]) for a, b in zip(x, y))
+        rows["same_outcomes"] = same
+        rows["speedup"] = rows["one_by_one"]["wall_s"] / rows["stacked"]["wall_s"]
+        print(f"d stacked vs one by one: {rows['speedup']:.2f}x, {same} of 1200 outcomes the "
+              "same", flush=True)
+        return rows
 
 
 def _plain(o):

@@ -52,3 +52,16 @@ class ArrayPolicy(Protocol):
     def act_batch(self, obs, pts, active: np.ndarray, images: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, float]:
         """(worlds, waypoints (k, m, 8), horizon) for the active worlds of this call."""
+
+
+class GroupPolicy(Protocol):
+    """Several ArrayPolicies of one shape answered in one call (a checkpoint sweep).
+
+    An ``ArrayPolicy`` class may offer ``stacked(policies) -> GroupPolicy | None``; the
+    evaluator then asks all of a batch's policies at once instead of one by one.
+    """
+
+    def act_groups(self, obs, pts, asking: np.ndarray, groups: Sequence[tuple[int, slice]],
+                   images: np.ndarray | None = None
+                   ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """Per (member, world slice): (worlds (absolute), waypoints (k, m, 8), horizon)."""

@@ -181,3 +181,74 @@ def test_eval_takes_the_runners_period_and_flow_steps(model, ckpts):
         r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--policy",
                             str(ckpts[0]), *bad], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and why in r.stderr, r.stderr
+
+
+def test_same_shape_checkpoints_are_asked_in_one_stacked_call(model, ckpts, tmp_path,
+                                                              monkeypatch):
+    """A sweep's same-shape checkpoints answer in one vmapped call: each world's chunk is
+    the one its own checkpoint samples alone, also for ragged groups and idle worlds."""
+    from dataclasses import replace
+
+    from realissim.policy.cfm import CFMBatchPolicy
+    from realissim.twind.core import make_state
+
+    torch.set_num_threads(1)
+    third = make_checkpoint(tmp_path / "ckpt-0000300.pt", seed=300, step=300)
+    load = [lambda c=c: load_checkpoint_policy(c, scene_hash=SCENE.hash,
+                                               body_names=model.body_names, tick_dt=model.dt)
+            for c in (*ckpts, third)]
+    pols, alone = [f() for f in load], [f() for f in load]
+    stack = CFMBatchPolicy.stacked(pols)
+    assert stack is not None
+    n = 9
+    st = make_state(model, n)
+    rng = np.random.default_rng(0)
+    obs = st.observe()
+    obs = replace(obs, q=obs.q + rng.normal(0, 0.05, obs.q.shape),
+                  body_pos=obs.body_pos + rng.normal(0, 0.05, obs.body_pos.shape))
+    pts = st.traj.at(st.times())
+    # member 2 holds worlds 0-1, member 0 worlds 2-6 (two idle), member 1 worlds 7-8 (idle)
+    groups = [(2, slice(0, 2)), (0, slice(2, 7)), (1, slice(7, 9))]
+    asking = np.array([1, 1, 1, 0, 1, 0, 1, 0, 0], bool)
+    for p, sl in groups:
+        n_g, seeds = sl.stop - sl.start, list(range(sl.start, sl.stop))
+        pols[p].reset(n_g, seeds)
+        alone[p].reset(n_g, seeds)
+    got = stack.act_groups(obs, pts, asking, groups)
+    for (p, sl), (worlds, waypoints, horizon) in zip(groups, got):
+        cut = type(obs)(**{k: v[sl] for k, v in obs.__dict__.items()})
+        cut_pts = type(pts)(**{k: v[sl] for k, v in pts.__dict__.items()})
+        w, ref, h = alone[p].act_batch(cut, cut_pts, asking[sl])
+        assert list(worlds) == list(w + sl.start) and horizon == h
+        np.testing.assert_allclose(waypoints, ref, atol=1e-5)
+    assert len(got[2][0]) == 0  # an idle group gets no chunk
+    assert not np.allclose(got[0][1][0], got[1][1][0], atol=1e-3)  # members differ
+    # checkpoints of another shape do not stack
+    other = tmp_path / "wide"
+    other.mkdir()
+    cfg = PolicyConfig(channels=(16, 48), cond_dim=32, flow_steps=3)
+    net = make_net(cfg)
+    sd = net.state_dict()
+    norm = {"obs": Normalizer(np.zeros(cfg.obs_dim), np.ones(cfg.obs_dim)).to_dict(),
+            "act": Normalizer(np.zeros(cfg.action_dim), np.ones(cfg.action_dim)).to_dict()}
+    wide = save_checkpoint(other / "ckpt.pt", config=cfg, model=sd, ema={"model": sd},
+                           optimizer=None, normalizer=norm, step=1, loss=0.0,
+                           scene_hash=SCENE.hash)
+    mixed = [pols[0], load_checkpoint_policy(wide, scene_hash=SCENE.hash,
+                                             body_names=model.body_names, tick_dt=model.dt)]
+    assert CFMBatchPolicy.stacked(mixed) is None
+    # a sweep uses the stack: with the members' own calls broken it still runs
+    eps = episodes_for(STARTS, 1, seed=5)
+    ref = evaluate_sweep(model, [f() for f in load[:2]], eps, nworld=6, config=CFG, stack=False)
+
+    def broken(*a, **k):
+        raise AssertionError("a member was asked alone")
+
+    monkeypatch.setattr(CFMBatchPolicy, "act_batch", broken)
+    res = evaluate_sweep(model, [f() for f in load[:2]], eps, nworld=6, config=CFG)
+    for a, b in zip(ref, res):
+        assert [o.success for o in a.outcomes] == [o.success for o in b.outcomes]
+        np.testing.assert_allclose([o.pos_err for o in a.outcomes],
+                                   [o.pos_err for o in b.outcomes], atol=1e-6)
+    with pytest.raises(AssertionError, match="asked alone"):
+        evaluate_sweep(model, [f() for f in load[:2]], eps, nworld=6, config=CFG, stack=False)

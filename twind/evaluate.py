@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from realissim.policy.base import STOP_PROGRESS, ArrayPolicy, Chunk, Policy
+from realissim.policy.base import STOP_PROGRESS, ArrayPolicy, Chunk, GroupPolicy, Policy
 from realissim.protocol.messages import BodyState, State
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
@@ -171,13 +171,16 @@ def evaluate(model: TwinModel, policy: Policy | ArrayPolicy, episodes: Sequence[
 def evaluate_sweep(model: TwinModel, policies: Sequence[Policy | ArrayPolicy],
                    episodes: Sequence[Episode], nworld: int = 8,
                    config: EvalConfig | None = None, progress: bool = False,
-                   on_batch: Callable[[int, int], None] | None = None) -> list[EvalResult]:
+                   on_batch: Callable[[int, int], None] | None = None,
+                   stack: bool = True) -> list[EvalResult]:
     """Every policy on the same ``episodes``, all (policy, episode) pairs sharing the worlds.
 
     Batches of ``nworld`` worlds hold the pairs in order, so one batch may hold several
     policies (each asked only for its own worlds). A world's episode does not depend on
-    its neighbours, so results equal one ``evaluate`` per policy. The run's wall time is
-    shared out to the policies by their world-ticks.
+    its neighbours, so results equal one ``evaluate`` per policy. Policies whose class
+    offers ``stacked`` (same-shape checkpoints) are asked in one call per tick instead of
+    one call each (``stack=False``: one by one). The run's wall time is shared out to the
+    policies by their world-ticks.
     """
     cfg = config or EvalConfig()
     if nworld < 1:
@@ -197,13 +200,14 @@ def evaluate_sweep(model: TwinModel, policies: Sequence[Policy | ArrayPolicy],
     t_wall = time.perf_counter()
     init = _Init(model, b, body.init.pos[2])
     renderers: dict[tuple[str, int], object] = {}  # image policies: per camera and batch size
+    joint = _joint(policies) if stack else None
     st = None
     for j0 in range(0, len(jobs), nworld):
         batch = jobs[j0:j0 + nworld]
         if st is None or st.nworld != len(batch):
             st = make_state(model, len(batch))  # one per batch size: reused, reset exactly
         init.reset(st, [ep.pose for _, ep in batch])
-        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar, renderers)
+        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar, renderers, joint)
         for w, (p, _) in enumerate(batch):
             outs[p].append(r.outcomes[w])
             ticks[p] += r.ticks[w]
@@ -269,9 +273,15 @@ def _groups(batch) -> list[tuple[int, slice]]:
     return out
 
 
+def _joint(policies: Sequence) -> GroupPolicy | None:
+    """One actor for all the policies, where their class can stack them (else None)."""
+    make = getattr(type(policies[0]), "stacked", None) if len(policies) > 1 else None
+    return make(policies) if make is not None else None
+
+
 def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batch,
                cfg: EvalConfig, b: int, goal: np.ndarray, bar: _Progress,
-               renderers: dict) -> _BatchResult:
+               renderers: dict, joint: GroupPolicy | None = None) -> _BatchResult:
     """Step one batch of worlds until every episode has ended."""
     n = len(batch)
     eps = [ep for _, ep in batch]
@@ -350,12 +360,18 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             asking = active & ~passed  # past its progress a world only runs its chunk out
             obs = st.observe()
             views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
-            for k in due:
-                p, sl = groups[k]
-                if asking[sl].any():
-                    images = _images(model, policies[p], obs, n, renderers, views)
-                    _ask(model, policies[p], st, obs, pts, asking, sl,
-                         None if images is None else images[sl])
+            asked = [groups[k] for k in due if asking[groups[k][1]].any()]
+            if joint is not None and len(asked) > 1:
+                # stacked members share one camera (if any) and one call
+                images = _images(model, policies[asked[0][0]], obs, n, renderers, views)
+                for worlds, waypoints, horizon in joint.act_groups(obs, pts, asking, asked,
+                                                                   images):
+                    _start(st, worlds, waypoints, horizon)
+                asked = []
+            for p, sl in asked:
+                images = _images(model, policies[p], obs, n, renderers, views)
+                _ask(model, policies[p], st, obs, pts, asking, sl,
+                     None if images is None else images[sl])
         pts = step(model, st, Control())
         wticks += active
     return _BatchResult(ended, wticks, failures)
@@ -389,10 +405,7 @@ def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.n
                                                  images=images)
         else:
             worlds, waypoints, horizon = batched(_slice(obs, sl), _slice(pts, sl), active[sl])
-        if len(worlds):
-            worlds = np.asarray(worlds) + sl.start
-            st.traj.start_many(worlds, np.asarray(waypoints), float(horizon),
-                               st.times()[worlds], "policy")
+        _start(st, np.asarray(worlds) + sl.start, waypoints, horizon)
         return
     states = [world_state(model, st, obs, pts, w) if active[w] else None
               for w in range(sl.start, sl.stop)]
@@ -400,6 +413,13 @@ def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.n
         w = sl.start + k
         if c is not None and active[w]:
             st.start_trajectory(w, c.waypoints, c.horizon, c.ident)
+
+
+def _start(st: TwinState, worlds: np.ndarray, waypoints, horizon: float) -> None:
+    """Chunks for ``worlds`` that start now."""
+    if len(worlds):
+        st.traj.start_many(worlds, np.asarray(waypoints), float(horizon), st.times()[worlds],
+                           "policy")
 
 
 def _slice(arrays, sl: slice):

@@ -16,6 +16,7 @@ import numpy as np
 
 from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
 
+from ..base import GroupPolicy
 from .policy import Policy
 
 
@@ -38,6 +39,18 @@ class CFMBatchPolicy:
         """One noise generator per world, seeded by its episode."""
         self._rngs = [np.random.default_rng(int(s)) for s in seeds]
 
+    @staticmethod
+    def stacked(policies: Sequence) -> GroupPolicy | None:
+        """Several same-shape checkpoints as one vmapped call (``CFMStack``), else None."""
+        from .stacked import CFMStack
+
+        return CFMStack.of(policies)
+
+    def noise(self, worlds: np.ndarray) -> np.ndarray:
+        """The flow's start (k, m, 8) of these worlds' next chunks, from their generators."""
+        shape = (self.policy.cfg.chunk, self.policy.cfg.action_dim)
+        return np.stack([self._rngs[w].standard_normal(shape) for w in worlds])
+
     def act_batch(self, obs, pts, active: np.ndarray, images: np.ndarray | None = None):
         """(worlds, waypoints (k, m, 8), horizon) for the active worlds; ``images`` (N, H, W, 3)
         of the policy's camera in every world (image policies)."""
@@ -45,8 +58,7 @@ class CFMBatchPolicy:
         cfg = self.policy.cfg
         if not len(worlds):
             return worlds, np.zeros((0, cfg.chunk, cfg.action_dim)), cfg.horizon
-        noise = np.stack([self._rngs[w].standard_normal((cfg.chunk, cfg.action_dim))
-                          for w in worlds])
+        noise = self.noise(worlds)
         img = pos = quat = None
         if cfg.images:
             if images is None:
