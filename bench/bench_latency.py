@@ -25,11 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +53,7 @@ def _stats(x: list[float]) -> dict:
 
 def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = True,
         device: str = "cpu", rate: float | None = None, lab_fps: float = 30.0,
-        lab_renderer: str = "auto") -> dict:
+        lab_renderer: str = "auto", twind_args: Sequence[str] = ()) -> dict:
     """One configuration: twind + lab (real time) + follower --fake, measured for ``seconds``.
 
     Without correction the twin keeps its 60 Hz on any machine, which is what the
@@ -79,7 +81,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     procs = [subprocess.Popen([py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene),
                                "--listen", ep, "--twin", twin, *flag, "--device", device,
                                *(["--rate", str(rate)] if rate else []),
-                               *([] if correction else ["--no-correction"])], stdout=log,
+                               *([] if correction else ["--no-correction"]), *twind_args],
+                              stdout=log,
                               stderr=subprocess.STDOUT, env=env)]
     time.sleep(2.0)
     s = open_session("client", connect=[ep], shm=shm)
@@ -189,10 +192,13 @@ def main() -> None:
     ap.add_argument("--lab-fps", type=float, default=30.0, help="the lab cameras' frame rate")
     ap.add_argument("--lab-renderer", default="auto", choices=("auto", "opengl", "warp"),
                     help="the lab's renderer (auto: warp where OpenGL does not start)")
+    ap.add_argument("--twind-args", default="",
+                    help="further twind serve arguments, e.g. '--renders off'")
     ap.add_argument("--out", default="bench/out/latency.json")
     a = ap.parse_args()
     res = [run(c.startswith("shm"), a.seconds, (a.width, a.height), c.endswith("-corr"),
-               a.device, a.rate, a.lab_fps, a.lab_renderer) for c in a.configs.split(",")]
+               a.device, a.rate, a.lab_fps, a.lab_renderer, shlex.split(a.twind_args))
+           for c in a.configs.split(",")]
     print(f"{'shm':5s} {'corr':5s} {'frame age at correction':>26s} {'capture->state':>18s} "
           f"{'tick->follower':>18s}   (ms, p50 / p99)")
     for r in res:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import signal
@@ -88,6 +89,14 @@ def cmd_serve(args) -> int:
     except SceneError as e:
         print(f"twind: {e}", file=sys.stderr)
         return 2
+    if args.correction_iterations is not None:
+        if not 0 <= args.correction_iterations <= 50:
+            print(f"twind: --correction-iterations must lie in 0..50, got "
+                  f"{args.correction_iterations}", file=sys.stderr)
+            return 2
+        # a higher tick rate leaves less time per tick: fewer refinement steps per frame
+        scene.correction = dataclasses.replace(scene.correction,
+                                               iterations=args.correction_iterations)
     rate = args.rate or scene.physics.rate
     if abs(rate - scene.physics.rate) > 1e-9:
         scene.physics.rate = rate  # the physics dt follows the tick rate
@@ -220,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rate", type=float, default=None, help="tick rate in Hz (default: scene)")
     s.add_argument("--real-camera-size", type=int, nargs=2, metavar=("W", "H"), default=None,
                    help="resize every real camera of the scene (K rescaled: the same lens)")
+    s.add_argument("--correction-iterations", type=int, default=None, metavar="N",
+                   help="refinement iterations per new frame (default: the scene's "
+                   "correction.iterations); fewer keep a fast tick within its period")
     s.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="where rendering and correction run (warp device)")
     s.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default=None,
