@@ -316,5 +316,21 @@ def test_twind_logs_each_event_once_and_a_client_leaving_is_no_warning():
     assert "Warp" not in out and "CUDA" not in out, out[:2000]  # no banner on a CPU run
     assert "OpenGL" not in out, out[:2000]
     assert sum("twind started" in ln for ln in lines) == 1, out[:3000]
+    assert "visual correction 3 iterations per frame" in out  # the scene's
     assert [ln.split("presence: ", 1)[1] for ln in lines if "presence: " in ln] == [
         "[follower/pkgtest] follower/pkgtest joined", "[follower/pkgtest] follower/pkgtest left"]
+
+
+def test_serve_takes_fewer_correction_iterations_and_refuses_absurd_ones():
+    d = Daemon("--correction-iterations", "1")
+    s = d.client()
+    try:
+        d.wait_ready(s)
+    finally:
+        s.close()
+        assert d.stop() == 0
+    assert "visual correction 1 iterations per frame" in d.output(), d.output()[-2000:]
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "serve",
+                        "--correction-iterations", "99", "--listen", "tcp/127.0.0.1:1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--correction-iterations must lie in 0..50" in r.stderr

@@ -469,8 +469,11 @@ class TwinServer:
         """Tick at the fixed rate until stopped (signal, ``stop()``) or ``duration`` s."""
         if self._scope is None:
             raise RuntimeError("TwinServer.run outside its `with` block (call open() first)")
+        iters = getattr(getattr(self.twin.corrector, "cfg", None), "iterations", None)
+        how = (f"visual correction {iters} iterations per frame" if iters is not None
+               and self.twin.mode == "online" else "no visual correction")
         self.event("info", f"twind started: scene {self.twin.scene.name}, "
-                   f"{self.loop.rate:g} Hz, backend {self.backend}", "twind")
+                   f"{self.loop.rate:g} Hz, backend {self.backend}, {how}", "twind")
         self.publish_initial()
         end = None if duration is None else time.perf_counter() + duration
         self.loop.run(self.tick_once, self.stop_event,
