@@ -96,6 +96,9 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     last_used: dict[str, float] = {}
     arrived: dict[str, float] = {}  # wall time the newest frame of each camera arrived here
     arrival_to_state: list[float] = []
+    phases: dict[str, list[float]] = {}  # ms per tick phase, every tick
+    phases_over: dict[str, list[float]] = {}  # the same for the ticks that overran
+    period_ms = 1e3 / (rate or 60.0)  # the scene's default rate
 
     def on_q(smp):
         m = RobotQ.decode(smp.payload.to_bytes())
@@ -116,6 +119,11 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
         with lock:
             ticks.append(m.tick_ms)
             overruns.append(m.overruns)
+            late = m.tick_ms > period_ms
+            for k, v in m.phases_ms.items():
+                phases.setdefault(k, []).append(v)
+                if late:
+                    phases_over.setdefault(k, []).append(v)
             for c in m.cameras.values():
                 if c.get("used"):
                     ages.append(c["age_ms"])
@@ -155,6 +163,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     with lock:
         for a in (ages, cam_to_state, arrival_to_state, q_to_follower, ticks, overruns):
             a.clear()
+        phases.clear()
+        phases_over.clear()
         n_states[0] = 0
     time.sleep(seconds)
     with lock:
@@ -165,7 +175,9 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
                "frame_age_at_correction_ms": _stats(ages),
                "capture_to_state_at_client_ms": _stats(cam_to_state),
                "frame_arrival_to_state_at_client_ms": _stats(arrival_to_state),
-               "twin_tick_to_follower_ms": _stats(q_to_follower)}
+               "twin_tick_to_follower_ms": _stats(q_to_follower),
+               "phases_ms": {k: _stats(v) for k, v in phases.items()},
+               "phases_ms_overran": {k: _stats(v) for k, v in phases_over.items()}}
     for sub in subs:
         sub.undeclare()
     for p in reversed(procs):
@@ -211,6 +223,11 @@ def main() -> None:
         a2s = r["frame_arrival_to_state_at_client_ms"]
         print(f"  frame arrival -> state (the twin's share): {a2s.get('p50', float('nan')):.2f} / "
               f"{a2s.get('p99', float('nan')):.2f} ms")
+        for name, ph in (("every tick", r["phases_ms"]), ("overran", r["phases_ms_overran"])):
+            if ph:
+                print(f"  phases p50/p99 ms, {name}: " + ", ".join(
+                    f"{k} {v.get('p50', float('nan')):.2f}/{v.get('p99', float('nan')):.2f}"
+                    for k, v in ph.items()))
         print(f"{str(r['shm']):5s} {str(r['correction']):5s} " + " ".join(
             f"{c.get('p50', float('nan')):>11.2f} / {c.get('p99', float('nan')):6.2f}"
             for c in cols))

@@ -3,6 +3,7 @@
     python bench/bench_tracking.py --starts 0-3 --max-s 20          # the shipped starts
     python bench/bench_tracking.py --lab friction_scale=1.4 mass_scale=1.5 \
         --variant base: --variant stiff:kp_torque=2400,ki_torque=6000
+    python bench/bench_tracking.py --policy RUN/ckpt-0020000.pt     # a trained policy pushes
 
 In one process, in lockstep and without Zenoh (so a 2-core CPU runs it in about real
 time at 192x108): the twin (``Twin`` with the ``VisualCorrector`` twind builds) and the
@@ -10,7 +11,9 @@ lab (``Lab``: its own model, mass and friction, OpenGL or warp renders) step tog
 the lab's arm is commanded the twin's joints of the tick before (the follower's job);
 each camera's frame reaches the twin at ``--fps``; the scripted expert pushes the block
 *the twin sees* (as a policy on the twin does), from each shipped start, until the lab's
-block is held at the goal or ``--max-s``. For every variant of the correction config
+block is held at the goal or ``--max-s`` (``--policy``: a checkpoint pushes instead, as
+``realissim-policy`` would, without its stop on progress; ``--pusher random``: straight
+off-centre pushes from random sides). For every variant of the correction config
 (``--variant name:key=value,...``, fields of the scene's ``correction``; all variants
 run the same episodes) it reports the twin-vs-lab block error along each episode
 (median, p95, max, first time over 10 mm / 5 deg) and whether the LAB's block reached
@@ -37,8 +40,14 @@ from realissim.clients.lab import Lab  # noqa: E402
 from realissim.clients.lab.config import load_config  # noqa: E402
 from realissim.policy.driver import TipDriver  # noqa: E402
 from realissim.policy.expert import ExpertConfig, PushTExpert  # noqa: E402
+from realissim.policy.kinematics import PandaKinematics, polyline  # noqa: E402
 from realissim.policy.pushing import wrap  # noqa: E402
-from realissim.protocol.messages import BodyPose, CameraFrame, ResetRequest  # noqa: E402
+from realissim.protocol.messages import (  # noqa: E402
+    BodyPose,
+    CameraFrame,
+    ResetRequest,
+    Trajectory,
+)
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat  # noqa: E402
 from realissim.twind.correction import SimClock, VisualCorrector  # noqa: E402
 from realissim.twind.describe import describe_scene  # noqa: E402
@@ -73,7 +82,7 @@ def parse_ids(text: str, n: int) -> list[int]:
 class Episode:
     """One push from a start, twin and lab in lockstep."""
 
-    def __init__(self, scene, lab_cfg, start, args):
+    def __init__(self, scene, lab_cfg, start, args, policy=None):
         self.args, self.scene = args, scene
         self.twin = Twin(scene, mode="online")
         m = self.twin.model
@@ -93,19 +102,55 @@ class Episode:
         self.expert = PushTExpert(desc, body.name, config=ExpertConfig(), seed=0)
         self.driver = TipDriver(self.expert.ik)
         self.hold = self.expert.holding()
+        self.policy = policy  # None: the expert pushes (or --pusher random)
+        self.kin = PandaKinematics.from_scene(scene) if args.pusher == "random" else None
+        self.push_until = -1.0
+        self.rng = np.random.default_rng(int(1000 * x) + 7)
         self.frame_dt = 1.0 / args.fps
+        self.latency = lab_cfg.gap.frame_latency  # s of sim time from capture to the twin
         self.next_frame = 0.0
+        self.queue: list[tuple[float, str, CameraFrame]] = []
         self.seq = 0
 
     def frames(self, t: float) -> None:
-        if t + 1e-9 < self.next_frame:
-            return
-        self.next_frame += self.frame_dt
-        for name, img in self.lab.render_all().items():
-            h, w = img.shape[:2]
-            f = CameraFrame(self.seq, time.time(), w, h, img.tobytes(), "rgb8", sim_time=t)
+        """Capture when a frame is due; hand the twin the frames whose latency has passed."""
+        if t + 1e-9 >= self.next_frame:
+            self.next_frame += self.frame_dt
+            for name, img in self.lab.render_all().items():
+                h, w = img.shape[:2]
+                f = CameraFrame(self.seq, time.time(), w, h, img.tobytes(), "rgb8", sim_time=t)
+                self.queue.append((t + self.latency, name, f))
+            self.seq += 1
+        while self.queue and self.queue[0][0] <= t + 1e-9:
+            _, name, f = self.queue.pop(0)
             self.twin.apply_frame(name, f)
-        self.seq += 1
+
+    @property
+    def period(self) -> int:
+        return max(1, round(self.args.period * self.scene.physics.rate))
+
+    def chunk(self, st) -> Trajectory:
+        """The policy's next chunk from the twin's state (as realissim-policy builds it)."""
+        pol = self.policy
+        b = st.bodies.names.index(pol.cfg.body)
+        w = pol.act(st.q, st.q_des, st.bodies.pos[b], st.bodies.quat[b],
+                    seed=int(self.rng.integers(2**31)))
+        return Trajectory(w, pol.cfg.horizon, st.seq, "policy")
+
+    def random_push(self, st) -> Trajectory:
+        """A straight 9 cm push through the block the twin sees, from a random side and up to
+        5 cm off its centre (off-centre pushes turn the block and slide along its edges:
+        where contact is least predictable), then a lift; 10 s."""
+        c = st.bodies.pos[0, :2]
+        th = self.rng.uniform(-np.pi, np.pi)
+        u, n = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
+        a = c - 0.13 * u + self.rng.uniform(-0.05, 0.05) * n
+        b = a + 0.09 * u
+        z0, z1 = 0.06, 0.0125
+        tip = self.kin.tip(st.q)
+        tips = polyline([tip, [*a, z0], [*a, z1], [*b, z1], [*b, z0]], 64)
+        q = self.kin.solve_path(tips, st.q)
+        return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), 10.0, st.seq, "push")
 
     def run(self) -> dict:
         a = self.args
@@ -126,7 +171,15 @@ class Episode:
             if lab_done is None and self.hold.update(st.sim_time, st.ee_pos[:2], lp):
                 lab_done = st.sim_time
                 break
-            if k % 2 == 0:  # the teleop client's schedule: a trajectory every second tick
+            if self.policy is not None:
+                if k % self.period == 0:  # the runner's receding horizon, without its latency
+                    self.twin.apply_trajectory(self.chunk(st))
+            elif self.kin is not None:
+                if st.sim_time >= self.push_until:
+                    tr = self.random_push(st)
+                    self.push_until = st.sim_time + tr.horizon + 0.5
+                    self.twin.apply_trajectory(tr)
+            elif k % 2 == 0:  # the teleop client's schedule: a trajectory every second tick
                 self.twin.apply_trajectory(self.driver.trajectory(
                     st.q_des, self.expert.tips(st, 4), st.seq, "expert"))
             out = self.twin.tick()
@@ -169,6 +222,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="the lab's sim-to-real gap, e.g. friction_scale=1.4 mass_scale=1.5")
     p.add_argument("--variant", action="append", default=[], metavar="NAME:K=V,...",
                    help="a correction config to compare (default: the scene's)")
+    p.add_argument("--policy", default=None, metavar="CKPT",
+                   help="a realissim-train checkpoint pushes (on the twin's state) instead of "
+                   "the expert, replanning every --period s, never stopping on its progress")
+    p.add_argument("--period", type=float, default=0.5)
+    p.add_argument("--pusher", choices=("expert", "random"), default="expert",
+                   help="random: straight off-centre pushes from random sides (tracking "
+                   "stress; no goal)")
     p.add_argument("--out", default="bench/out/tracking.json")
     a = p.parse_args(argv)
     starts = load_starts(a.starts_file)
@@ -178,6 +238,14 @@ def main(argv: list[str] | None = None) -> int:
                                            renderer=a.renderer, fps=a.fps, **gap)
     base = with_real_camera_size(load_scene("pusht"), a.width, a.height)
     variants = [parse_variant(v) for v in (a.variant or ["base:"])]
+    policy = None
+    if a.policy:
+        import torch
+
+        from realissim.policy.cfm import Policy
+
+        torch.set_num_threads(1)
+        policy = Policy.from_checkpoint(a.policy, scene_hash=base.hash)
     doc = {"args": vars(a), "variants": {}}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     for name, over in variants:
@@ -185,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                          **over))
         rows = []
         for i in ids:
-            r = Episode(scene, lab_cfg, starts[i], a).run()
+            r = Episode(scene, lab_cfg, starts[i], a, policy).run()
             r["start"] = i
             rows.append(r)
             print(f"{name:10s} start {i:2d}: {'ok  ' if r['success'] else 'FAIL'} "
