@@ -139,18 +139,19 @@ class Episode:
 
     def random_push(self, st) -> Trajectory:
         """A straight 9 cm push through the block the twin sees, from a random side and up to
-        5 cm off its centre (off-centre pushes turn the block and slide along its edges:
-        where contact is least predictable), then a lift; 10 s."""
+        ``--push-offset`` off its centre (off-centre pushes turn the block and slide along its
+        edges: where contact is least predictable), then a lift; ``--push-s`` s in all."""
         c = st.bodies.pos[0, :2]
         th = self.rng.uniform(-np.pi, np.pi)
         u, n = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
-        a = c - 0.13 * u + self.rng.uniform(-0.05, 0.05) * n
+        a = c - 0.13 * u + self.rng.uniform(-1, 1) * self.args.push_offset * n
         b = a + 0.09 * u
-        z0, z1 = 0.06, 0.0125
+        z0, z1 = 0.06, self.args.push_z
         tip = self.kin.tip(st.q)
         tips = polyline([tip, [*a, z0], [*a, z1], [*b, z1], [*b, z0]], 64)
         q = self.kin.solve_path(tips, st.q)
-        return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), 10.0, st.seq, "push")
+        return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), self.args.push_s, st.seq,
+                          "push")
 
     def run(self) -> dict:
         a = self.args
@@ -167,7 +168,7 @@ class Episode:
             lp = np.array([*lab_pose[0][:2], yaw_from_quat(lab_pose[1])])
             tp = np.array([*st.bodies.pos[0, :2], yaw_from_quat(st.bodies.quat[0])])
             log.append((st.sim_time, *tp, *lp, float(np.linalg.norm(out.wrenches[
-                self.scene.bodies[0].name][:3])) if out.wrenches else 0.0))
+                self.scene.bodies[0].name][:3])) if out.wrenches else 0.0, st.ee_pos[2]))
             if lab_done is None and self.hold.update(st.sim_time, st.ee_pos[:2], lp):
                 lab_done = st.sim_time
                 break
@@ -189,6 +190,7 @@ class Episode:
         dp = np.linalg.norm(arr[:, 1:3] - arr[:, 4:6], axis=1)
         dy = np.degrees(np.abs(wrap(arr[:, 3] - arr[:, 6])))
         over = np.nonzero((dp > 0.01) | (dy > 5.0))[0]
+        low = arr[arr[:, 8] < 0.04, 8]  # the tip near the table: pushing height
         final_lab = arr[-1, 4:7]
         goal = self.expert.goal
         gp = float(np.linalg.norm(final_lab[:2] - goal[:2]))
@@ -202,6 +204,8 @@ class Episode:
                 "p95_deg": float(np.percentile(dy, 95)), "max_deg": float(dy.max()),
                 "first_over_s": float(arr[over[0], 0]) if len(over) else None,
                 "ticks_over": int(len(over)),
+                "tip_z_low_mm": [round(1e3 * float(np.percentile(low, q)), 1) for q in (5, 50, 95)]
+                if len(low) else None,
                 # the correction pushing at its cap: the twin and the frames disagree
                 "force_at_cap_frac": float(np.mean(arr[:, 7] > 0.99 * self.scene.correction
                                                    .max_force)),
@@ -210,6 +214,7 @@ class Episode:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scene", default="pusht", help="the twin's scene (name or path)")
     p.add_argument("--starts", default="0-3", help="shipped start ids, e.g. 0-3,7")
     p.add_argument("--starts-file", default="twind/scenes/pusht.starts")
     p.add_argument("--max-s", type=float, default=25.0)
@@ -229,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pusher", choices=("expert", "random"), default="expert",
                    help="random: straight off-centre pushes from random sides (tracking "
                    "stress; no goal)")
+    p.add_argument("--push-offset", type=float, default=0.05, help="m, random pushes")
+    p.add_argument("--push-s", type=float, default=10.0, help="s per random push")
+    p.add_argument("--push-z", type=float, default=0.0125,
+                   help="m, the pusher tip's height during random pushes (the block is 2.5 cm)")
     p.add_argument("--out", default="bench/out/tracking.json")
     a = p.parse_args(argv)
     starts = load_starts(a.starts_file)
@@ -236,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     gap = {k: float(v) for k, v in (kv.split("=") for kv in a.lab)}
     lab_cfg = load_config().with_overrides(width=a.width, height=a.height, shadows=False,
                                            renderer=a.renderer, fps=a.fps, **gap)
-    base = with_real_camera_size(load_scene("pusht"), a.width, a.height)
+    base = with_real_camera_size(load_scene(a.scene), a.width, a.height)
     variants = [parse_variant(v) for v in (a.variant or ["base:"])]
     policy = None
     if a.policy:

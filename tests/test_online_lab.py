@@ -189,3 +189,43 @@ def test_the_fitted_appearance_tracks_the_lab_block_within_2_mm(tmp_path):
     assert r["rest_before_mm"] is not None and r["rest_before_mm"] <= 2.0, r
     assert r["rest_after_mm"] <= 2.0, r
     assert abs(r["rest_after_mm"] - r["rest_before_mm"]) <= 1.0, r
+
+
+def test_a_high_push_moves_the_twins_block_as_far_as_the_labs():
+    """The pusher 2.3 cm up the 2.5 cm block (a policy's tip height wanders): the twin's
+    block collides as its shape's boxes and moves with the lab's; one layer of spheres is
+    rounded up there and the pusher rode over it (the block moved half as far)."""
+    import dataclasses
+
+    from realissim.clients.lab import Lab
+    from realissim.clients.lab.config import load_config
+    from realissim.twind.twin import Twin
+
+    scene = load_scene("pusht")
+    kin = PandaKinematics.from_scene(scene)
+    q0 = scene.robot.q_init
+    x = scene.bodies[0].init.pos[0]
+    tips = polyline([kin.tip(q0), [x, -0.23, 0.06], [x, -0.23, 0.023], [x, -0.08, 0.023],
+                     [x, -0.08, 0.06]], 64)
+    push = Trajectory(np.column_stack([kin.solve_path(tips, q0), np.linspace(0, 1, 64)]), 10.0)
+
+    def moved(sc) -> tuple[float, float]:
+        twin, lab = Twin(sc, mode="offline"), Lab(load_config())
+        try:
+            twin.apply_trajectory(push)
+            out = twin.tick_preview()
+            for _ in range(60 * 11):
+                lab.set_target(out.state.q)  # the lab's arm follows the twin's, as the follower
+                lab.step_to(out.state.sim_time)
+                out = twin.tick()
+            return float(out.state.bodies.pos[0, 1]), float(lab.world.block_pose()[0][1])
+        finally:
+            lab.close()
+
+    twin_y, lab_y = moved(scene)
+    assert lab_y > 0.07, lab_y  # the lab's block was pushed its 7-8 cm
+    assert abs(twin_y - lab_y) < 0.005, (twin_y, lab_y)
+    spheres = dataclasses.replace(scene, bodies=[dataclasses.replace(scene.bodies[0],
+                                                                     collision="spheres")])
+    twin_y, lab_y = moved(spheres)
+    assert lab_y - twin_y > 0.02, (twin_y, lab_y)  # what the boxes fixed

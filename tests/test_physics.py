@@ -6,6 +6,7 @@ kernels compile once per machine (~40 s cold, cached under ~/.cache/warp).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -220,6 +221,13 @@ def test_warp_graph_replay_equals_plain_launches(scene, push_q):
 
 def test_warp_contact_buffers_hold_the_scene_and_overflow_is_reported(scene):
     m, _ = build_model(scene)
+    # the block's two boxes: 8 points each on the plane and 8 each against the pusher,
+    # plus 4 pusher-plane points
+    assert scene.bodies[0].collision == "shape"
+    assert contact_capacity(m) == (2 * 16 + 4, 3 * (2 * 16 + 4) + 7)
+    spheres = dataclasses.replace(scene, bodies=[dataclasses.replace(scene.bodies[0],
+                                                                     collision="spheres")])
+    m, _ = build_model(spheres)
     k = len(scene.bodies[0].spheres)
     # every sphere on the plane and touching the pusher, plus 4 pusher-plane points
     assert contact_capacity(m) == (2 * k + 4, 3 * (2 * k + 4) + 7)

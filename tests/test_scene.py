@@ -61,8 +61,13 @@ def test_spheres_from_file(tmp_path):
     del body["shape"]
     body["spheres_file"] = "blob.npz"
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(d))
+    # the shipped block collides as its shape's boxes: without a shape that is refused
+    with pytest.raises(SceneError, match=r"bodies\[0\]\.collision: 'shape' needs"):
+        load_scene(tmp_path / "s.yaml")
+    del body["collision"]
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(d))
     s = load_scene(tmp_path / "s.yaml")
-    assert s.bodies[0].spheres.shape == (2, 3)
+    assert s.bodies[0].spheres.shape == (2, 3) and s.bodies[0].collision == "spheres"
 
 
 def test_unknown_scene_lists_shipped():
@@ -157,6 +162,7 @@ def test_per_sphere_radii_com_and_tblock_height():
         parse_scene(yaml.safe_dump(d))
     del b["shape"]
     del b["sphere_radius"]
+    del b["collision"]  # explicit spheres collide as themselves
     b["spheres"] = [[0, 0, 0.01, 0.01], [0.03, 0, 0.005, 0.005]]
     b["com"] = [0.001, 0.0, 0.008]
     s = parse_scene(yaml.safe_dump(d))

@@ -44,7 +44,7 @@ class EpisodeResult:
     ticks: int
     wall_s: float
     max_q_excess: float  # largest joint excursion past the Franka limits (0 = none)
-    tip_z_range: tuple[float, float]  # measured tip height range while touching the block
+    tip_z_range: tuple[float, float]  # measured tip height range while pushing the block
     overlap_ticks: int  # ticks with the pusher > 3 mm inside the block's spheres (never wanted)
     descents_onto_block: int  # commanded tip descents over the block's footprint (never wanted)
 
@@ -110,6 +110,7 @@ def run_expert_offline(scene: Scene, start_pose, seed: int = 0, max_sim_s: float
     pose = pose0
     descents = 0
     last_z = float(out.state.ee_pos[2])
+    tick_z = last_z  # the tip's height one tick ago
     top = scene.ground.z + float(np.max(expert.spheres[:, 2] + expert.radii))
     while True:
         st = out.state
@@ -119,8 +120,11 @@ def run_expert_offline(scene: Scene, start_pose, seed: int = 0, max_sim_s: float
         pen = expert.penetration(ee, pose)
         if pen > 0.003:  # deeper than the soft contacts ever go: the pusher is in the block
             overlap += 1
-        if pen > -0.002:  # touching: the pushing height is what matters
+        # touching and not lifting or descending: the pushing height is what matters (a
+        # pusher lifting off beside the block's flat wall touches it on the way up)
+        if pen > -0.002 and abs(ee[2] - tick_z) < 2e-4:
             zlo, zhi = min(zlo, ee[2]), max(zhi, ee[2])
+        tick_z = float(ee[2])
         if hold.update(st.sim_time, ee[:2], pose):
             success = True
             break

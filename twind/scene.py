@@ -111,10 +111,29 @@ class BodyConfig:
     shape: dict = field(default_factory=dict)  # generator parameters, kept for renderers
     radii: np.ndarray | None = None  # (K,) per-sphere radii; None: all equal ``radius``
     explicit_com: np.ndarray | None = None  # (3,) body-frame centre of mass, if given
+    # what collides: "spheres" (the paper's fixed-radius spheres) or "shape" (the shape's
+    # boxes, flat-walled like the prism the renderer draws)
+    collision: str = "spheres"
 
     def __post_init__(self) -> None:
         if self.radii is None:
             self.radii = np.full(len(self.spheres), float(self.radius))
+
+    @property
+    def height(self) -> float:
+        """Top of the body above its origin (its spheres' top)."""
+        return float((self.spheres[:, 2] + self.radii).max())
+
+    def footprint(self) -> list[tuple[float, float, float, float]]:
+        """A shaped body's footprint as rectangles (x0, y0, x1, y1), body frame ([] unshaped)."""
+        s = self.shape
+        if s.get("kind") == "tblock":
+            (bw, bh), (sw, sh) = s["bar"], s["stem"]
+            return [(-bw / 2, 0.0, bw / 2, bh), (-sw / 2, -sh, sw / 2, 0.0)]
+        if s.get("kind") == "box":
+            sx, sy = s["size"]
+            return [(-sx / 2, -sy / 2, sx / 2, sy / 2)]
+        return []
 
     @property
     def com(self) -> np.ndarray:
@@ -381,7 +400,11 @@ def _body(r: Fields, base_dir: Path) -> BodyConfig:
                    friction=r.num("friction", 0.5, lo=0.0), init=init, goal=goal, color=color,
                    visual_forces=r.bool("visual_forces", True),
                    correction_dofs=r.str("correction_dofs", "planar", choices=("planar", "full")),
-                   shape=shape, radii=radii, explicit_com=com)
+                   shape=shape, radii=radii, explicit_com=com,
+                   collision=r.str("collision", "spheres", choices=("spheres", "shape")))
+    if b.collision == "shape" and not shape:
+        raise SceneError(f"{r.path}.collision: 'shape' needs the body's 'shape' (a tblock or "
+                         "box); a body of explicit spheres collides as its spheres")
     r.done()
     return b
 

@@ -63,7 +63,7 @@ class ModelIndex:
 
 
 def build_spec(scene: Scene) -> mujoco.MjSpec:
-    """MjSpec of the whole cell: ground, Franka with pusher, sphere bodies."""
+    """MjSpec of the whole cell: ground, Franka with pusher, bodies of spheres (or boxes)."""
     spec = mujoco.MjSpec.from_file(panda_urdf())
     spec.compiler.fusestatic = False  # keep panda_hand as its own (welded) body
     spec.compiler.discardvisual = True
@@ -138,9 +138,21 @@ def build_spec(scene: Scene) -> mujoco.MjSpec:
         body.ipos = c
         body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2],
                             inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+        friction = [b.friction, 0.005, 0.0001]
+        if b.collision == "shape":
+            # flat walls up to the top: a pusher running high meets the wall as it would the
+            # real prism (one layer of spheres is rounded there and lets it ride over)
+            h = b.height
+            for k, (x0, y0, x1, y1) in enumerate(b.footprint()):
+                body.add_geom(name=f"{b.name}_box{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                              size=[(x1 - x0) / 2, (y1 - y0) / 2, h / 2],
+                              pos=[(x0 + x1) / 2, (y0 + y1) / 2, h / 2], friction=friction,
+                              rgba=[*b.color, 1.0], contype=_CONTACT_WORLD,
+                              conaffinity=_CONTACT_WORLD, condim=3, mass=0)
+            continue
         for k, (s, rad) in enumerate(zip(b.spheres, b.radii)):
             body.add_geom(name=f"{b.name}_s{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                          size=[float(rad), 0, 0], pos=s, friction=[b.friction, 0.005, 0.0001],
+                          size=[float(rad), 0, 0], pos=s, friction=friction,
                           rgba=[*b.color, 1.0], contype=_CONTACT_WORLD,
                           conaffinity=_CONTACT_WORLD, condim=3, mass=0)
     return spec

@@ -26,7 +26,7 @@ from realissim.protocol.poses import quat_mul as quat_mul
 from realissim.protocol.poses import quat_rotate as quat_rotate
 
 from ..physics.model import ModelIndex, panda_urdf
-from ..scene import BodyConfig, Scene, SceneError
+from ..scene import Scene, SceneError
 
 # Panda links that carry a collision mesh (example-robot-data file names).
 _LINK_MESHES = {f"panda_link{i}": f"link{i}.stl" for i in range(8)} | {"panda_hand": "hand.stl"}
@@ -224,18 +224,6 @@ def sample_mesh(tris: np.ndarray, spacing: float, rng: np.random.Generator
     return pts[first], nrm[first]
 
 
-def _rects(b: BodyConfig) -> list[tuple[float, float, float, float]]:
-    """Footprint of a shaped body as axis-aligned rectangles (x0, y0, x1, y1), body frame."""
-    s = b.shape
-    if s.get("kind") == "tblock":
-        (bw, bh), (sw, sh) = s["bar"], s["stem"]
-        return [(-bw / 2, 0.0, bw / 2, bh), (-sw / 2, -sh, sw / 2, 0.0)]
-    if s.get("kind") == "box":
-        sx, sy = s["size"]
-        return [(-sx / 2, -sy / 2, sx / 2, sy / 2)]
-    return []
-
-
 def _in_rects(p: np.ndarray, rects) -> np.ndarray:
     inside = np.zeros(len(p), dtype=bool)
     for x0, y0, x1, y1 in rects:
@@ -417,10 +405,9 @@ def build_scene_gaussians(scene: Scene, model: mujoco.MjModel, idx: ModelIndex,
 
     # scene bodies: shaped ones as prisms (top + walls), others as their sphere union
     for b, bid in zip(scene.bodies, idx.body_ids):
-        rects = _rects(b)
+        rects = b.footprint()
         if rects:
-            height = float((b.spheres[:, 2] + b.radii).max())
-            p, n, top = sample_prism(rects, height, dens.body_spacing)
+            p, n, top = sample_prism(rects, b.height, dens.body_spacing)
             color = np.where(top[:, None], b.color[None, :], dens.wall_shade * b.color[None, :])
         else:
             p, n = sample_spheres(b.spheres, b.radii, dens.body_spacing)

@@ -25,6 +25,10 @@ bodies:
     friction: 0.5
     color: [0.80, 0.22, 0.20]
     visual_forces: true
+    # collides as the T's two boxes: the one layer of spheres is rounded at the top, and a
+    # pusher running 2 cm high rode over it (the block then moved half as far as the
+    # real one: bench/RESULTS.md, ninth session); the spheres still give the inertia
+    collision: shape
     correction_dofs: planar   # visual forces in x, y and yaw only (it rests on the table)
     init_pose: {pos: [0.55, 0.0, 0.0], yaw_deg: 0}
     goal_pose: {pos: [0.55, 0.10, 0.0], yaw_deg: 45}
