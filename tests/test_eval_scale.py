@@ -252,3 +252,48 @@ def test_same_shape_checkpoints_are_asked_in_one_stacked_call(model, ckpts, tmp_
                                    [o.pos_err for o in b.outcomes], atol=1e-6)
     with pytest.raises(AssertionError, match="asked alone"):
         evaluate_sweep(model, [f() for f in load[:2]], eps, nworld=6, config=CFG, stack=False)
+
+
+def test_stacked_image_checkpoints_sample_what_each_samples_alone(model, tmp_path):
+    """The stack also runs the image encoder (ResNet with GroupNorm, spatial softmax) per
+    member, and takes normalisers per feature as well as per waypoint."""
+    from realissim.policy.cfm import CFMBatchPolicy
+    from realissim.twind.core import make_state
+
+    torch.set_num_threads(1)
+    cfg = PolicyConfig(repr="wrist", channels=(16, 32), cond_dim=32, flow_steps=2,
+                       image_size=(32, 32), vision_width=16, vision_dim=8)
+    paths = []
+    for s in (1, 2):
+        torch.manual_seed(s)
+        sd = make_net(cfg).state_dict()
+        norm = {"obs": Normalizer(np.zeros(cfg.lowdim), np.ones(cfg.lowdim)).to_dict(),
+                "act": Normalizer(np.zeros(cfg.action_dim), np.full(cfg.action_dim, 0.05))
+                .to_dict()}
+        paths.append(save_checkpoint(tmp_path / f"ckpt-{s:07d}.pt", config=cfg, model=sd,
+                                     ema={"model": sd}, optimizer=None, normalizer=norm,
+                                     step=s, loss=0.0, scene_hash=SCENE.hash))
+
+    def load(p):
+        return load_checkpoint_policy(p, scene_hash=SCENE.hash, body_names=model.body_names,
+                                      tick_dt=model.dt)
+
+    pols, alone = [load(p) for p in paths], [load(p) for p in paths]
+    stack = CFMBatchPolicy.stacked(pols)
+    assert stack is not None
+    n = 6
+    st = make_state(model, n)
+    obs, pts = st.observe(), st.traj.at(st.times())
+    images = np.random.default_rng(0).integers(0, 255, (n, 48, 64, 3), dtype=np.uint8)
+    groups, asking = [(0, slice(0, 3)), (1, slice(3, 6))], np.ones(n, bool)
+    for p, sl in groups:
+        for pol in (pols[p], alone[p]):
+            pol.reset(3, list(range(sl.start, sl.stop)))
+    got = stack.act_groups(obs, pts, asking, groups, images)
+    for (p, sl), (_, waypoints, _) in zip(groups, got):
+        cut = type(obs)(**{k: v[sl] for k, v in obs.__dict__.items()})
+        cut_pts = type(pts)(**{k: v[sl] for k, v in pts.__dict__.items()})
+        _, ref, _ = alone[p].act_batch(cut, cut_pts, asking[sl], images=images[sl])
+        np.testing.assert_allclose(waypoints, ref, atol=1e-5)
+    with pytest.raises(ValueError, match="needs 'wrist' images"):
+        stack.act_groups(obs, pts, asking, groups)

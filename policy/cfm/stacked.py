@@ -63,12 +63,14 @@ class CFMStack:
         self.params, self.buffers = stack_module_state(samplers)
         # the template only lends its structure: functional_call swaps in each member's weights
         self.template = copy.deepcopy(samplers[0]).to("meta")
-        self.obs_mean, self.obs_std = self._stats("obs_norm")
-        self.act_mean, self.act_std = self._stats("act_norm")
+        self.obs_mean, self.obs_std = self._stats("obs_norm", (self.cfg.lowdim,))
+        self.act_mean, self.act_std = self._stats("act_norm", shape)
 
-    def _stats(self, which: str) -> tuple[np.ndarray, np.ndarray]:
+    def _stats(self, which: str, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Every member's normaliser, broadcast to ``shape`` (per feature or per waypoint)."""
         norms = [getattr(m.policy, which) for m in self.members]
-        return np.stack([n.mean for n in norms]), np.stack([n.std for n in norms])
+        return (np.stack([np.broadcast_to(n.mean, shape) for n in norms]),
+                np.stack([np.broadcast_to(n.std, shape) for n in norms]))
 
     @classmethod
     def of(cls, policies: Sequence) -> CFMStack | None:
