@@ -8,7 +8,7 @@
 In one process, in lockstep and without Zenoh (so a 2-core CPU runs it in about real
 time at 192x108): the twin (``Twin`` with the ``VisualCorrector`` twind builds) and the
 lab (``Lab``: its own model, mass and friction, OpenGL or warp renders) step together;
-the lab's arm is commanded the twin's joints of the tick before (the follower's job);
+the lab's arm is commanded the twin's joints (the follower's job, without its lag);
 each camera's frame reaches the twin at ``--fps``; the scripted expert pushes the block
 *the twin sees* (as a policy on the twin does), from each shipped start, until the lab's
 block is held at the goal or ``--max-s`` (``--policy``: a checkpoint pushes instead, as
@@ -80,7 +80,7 @@ def parse_ids(text: str, n: int) -> list[int]:
 
 
 class Episode:
-    """One push from a start, twin and lab in lockstep."""
+    """One episode from a start, twin and lab in lockstep."""
 
     def __init__(self, scene, lab_cfg, start, args, policy=None):
         self.args, self.scene = args, scene
@@ -160,7 +160,7 @@ class Episode:
         t0 = time.perf_counter()
         for k in range(int(a.max_s * self.scene.physics.rate)):
             st = out.state
-            # the lab follows the twin's joints of the tick before (the follower's job)
+            # the lab's arm is commanded the twin's joints (the follower's job, without its lag)
             self.lab.set_target(st.q)
             self.lab.step_to(st.sim_time)
             self.frames(st.sim_time)
