@@ -8,7 +8,8 @@
 In one process, in lockstep and without Zenoh (so a 2-core CPU runs it in about real
 time at 192x108): the twin (``Twin`` with the ``VisualCorrector`` twind builds) and the
 lab (``Lab``: its own model, mass and friction, OpenGL or warp renders) step together;
-the lab's arm is commanded the twin's joints (the follower's job, without its lag);
+the lab's arm is commanded the twin's joints (the follower's job; ``--follow-lag`` ticks
+late);
 each camera's frame reaches the twin at ``--fps``; the scripted expert pushes the block
 *the twin sees* (as a policy on the twin does), from each shipped start, until the lab's
 block is held at the goal or ``--max-s`` (``--policy``: a checkpoint pushes instead, as
@@ -111,6 +112,7 @@ class Episode:
         self.next_frame = 0.0
         self.queue: list[tuple[float, str, CameraFrame]] = []
         self.seq = 0
+        self.qs: list[np.ndarray] = []  # the twin's joints per tick, for the follower's lag
 
     def frames(self, t: float) -> None:
         """Capture when a frame is due; hand the twin the frames whose latency has passed."""
@@ -160,8 +162,10 @@ class Episode:
         t0 = time.perf_counter()
         for k in range(int(a.max_s * self.scene.physics.rate)):
             st = out.state
-            # the lab's arm is commanded the twin's joints (the follower's job, without its lag)
-            self.lab.set_target(st.q)
+            # the lab's arm is commanded the twin's joints (the follower's job), --follow-lag
+            # ticks late
+            self.qs.append(st.q.copy())
+            self.lab.set_target(self.qs[max(0, len(self.qs) - 1 - a.follow_lag)])
             self.lab.step_to(st.sim_time)
             self.frames(st.sim_time)
             lab_pose = self.lab.world.block_pose()
@@ -222,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=108)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--follow-lag", type=int, default=0, metavar="TICKS",
+                   help="the lab's arm gets the twin's joints this many ticks late")
     p.add_argument("--renderer", default=None, help="the lab's: opengl | warp | auto")
     p.add_argument("--lab", nargs="*", default=[], metavar="KNOB=V",
                    help="the lab's sim-to-real gap, e.g. friction_scale=1.4 mass_scale=1.5")
