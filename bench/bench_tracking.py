@@ -41,7 +41,11 @@ from realissim.clients.lab import Lab  # noqa: E402
 from realissim.clients.lab.config import load_config  # noqa: E402
 from realissim.policy.driver import TipDriver  # noqa: E402
 from realissim.policy.expert import ExpertConfig, PushTExpert  # noqa: E402
-from realissim.policy.kinematics import PandaKinematics, polyline  # noqa: E402
+from realissim.policy.kinematics import (  # noqa: E402
+    KinematicsError,
+    PandaKinematics,
+    polyline,
+)
 from realissim.policy.pushing import wrap  # noqa: E402
 from realissim.protocol.messages import (  # noqa: E402
     BodyPose,
@@ -144,16 +148,21 @@ class Episode:
         ``--push-offset`` off its centre (off-centre pushes turn the block and slide along its
         edges: where contact is least predictable), then a lift; ``--push-s`` s in all."""
         c = st.bodies.pos[0, :2]
-        th = self.rng.uniform(-np.pi, np.pi)
-        u, n = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
-        a = c - 0.13 * u + self.rng.uniform(-1, 1) * self.args.push_offset * n
-        b = a + 0.09 * u
         z0, z1 = 0.06, self.args.push_z
         tip = self.kin.tip(st.q)
-        tips = polyline([tip, [*a, z0], [*a, z1], [*b, z1], [*b, z0]], 64)
-        q = self.kin.solve_path(tips, st.q)
-        return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), self.args.push_s, st.seq,
-                          "push")
+        for _ in range(20):  # sides the arm cannot reach (near its base) are drawn again
+            th = self.rng.uniform(-np.pi, np.pi)
+            u, n = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
+            a = c - 0.13 * u + self.rng.uniform(-1, 1) * self.args.push_offset * n
+            b = a + 0.09 * u
+            tips = polyline([tip, [*a, z0], [*a, z1], [*b, z1], [*b, z0]], 64)
+            try:
+                q = self.kin.solve_path(tips, st.q)
+            except KinematicsError:
+                continue
+            return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), self.args.push_s,
+                              st.seq, "push")
+        raise SystemExit(f"no reachable push around the block at {np.round(c, 3).tolist()}")
 
     def run(self) -> dict:
         a = self.args
