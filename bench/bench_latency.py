@@ -76,7 +76,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     from realissim.twind.scene import load_scene, with_real_cameras
 
     scene = Path(f"/tmp/{twin}.yaml")
-    scene.write_text(with_real_cameras(load_scene("pusht").source, w, h))
+    base = load_scene("pusht")
+    scene.write_text(with_real_cameras(base.source, w, h))
     log = open(f"/tmp/{twin}.log", "w")
     procs = [subprocess.Popen([py, "-m", "realissim.twind.cli", "serve", "--scene", str(scene),
                                "--listen", ep, "--twin", twin, *flag, "--device", device,
@@ -98,7 +99,7 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     arrival_to_state: list[float] = []
     phases: dict[str, list[float]] = {}  # ms per tick phase, every tick
     phases_over: dict[str, list[float]] = {}  # the same for the ticks that overran
-    period_ms = 1e3 / (rate or 60.0)  # the scene's default rate
+    period_ms = 1e3 / (rate or base.physics.rate)
 
     def on_q(smp):
         m = RobotQ.decode(smp.payload.to_bytes())

@@ -34,8 +34,9 @@ def small_scene(tmp_path) -> str:
 BLOCK_OFFSET = (0.012, 0.006, 5.0)  # the lab's block vs the twin's start: x, y (m), yaw (deg)
 
 
-def push_trajectory(scene) -> Trajectory:
-    """Down behind the stem, push it 7 cm along +y, lift: 10 s of 64 waypoints.
+def push_trajectory(scene, z: float = 0.0125, offset=BLOCK_OFFSET) -> Trajectory:
+    """Down behind the stem, push it 7 cm along +y at tip height ``z``, lift: 10 s of 64
+    waypoints, aimed at a block ``offset`` from the scene's start (x, y m, yaw deg).
 
     The push is centred on the rear face of the lab block's stem (where a policy
     watching the real block would push): a push at its corner made the pusher slide off
@@ -43,10 +44,9 @@ def push_trajectory(scene) -> Trajectory:
     kin = PandaKinematics.from_scene(scene)
     q0 = scene.robot.q_init
     rear = -scene.bodies[0].shape["stem"][1]  # the stem's rear face, block frame (y)
-    x = (scene.bodies[0].init.pos[0] + BLOCK_OFFSET[0]
-         - rear * math.sin(math.radians(BLOCK_OFFSET[2])))
-    tips = polyline([kin.tip(q0), [x, -0.23, 0.06], [x, -0.23, 0.0125],
-                     [x, -0.08, 0.0125], [x, -0.08, 0.06]], 64)
+    x = scene.bodies[0].init.pos[0] + offset[0] - rear * math.sin(math.radians(offset[2]))
+    tips = polyline([kin.tip(q0), [x, -0.23, 0.06], [x, -0.23, z], [x, -0.08, z],
+                     [x, -0.08, 0.06]], 64)
     q = kin.solve_path(tips, q0)
     return Trajectory(np.column_stack([q, np.linspace(0, 1, 64)]), 10.0, id="push")
 
@@ -202,12 +202,7 @@ def test_a_high_push_moves_the_twins_block_as_far_as_the_labs():
     from realissim.twind.twin import Twin
 
     scene = load_scene("pusht")
-    kin = PandaKinematics.from_scene(scene)
-    q0 = scene.robot.q_init
-    x = scene.bodies[0].init.pos[0]
-    tips = polyline([kin.tip(q0), [x, -0.23, 0.06], [x, -0.23, 0.023], [x, -0.08, 0.023],
-                     [x, -0.08, 0.06]], 64)
-    push = Trajectory(np.column_stack([kin.solve_path(tips, q0), np.linspace(0, 1, 64)]), 10.0)
+    push = push_trajectory(scene, z=0.023, offset=(0.0, 0.0, 0.0))
 
     def moved(sc) -> tuple[float, float]:
         twin, lab = Twin(sc, mode="offline"), Lab(load_config())

@@ -14,10 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
-
 from ..base import GroupPolicy
-from .policy import Policy
+from .policy import Policy, clip_chunk
 
 
 class CFMBatchPolicy:
@@ -69,9 +67,7 @@ class CFMBatchPolicy:
             pos, quat = obs.body_pos[worlds, b], obs.body_quat[worlds, b]
         w = self.policy.sample(obs.q[worlds], pts.q_des[worlds], pos, quat, steps=self.steps,
                                image=img, noise=noise)
-        w[..., :DOF] = np.clip(w[..., :DOF], Q_MIN, Q_MAX)
-        w[..., DOF] = np.clip(w[..., DOF], 0.0, 1.0)
-        return worlds, w, cfg.horizon
+        return worlds, clip_chunk(w), cfg.horizon
 
 
 def load_checkpoint_policy(path: str | Path, device: str = "cpu", scene_hash: str | None = None,

@@ -19,6 +19,14 @@ from .normalize import Normalizer
 from .vision import ImageConditionedNet
 
 
+def clip_chunk(w: np.ndarray) -> np.ndarray:
+    """Chunks (..., m, 8) made sendable in place: q' within the Franka limits, progress in
+    [0, 1]; returns ``w``."""
+    w[..., :DOF] = np.clip(w[..., :DOF], Q_MIN, Q_MAX)
+    w[..., DOF] = np.clip(w[..., DOF], 0.0, 1.0)
+    return w
+
+
 def make_net(cfg: PolicyConfig) -> torch.nn.Module:
     """The network the config describes: the denoiser, behind an image encoder for images."""
     unet = TemporalUNet(cfg.action_dim, cfg.obs_dim, cfg.channels, cfg.cond_dim)
@@ -103,7 +111,4 @@ class Policy:
             quat: np.ndarray | None = None, seed: int | None = None,
             steps: int | None = None, image: np.ndarray | None = None) -> np.ndarray:
         """One chunk (m, 8) ready to send: q' within the Franka limits, progress in [0, 1]."""
-        w = self.sample(q, q_des, pos, quat, seed, steps, image)
-        w[..., :DOF] = np.clip(w[..., :DOF], Q_MIN, Q_MAX)
-        w[..., DOF] = np.clip(w[..., DOF], 0.0, 1.0)
-        return w
+        return clip_chunk(self.sample(q, q_des, pos, quat, seed, steps, image))

@@ -19,12 +19,13 @@ import torch
 from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 
-from realissim.protocol.limits import DOF, Q_MAX, Q_MIN
+from realissim.protocol.limits import DOF
 
 from .batched import CFMBatchPolicy
 from .dataset import lowdim_observation, observation
 from .flow import sample
 from .images import resize
+from .policy import clip_chunk
 
 
 class _Sampler(nn.Module):
@@ -57,9 +58,9 @@ class CFMStack:
         self.members = list(members)
         first = members[0].policy
         self.cfg, self.device = first.cfg, first.device
-        self.steps = members[0].steps or self.cfg.flow_steps
+        steps = members[0].steps or self.cfg.flow_steps
         shape = (self.cfg.chunk, self.cfg.action_dim)
-        samplers = [_Sampler(m.policy.net, shape, self.steps) for m in members]
+        samplers = [_Sampler(m.policy.net, shape, steps) for m in members]
         self.params, self.buffers = stack_module_state(samplers)
         # the template only lends its structure: functional_call swaps in each member's weights
         self.template = copy.deepcopy(samplers[0]).to("meta")
@@ -133,8 +134,7 @@ class CFMStack:
                       torch.as_tensor(noise, dtype=torch.float32, device=self.device), img)
         a = z.double().cpu().numpy() * self.act_std[member, None] + self.act_mean[member, None]
         a[..., :DOF] += q_des[:, :, None, :]
-        a[..., :DOF] = np.clip(a[..., :DOF], Q_MIN, Q_MAX)
-        a[..., DOF] = np.clip(a[..., DOF], 0.0, 1.0)
+        clip_chunk(a)
         for i, g in enumerate(live):
             res[g] = (worlds[g], a[i, :len(worlds[g])], cfg.horizon)
         return res
