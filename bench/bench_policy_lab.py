@@ -56,7 +56,8 @@ class Stack:
     """twind (and the lab and follower) as processes on one loopback port; logs in ``logs``."""
 
     def __init__(self, logs: Path, port: int, twin: str, online: bool, record_dir: Path | None,
-                 width: int, height: int, lab_args: list[str]):
+                 width: int, height: int, lab_args: list[str],
+                 twind_args: list[str] | None = None):
         self.logs, self.port, self.twin = logs, port, twin
         self.ep = f"tcp/127.0.0.1:{port}"
         logs.mkdir(parents=True, exist_ok=True)
@@ -69,7 +70,7 @@ class Stack:
                           "--listen", self.ep, "--twin", twin,
                           *(["--record-dir", str(record_dir)] if record_dir else []),
                           *(["--lockstep", "--real-camera-size", str(width), str(height)]
-                            if online else ["--mode", "offline"])]}
+                            if online else ["--mode", "offline"]), *(twind_args or [])]}
         if online:
             cmds["lab"] = [PY, "-m", "realissim.clients.lab.main", *common, "--lockstep",
                            "--width", str(width), "--height", str(height), "--fps", "30",
@@ -289,7 +290,7 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
     starts = [every[i] for i in ids]
     policy = Policy.from_checkpoint(ckpt, args.device)
     st = Stack(out / "logs-deploy", args.port + 1, "benchlab", True, None, args.width,
-               args.height, args.lab_args)
+               args.height, args.lab_args, args.twind_args)
     runs = []
     t_all = time.monotonic()
     try:
@@ -426,6 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=108, help="lab camera height")
     p.add_argument("--lab-args", nargs="*", default=[],
                    help="sim-to-real gap of the lab, e.g. --lab-args=--friction-scale=1.2")
+    p.add_argument("--twind-args", nargs="*", default=[],
+                   help="more twind serve arguments, e.g. --twind-args=--device=cuda")
     p.add_argument("--port", type=int, default=7731)
     p.add_argument("--config-json", default=None,
                    help='PolicyConfig fields for --train-demos, e.g. {"goal_hold": 0.15}')

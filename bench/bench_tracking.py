@@ -4,12 +4,14 @@
     python bench/bench_tracking.py --lab friction_scale=1.4 mass_scale=1.5 \
         --variant base: --variant stiff:kp_torque=2400,ki_torque=6000
     python bench/bench_tracking.py --policy RUN/ckpt-0020000.pt     # a trained policy pushes
+    python bench/bench_tracking.py --follow-lag 3 --variant twin-arm:measured_arm_s=0 \
+        --variant measured-arm:                                     # where the arm is drawn
 
 In one process, in lockstep and without Zenoh (so a 2-core CPU runs it in about real
 time at 192x108): the twin (``Twin`` with the ``VisualCorrector`` twind builds) and the
 lab (``Lab``: its own model, mass and friction, OpenGL or warp renders) step together;
 the lab's arm is commanded the twin's joints (the follower's job; ``--follow-lag`` ticks
-late);
+late) and its joints reach the twin as the follower's ``robot/measured`` would;
 each camera's frame reaches the twin at ``--fps``; the scripted expert pushes the block
 *the twin sees* (as a policy on the twin does), from each shipped start, until the lab's
 block is held at the goal or ``--max-s`` (``--policy``: a checkpoint pushes instead, as
@@ -51,6 +53,7 @@ from realissim.protocol.messages import (  # noqa: E402
     BodyPose,
     CameraFrame,
     ResetRequest,
+    RobotMeasured,
     Trajectory,
 )
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat  # noqa: E402
@@ -176,6 +179,10 @@ class Episode:
             self.qs.append(st.q.copy())
             self.lab.set_target(self.qs[max(0, len(self.qs) - 1 - a.follow_lag)])
             self.lab.step_to(st.sim_time)
+            # what the follower reports: the lab arm's joints, following the tick it was sent
+            q_lab, dq_lab = self.lab.joint_state()
+            self.twin.apply_measured(RobotMeasured(k, time.time(), q_lab, dq_lab, "following",
+                                                   0.0, max(0, st.seq - a.follow_lag)))
             self.frames(st.sim_time)
             lab_pose = self.lab.world.block_pose()
             lp = np.array([*lab_pose[0][:2], yaw_from_quat(lab_pose[1])])

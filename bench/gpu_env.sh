@@ -7,6 +7,8 @@ mkdir -p "$link/realissim"
 for d in twind protocol clients policy; do
   [ -d "$root/$d" ] && ln -sfn "$root/$d" "$link/realissim/$d"
 done
-export PYTHONPATH=$link:$HOME/site
+# pin's cmeel wheels put their modules under cmeel.prefix (a .pth file, which PYTHONPATH
+# directories do not read, adds it where pip installs normally)
+export PYTHONPATH=$link:$HOME/site:$HOME/site/cmeel.prefix/lib/python3.12/site-packages
 export REALISSIM_PANDA_URDF=$PWD/.devassets/panda_description/urdf/panda_collision.urdf
 export PYTHONUNBUFFERED=1

@@ -16,9 +16,11 @@ run() {
   timeout "$cap" python bench/bench_policy_lab.py --train-demos "$demos" --out "$HOME/run-$1" \
     --steps "$steps" --device cuda --config-json "$2" > "$OUT/train-$1.log" 2>&1
 }
-# the default net and a wider one, side by side on the one GPU
-run default '{"goal_hold": 0.15}' &
-run medium '{"goal_hold": 0.15, "channels": [128, 256], "cond_dim": 256}' &
+# side by side on the one GPU: RUNS="name=config-json;name=config-json" (default: the
+# default net and a wider one)
+runs=${RUNS:-'default={"goal_hold": 0.15};medium={"goal_hold": 0.15, "channels": [128, 256], "cond_dim": 256}'}
+IFS=';' read -ra specs <<< "$runs"
+for spec in "${specs[@]}"; do run "${spec%%=*}" "${spec#*=}" & done
 wait
 tail -c 400 "$OUT"/train-*.log
 python - <<'PY'

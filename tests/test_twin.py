@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from realissim.protocol.messages import ResetRequest, Trajectory
+from realissim.twind.physics.arm_pose import ArmPoser
 from realissim.twind.scene import load_scene
 from realissim.twind.trajectory import TrajectoryFollower
 from realissim.twind.twin import CommandError, Twin
@@ -75,3 +76,73 @@ def test_reset_unknown_body_raises(twin):
 
     with pytest.raises(CommandError, match="unknown body"):
         twin.apply_reset(ResetRequest({"x": BodyPose(np.zeros(3), np.array([1.0, 0, 0, 0]))}))
+
+
+class _Seen:
+    """A corrector that keeps the world the twin hands it (the wrench it returns is zero)."""
+
+    def __init__(self):
+        self.worlds = []
+
+    def correct(self, frames, world, wall_now):
+        from realissim.twind.correction import Correction
+
+        self.worlds.append(world)
+        return Correction(np.zeros((len(world.body_pos), 6)))
+
+    def reset(self):
+        pass
+
+    def set_calibration(self, camera, info):
+        return None
+
+
+def test_the_correction_sees_the_arm_where_the_follower_measured_it():
+    """Online, the arm the correction draws is the real one (robot/measured) while it follows
+    a recent tick; a stale, pre-restart or switched-off measurement gives the twin's arm."""
+    import dataclasses
+
+    from realissim.protocol.messages import RobotMeasured
+
+    scene = load_scene("pusht")
+    seen = _Seen()
+    twin = Twin(scene, mode="online", corrector=seen)
+    q_twin = twin.pose()["q"]
+    q_real = q_twin + np.array([0.2, -0.15, 0.1, 0.2, 0.0, -0.1, 0.3])
+    # the link poses of an arm at q_real, from the physics itself
+    ref = Twin(scene, mode="offline")
+    ref.apply_reset(ResetRequest(q=q_real))
+    for _ in range(3):
+        twin.tick()
+    twin.apply_measured(RobotMeasured(0, 0.0, q_real, np.zeros(7), "following", 0.0,
+                                      twin_seq=twin.seq))
+    twin.tick()
+    w = seen.worlds[-1]
+    assert np.allclose(w.q, q_real)
+    obs = ref.state.observe()
+    arm = ArmPoser(twin.model.mjm, twin.model.idx).links
+    assert len(arm) >= 8 and twin.model.idx.tool_body in arm
+    assert np.allclose(w.link_pos[arm], obs.link_pos[0, arm], atol=1e-9)
+    assert np.allclose(w.link_quat[arm], obs.link_quat[0, arm], atol=1e-9)
+    # the block is where the twin has it, not moved with the arm
+    assert np.allclose(w.body_pos, twin.physics.state().body_pos[0], atol=1e-3)
+    # the twin's own arm did not move: only the correction's picture of it
+    assert np.allclose(twin.pose()["q"], q_twin, atol=1e-3)
+    # stale: the follower's last message follows a tick more than measured_arm_s back
+    for _ in range(int(scene.correction.measured_arm_s * scene.physics.rate) + 2):
+        twin.tick()
+    assert np.allclose(seen.worlds[-1].q, twin.state.observe().q[0], atol=1e-9)
+    # a measurement of a tick the twin has not reached (from before a restart of the count)
+    twin.apply_measured(RobotMeasured(1, 0.0, q_real, np.zeros(7), "following", 0.0,
+                                      twin_seq=twin.seq + 100))
+    twin.tick()
+    assert not np.allclose(seen.worlds[-1].q, q_real, atol=1e-3)
+    # switched off in the scene
+    off = dataclasses.replace(scene, correction=dataclasses.replace(scene.correction,
+                                                                    measured_arm_s=0.0))
+    seen_off = _Seen()
+    twin_off = Twin(off, mode="online", corrector=seen_off)
+    twin_off.apply_measured(RobotMeasured(0, 0.0, q_real, np.zeros(7), "following", 0.0,
+                                          twin_seq=0))
+    twin_off.tick()
+    assert not np.allclose(seen_off.worlds[-1].q, q_real, atol=1e-3)

@@ -232,6 +232,10 @@ class CorrectionConfig:
     # corrected bodies do not cover moves this fraction of the way to the (exposure-
     # compensated) camera image; 0 (the default) keeps the modelled colours
     appearance_rate: float = 0.0
+    # the real arm lags the twin's (it follows it): the correction draws the arm at the
+    # follower's measured joints (robot/measured) while those are at most this many
+    # seconds of twin time behind, else at the twin's; 0: always at the twin's
+    measured_arm_s: float = 0.25
 
 
 @dataclass
@@ -540,7 +544,7 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         num = {k: c.num(k, getattr(d, k), lo=0) for k in (
             "lr_pos", "lr_rot", "kp_force", "ki_force", "kd_force", "kp_torque", "ki_torque",
             "kd_torque", "integral_limit", "max_force", "max_torque", "stale_s",
-            "appearance_rate")}
+            "appearance_rate", "measured_arm_s")}
         if num["appearance_rate"] > 0.5:
             c.fail("appearance_rate", f"must lie in [0, 0.5], got {num['appearance_rate']}")
         masks = _masks(c, base_dir, [k.name for k in cams if k.real]) if c.has("masks") else {}

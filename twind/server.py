@@ -34,6 +34,7 @@ from realissim.protocol.messages import (
     ProtocolError,
     RecordRequest,
     ResetRequest,
+    RobotMeasured,
     Sync,
     Trajectory,
     reply,
@@ -92,7 +93,7 @@ class TwinServer:
                         if views is not None and views.jobs else None)
         self._render_pubs: dict[str, Any] = {}
         self._record_frames = False
-        self._rec_subs: list[Any] = []  # events, robot/measured: declared while recording
+        self._rec_subs: list[Any] = []  # events: declared while recording
         self.record_frames = record_frames  # every recording holds camera frames (--record-frames)
         self._last_state: bytes | None = None
         self.ident = instance_id()
@@ -132,6 +133,8 @@ class TwinServer:
         # seen after it, and a lockstep tick would take it a tick late (not repeatable)
         declare(s.declare_subscriber(f"{k.root}/c$*/**", self._on_input,
                                      allowed_origin=zenoh.Locality.REMOTE))
+        # the follower's measurement of the real arm: the correction draws the arm there
+        declare(s.declare_subscriber(k.robot_measured, self._on_measured))
         declare(s.declare_queryable(k.scene, self._on_scene))
         declare(s.declare_queryable(k.info, self._on_info))
         declare(s.declare_queryable(k.ctl_reset, self._on_reset))
@@ -215,9 +218,16 @@ class TwinServer:
     def _on_recorded(self, sample: zenoh.Sample) -> None:
         rec = self.recorder
         if rec is not None:  # the recorder only queues: safe from a Zenoh thread
-            key = str(sample.key_expr)
-            rec.write("events" if key == self.keys.events else "robot/measured",
-                      sample.payload.to_bytes())
+            rec.write("events", sample.payload.to_bytes())
+
+    def _on_measured(self, sample: zenoh.Sample) -> None:
+        m = self._parse(RobotMeasured, sample)
+        if m is None:
+            return
+        rec = self.recorder
+        if rec is not None:
+            rec.write("robot/measured", sample.payload.to_bytes())
+        self.inbox.put(lambda: self.twin.apply_measured(m))
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         cam = self.keys.camera_from_key(str(sample.key_expr))
@@ -347,9 +357,9 @@ class TwinServer:
         except (RecordingError, OSError) as e:
             raise CommandError(f"ctl/record: cannot start: {e}") from None
         self._record_frames = with_frames
-        if not self._rec_subs:  # only while recording: robot/measured comes at ~1 kHz
-            self._rec_subs = [self.session.declare_subscriber(k, self._on_recorded)
-                              for k in (self.keys.events, self.keys.robot_measured)]
+        if not self._rec_subs:  # only while recording
+            self._rec_subs = [self.session.declare_subscriber(self.keys.events,
+                                                              self._on_recorded)]
         self.event("record", f"recording to {self.recorder.path}", "ctl/record",
                    path=str(self.recorder.path))
         return self.recorder.status()

@@ -21,6 +21,7 @@ from realissim.protocol.messages import (
     CameraFrame,
     ModeRequest,
     ResetRequest,
+    RobotMeasured,
     RobotQ,
     State,
     Trajectory,
@@ -29,6 +30,7 @@ from realissim.protocol.poses import quat_normalize
 
 from .core import Control, TwinModel, TwinState, build, load_state, make_state, step
 from .correction import Corrector, FrameStore, WorldView
+from .physics.arm_pose import ArmPoser
 from .scene import Scene
 from .trajectory import TrajectoryPoint
 
@@ -79,6 +81,8 @@ class Twin:
         self.starts: TwinState | None = None  # saved states ctl/reset can return to
         self._obs = None  # the observation after the last tick, while nothing moved the world
         self._obs_src = None
+        self._measured: RobotMeasured | None = None  # the follower's newest, online
+        self._arm_poser: ArmPoser | None = None  # made on first use (a host MjData)
 
     # ------------------------------------------------------------ read access
     @property
@@ -189,6 +193,26 @@ class Twin:
         """Validate and keep ``frame`` if it is its camera's newest (ProtocolError if bad)."""
         self.frames.accept(cam, frame, self.clock())
 
+    def apply_measured(self, m: RobotMeasured) -> None:
+        """Keep the follower's newest measurement of the real arm (``robot/measured``)."""
+        self._measured = m
+
+    def _arm_seen(self, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q, link_pos, link_quat) of the arm the cameras see: the follower's measured
+        joints while they follow a recent twin tick, else the twin's own."""
+        m, within = self._measured, self.scene.correction.measured_arm_s
+        own = obs.q[0], obs.link_pos[0], obs.link_quat[0]
+        if m is None or within <= 0 or m.twin_seq < 0:
+            return own
+        if not 0 <= (self.seq - m.twin_seq) / self.scene.physics.rate <= within:
+            # the follower stopped or went away (its last q may be anywhere), or it
+            # follows ticks of before a restart of the count
+            return own
+        if self._arm_poser is None:
+            self._arm_poser = ArmPoser(self.model.mjm, self.model.idx)
+        q = np.clip(m.q, Q_MIN, Q_MAX)
+        return (q, *self._arm_poser.poses(q, obs.link_pos[0], obs.link_quat[0]))
+
     def frames_ready(self, lag: float) -> bool:
         """Lockstep: every real camera has a frame at most ``lag`` s of sim time behind."""
         need = self.sim_time() - lag - 1e-9
@@ -228,10 +252,10 @@ class Twin:
             obs = self._obs
             if obs is None or self._obs_src is not self.physics.state():
                 obs = self.state.observe()
+            q, link_pos, link_quat = self._arm_seen(obs)
             c = self.corrector.correct(self.frames.latest(), WorldView(
-                self.sim_time(), obs.q[0], obs.body_pos[0], obs.body_quat[0],
-                obs.body_linvel[0], obs.body_angvel[0], obs.link_pos[0], obs.link_quat[0]),
-                self.clock())
+                self.sim_time(), q, obs.body_pos[0], obs.body_quat[0], obs.body_linvel[0],
+                obs.body_angvel[0], link_pos, link_quat), self.clock())
             self.wrench[0] = c.wrench
             cams = c.cameras
             if c.warning:
