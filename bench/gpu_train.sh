@@ -1,10 +1,8 @@
 # Issue 10: train the state policy on the GPU machine (torch only: no wheels to stage).
 # Carry the exported demos: `bench/bench_policy_lab.py --demos-dir D --virtual-demos V
 # --export-demos .gputrain/demos_mixed.pkl` here, then in one call: `bash bench/gpu_train.sh`.
-# Both runs train with the goal hold from the start. What comes back: the logs, and the last
-# two checkpoints of each run as deploy copies (EMA weights, no optimiser state: they load
-# for eval and the runner, not to resume) in one tar split into 15 MB parts
-# (`cat ckpts.tar.part-* | tar x`).
+# What comes back: the logs, and the last two checkpoints of each run (whole: they resume)
+# and its loss.csv in one tar split into 15 MB parts (`cat ckpts.tar.part-* | tar x`).
 nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
 demos=${DEMOS:-.gputrain/demos_mixed.pkl}
@@ -13,6 +11,10 @@ steps=${STEPS:-60000}
 # checkpoints written by then (every steps/10) are what comes back
 cap=${TRAIN_S:-500}
 run() {
+  # .gputrain/init-<name>.pt (a checkpoint of the same config): the run continues from it
+  [ -f ".gputrain/init-$1.pt" ] && mkdir -p "$HOME/run-$1" && cp ".gputrain/init-$1.pt" \
+    "$HOME/run-$1/$(python -c "import torch; print('ckpt-%07d.pt' % torch.load( \
+      '.gputrain/init-$1.pt', map_location='cpu', weights_only=True)['step'])")"
   timeout "$cap" python bench/bench_policy_lab.py --train-demos "$demos" --out "$HOME/run-$1" \
     --steps "$steps" --device cuda --config-json "$2" > "$OUT/train-$1.log" 2>&1
 }
@@ -23,16 +25,10 @@ IFS=';' read -ra specs <<< "$runs"
 for spec in "${specs[@]}"; do run "${spec%%=*}" "${spec#*=}" & done
 wait
 tail -c 400 "$OUT"/train-*.log
-python - <<'PY'
-import pathlib, torch
-home = pathlib.Path.home()
-for run in sorted(home.glob("run-*")):
-    (home / "slim" / run.name).mkdir(parents=True, exist_ok=True)
-    for p in sorted(run.glob("ckpt-*.pt"))[-2:]:
-        b = torch.load(p, map_location="cpu", weights_only=True)
-        b["model"], b["optimizer"] = b["ema"]["model"], {}
-        torch.save(b, home / "slim" / run.name / p.name)
-        print(run.name, p.name, b["step"], b["loss"])
-PY
-tar cf - -C "$HOME/slim" . | split -b 15M - "$OUT/ckpts.tar.part-"
+mkdir -p "$HOME/last"
+for run in "$HOME"/run-*; do  # the last two checkpoints of each run, whole (they resume)
+  mkdir -p "$HOME/last/$(basename "$run")"
+  cp $(ls "$run"/ckpt-*.pt | tail -2) "$run/loss.csv" "$HOME/last/$(basename "$run")/"
+done
+tar cf - -C "$HOME/last" . | split -b 15M - "$OUT/ckpts.tar.part-"
 ls -la "$OUT"

@@ -170,6 +170,23 @@ def test_resume_continues_exactly(demos, one_thread, tmp_path):
     np.testing.assert_array_equal(log_a, log_b)
 
 
+def test_a_deploy_copy_resumes_with_a_fresh_optimiser(demos, one_thread, tmp_path):
+    """A checkpoint stripped to its EMA weights (no optimiser state) continues training."""
+    cfg = PolicyConfig(**SMALL)
+    data = build_dataset(demos, cfg)
+    train(cfg, data, tmp_path / "a", 10, 10, progress=None)
+    blob = torch.load(tmp_path / "a" / "ckpt-0000010.pt", weights_only=True)
+    blob["model"], blob["optimizer"] = blob["ema"]["model"], {}
+    (tmp_path / "b").mkdir()
+    torch.save(blob, tmp_path / "b" / "ckpt-0000010.pt")
+    res = train(cfg, data, tmp_path / "b", 15, 5, progress=None)
+    assert res.resumed_from == tmp_path / "b" / "ckpt-0000010.pt" and res.step == 15
+    kb = load_checkpoint(tmp_path / "b" / "ckpt-0000015.pt")
+    assert kb["optimizer"]["state"]  # a new optimiser, saved with the new checkpoint
+    moved = [k for k in kb["model"] if not torch.equal(kb["model"][k], blob["model"][k])]
+    assert moved, "the weights did not train on from the deploy copy"
+
+
 def test_mismatched_checkpoints_are_refused(run, demos, one_thread, tmp_path):
     ck = last_checkpoint(run)
     with pytest.raises(CheckpointMismatch, match="representation 'state', not 'static'"):
