@@ -168,6 +168,9 @@ def export_demos(args, demos: Path, path: Path) -> None:
     from realissim.clients.train import load_demos
 
     virtual = load_demos(args.virtual_demos) if args.virtual_demos else []
+    if args.virtual_demos and not virtual:
+        raise SystemExit(f"--virtual-demos {args.virtual_demos}: no successful recordings in "
+                         "that folder (its sub-folders are not read)")
     real = load_demos(demos)
     with open(path, "wb") as f:
         pickle.dump({"real": real, "virtual": virtual}, f)

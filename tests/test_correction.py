@@ -252,3 +252,39 @@ def test_virtual_camera_renders_published(tmp_path):
     finally:
         s.close()
         assert dm.stop() == 0
+
+
+def test_the_drawn_arm_and_a_margin_around_it_are_not_compared(scene):
+    """The pixels where the twin draws the arm, and those within ``robot_margin`` of it, leave
+    the compared mask; every other pixel keeps its place in it."""
+    import dataclasses
+
+    from realissim.twind.correction.estimator import PoseEstimator
+
+    phys = MujocoPhysics(scene)
+    lp, lq = phys.link_poses()
+
+    def estimator(margin: float) -> tuple[PoseEstimator, np.ndarray]:
+        sc = dataclasses.replace(scene, correction=dataclasses.replace(scene.correction,
+                                                                       robot_margin=margin))
+        e = PoseEstimator(sc, phys.model, phys.idx)
+        e._stage_links(lp[0], lq[0])
+        e._static_ops()
+        return e, e.mask.numpy().reshape(e.C, e.H, e.W).copy()
+
+    _, m0 = estimator(0.0)
+    e, m1 = estimator(0.05)
+    r = e.robot_margin_px
+    assert r == round(0.05 * W) and r > 0
+    cover, _, _ = e.r_static.forward(e.means_s, e.quats_s, e.w_scales_s, e.w_opac_s, e.w_arm_col)
+    arm = cover.numpy()[..., 0] > 0.25
+    assert arm.any(axis=(1, 2)).all(), "the arm is in view of every camera at its start pose"
+    near = np.zeros_like(arm)
+    pad = np.pad(arm, ((0, 0), (r, r), (r, r)))
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            near |= pad[:, dy:dy + H, dx:dx + W]
+    assert not m1[near].any(), "a pixel of the arm or its margin is still compared"
+    np.testing.assert_array_equal(m1[~near], m0[~near])
+    assert m0[near].any()  # the margin took pixels the static layer had compared
+    assert m1.mean() > 0.5 * m0.mean()  # and not the whole picture

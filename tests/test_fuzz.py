@@ -16,7 +16,13 @@ import numpy as np
 from realissim.protocol import request
 from realissim.protocol.codec import encode
 from realissim.protocol.keys import SCHEMA_VERSION
-from realissim.protocol.messages import CameraFrame, CameraInfo, State, Trajectory
+from realissim.protocol.messages import (
+    CameraFrame,
+    CameraInfo,
+    RobotMeasured,
+    State,
+    Trajectory,
+)
 from realissim.twind.scene import load_scene
 
 from .conftest import Collector, Daemon
@@ -36,6 +42,10 @@ def _valid(kind: str, rng: random.Random) -> dict:
     if kind == "info":
         cam = SCENE.camera("front")
         return CameraInfo(cam.width, cam.height, cam.K, cam.T).to_wire()
+    if kind == "measured":
+        q = np.asarray(q0) + rng.uniform(-0.3, 0.3)
+        return RobotMeasured(1, time.time(), q, np.zeros(7), "following", 0.0,
+                             rng.randrange(0, 100)).to_wire()
     if kind == "reset":
         return {"bodies": {"tblock": {"pos": [0.55, 0.0, 0.0], "quat": [1.0, 0, 0, 0]}},
                 "q": list(q0), "to_initial": False}
@@ -122,7 +132,7 @@ def test_fuzzed_input_never_stops_or_slows_the_twin(tmp_path):
         before = _rate(states, 2.0)
         rss0 = _rss_kb(d.proc.pid)
         keys = {"trajectory": d.keys.cmd_trajectory, "frame": d.keys.camera_rgb("front"),
-                "info": d.keys.camera_info("front")}
+                "info": d.keys.camera_info("front"), "measured": d.keys.robot_measured}
         pubs = {k: s.declare_publisher(v) for k, v in keys.items()}
         odd_pub = s.declare_publisher(d.keys.camera_rgb("nosuchcam"))
         for i in range(N_MESSAGES):

@@ -236,6 +236,10 @@ class CorrectionConfig:
     # follower's measured joints (robot/measured) while those are at most this many
     # seconds of twin time behind, else at the twin's; 0: always at the twin's
     measured_arm_s: float = 0.25
+    # pixels within this fraction of the image width of the drawn arm are not compared:
+    # the arm's model (shape, colour, pose) never matches the real one exactly, and at
+    # its silhouette that mismatch pulls the estimate of a body beside it; 0: all compared
+    robot_margin: float = 0.01
 
 
 @dataclass
@@ -544,7 +548,10 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         num = {k: c.num(k, getattr(d, k), lo=0) for k in (
             "lr_pos", "lr_rot", "kp_force", "ki_force", "kd_force", "kp_torque", "ki_torque",
             "kd_torque", "integral_limit", "max_force", "max_torque", "stale_s",
-            "appearance_rate", "measured_arm_s")}
+            "appearance_rate", "measured_arm_s", "robot_margin")}
+        if num["robot_margin"] > 0.1:
+            c.fail("robot_margin", f"must lie in [0, 0.1] (a fraction of the image width), "
+                   f"got {num['robot_margin']}")
         if num["appearance_rate"] > 0.5:
             c.fail("appearance_rate", f"must lie in [0, 0.5], got {num['appearance_rate']}")
         masks = _masks(c, base_dir, [k.name for k in cams if k.real]) if c.has("masks") else {}

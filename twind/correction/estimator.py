@@ -251,6 +251,13 @@ class PoseEstimator:
         self.w_scales_s = arr(g.scale[self.static_idx] if ns else [[1e-3] * 3], wp.vec3)
         self.w_opac_s = arr(g.opacity[self.static_idx] if ns else [0.0], float)
         self.w_col_s = arr(g.color[self.static_idx] if ns else np.zeros((1, 3)), wp.vec3)
+        # the arm's pixels, for the margin around it: its Gaussians drawn white, others black
+        root = model.body_rootid[idx.tool_body]
+        arm = (model.body_rootid[g.body[self.static_idx]] == root) if ns else np.zeros(1, bool)
+        self.robot_margin_px = int(round(self.cfg.robot_margin * self.W)) if arm.any() else 0
+        if self.robot_margin_px > 0:
+            self.w_arm_col = arr(np.repeat(arm[:, None].astype(np.float32), 3, 1), wp.vec3)
+            self.arm_rows = wp.zeros(self.C * self.npix, dtype=float, device=d)
         self.w_scales_d = arr(g.scale[self.dyn_idx], wp.vec3)
         self.w_opac_d = arr(g.opacity[self.dyn_idx], float)
         self.w_col_d = arr(g.color[self.dyn_idx], wp.vec3)
@@ -386,10 +393,19 @@ class PoseEstimator:
                       inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask,
                               self.bg_base, self.bg_resid],
                       outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
-            return
-        wp.launch(ck.static_layer, dim=self.C * self.npix, device=d,
-                  inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask],
-                  outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
+        else:
+            wp.launch(ck.static_layer, dim=self.C * self.npix, device=d,
+                      inputs=[rgb.flatten(), alpha.flatten(), depth.flatten(), self.user_mask],
+                      outputs=[self.r_dyn.bg, self.r_dyn.bg_depth, self.mask])
+        if self.robot_margin_px > 0:
+            # the same rasterizer again (its layer is already copied out), the arm alone
+            cover, _, _ = self.r_static.forward(self.means_s, self.quats_s, self.w_scales_s,
+                                                self.w_opac_s, self.w_arm_col)
+            r = self.robot_margin_px
+            wp.launch(ck.robot_cover_rows, dim=self.C * self.npix, device=d,
+                      inputs=[cover.flatten(), self.W, r], outputs=[self.arm_rows])
+            wp.launch(ck.robot_margin_mask, dim=self.C * self.npix, device=d,
+                      inputs=[self.arm_rows, self.W, self.H, r], outputs=[self.mask])
 
     def _rasterizer(self, n: int, capacity: int, cull: bool) -> Rasterizer:
         """A rasterizer of ``n`` Gaussians (fixed capacity when graphs are used)."""

@@ -112,6 +112,35 @@ def static_layer_refined(rgb: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=flo
     layer_depth_and_mask(i, alpha, depth, user_mask, bg_depth, mask)
 
 
+@wp.kernel(enable_backward=False)
+def robot_cover_rows(cover: wp.array(dtype=wp.vec3), W: int, r: int,
+                     out: wp.array(dtype=float)):
+    """Horizontal pass of the arm's dilated coverage: 1 where the drawn arm (``cover``'s
+    first channel over 0.25) lies within ``r`` pixels along the row."""
+    i = wp.tid()
+    x = i % W
+    hit = float(0.0)  # noqa: UP018 - a warp variable the loop assigns
+    for dx in range(-r, r + 1):
+        xx = x + dx
+        if xx >= 0 and xx < W:
+            if cover[i + dx][0] > 0.25:
+                hit = 1.0
+    out[i] = hit
+
+
+@wp.kernel(enable_backward=False)
+def robot_margin_mask(rows: wp.array(dtype=float), W: int, H: int, r: int,
+                      mask: wp.array(dtype=float)):
+    """Vertical pass: pixels within ``r`` of the drawn arm (a square) leave the mask."""
+    i = wp.tid()
+    y = (i // W) % H
+    for dy in range(-r, r + 1):
+        yy = y + dy
+        if yy >= 0 and yy < H:
+            if rows[i + dy * W] > 0.0:
+                mask[i] = 0.0
+
+
 DRIFT_MAX = wp.constant(0.08)  # colour difference (0..1) the refinement still learns
 
 
