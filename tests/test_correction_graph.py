@@ -296,10 +296,23 @@ def static_reference(c: VisualCorrector, lp: np.ndarray, lq: np.ndarray) -> tupl
     sub = type(c.g)(**{k: (v[s] if isinstance(v, np.ndarray) and len(v) == len(c.g) else v)
                        for k, v in vars(c.g).items()})
     means, quats = world_gaussians(sub, lp, lq)
+    views, Ks = np.linalg.inv(c.Ts), c.r_dyn.Ks.numpy()
     rgb, alpha, depth = rasterize(means, quats, c.g.scale[s], c.g.opacity[s], c.g.color[s],
-                                  np.linalg.inv(c.Ts), c.r_dyn.Ks.numpy(), c.W, c.H,
-                                  device="cpu")
-    return rgb, alpha > 0.5
+                                  views, Ks, c.W, c.H, device="cpu")
+    covered = alpha > 0.5
+    r = c.robot_margin_px
+    if r > 0:  # the arm, drawn alone, and a square of r pixels around it are left out
+        arm_col = c.w_arm_col.numpy()
+        cover, _, _ = rasterize(means, quats, c.g.scale[s], c.g.opacity[s], arm_col, views, Ks,
+                                c.W, c.H, device="cpu")
+        arm = cover[..., 0] > 0.25
+        pad = np.pad(arm, ((0, 0), (r, r), (r, r)))
+        near = np.zeros_like(arm)
+        for dy in range(2 * r + 1):
+            for dx in range(2 * r + 1):
+                near |= pad[:, dy:dy + c.H, dx:dx + c.W]
+        covered &= ~near
+    return rgb, covered
 
 
 @pytest.mark.parametrize("device", DEVICES)
