@@ -317,7 +317,13 @@ def static_reference(c: VisualCorrector, lp: np.ndarray, lq: np.ndarray) -> tupl
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_static_layer_is_posed_on_the_device_and_follows_the_robot(scene, images, device):
+    import dataclasses
+
+    # with a margin around the drawn arm: its pixels leave the mask inside the graph too
+    scene = dataclasses.replace(scene, correction=dataclasses.replace(scene.correction,
+                                                                      robot_margin=0.02))
     twin, c = make_twin(scene, graphs=True, device=device)
+    assert c.robot_margin_px == 2
     run(twin, scene, images, 1)
     lp, lq = twin.physics.link_poses()
     rgb, covered = static_reference(c, lp[0], lq[0])

@@ -238,8 +238,9 @@ class CorrectionConfig:
     measured_arm_s: float = 0.25
     # pixels within this fraction of the image width of the drawn arm are not compared:
     # the arm's model (shape, colour, pose) never matches the real one exactly, and at
-    # its silhouette that mismatch pulls the estimate of a body beside it; 0: all compared
-    robot_margin: float = 0.01
+    # its silhouette that mismatch pulls the estimate of a body beside it. Off (0) by
+    # default: it also hides the block's edge where the pusher touches it (bench/RESULTS.md)
+    robot_margin: float = 0.0
 
 
 @dataclass
