@@ -31,6 +31,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -119,7 +120,8 @@ class Episode:
         self.next_frame = 0.0
         self.queue: list[tuple[float, str, CameraFrame]] = []
         self.seq = 0
-        self.qs: list[np.ndarray] = []  # the twin's joints per tick, for the follower's lag
+        # the twin's joints of the last follow_lag + 1 ticks: the lab's arm gets the oldest
+        self.qs: deque[np.ndarray] = deque(maxlen=args.follow_lag + 1)
 
     def frames(self, t: float) -> None:
         """Capture when a frame is due; hand the twin the frames whose latency has passed."""
@@ -177,7 +179,7 @@ class Episode:
             # the lab's arm is commanded the twin's joints (the follower's job), --follow-lag
             # ticks late
             self.qs.append(st.q.copy())
-            self.lab.set_target(self.qs[max(0, len(self.qs) - 1 - a.follow_lag)])
+            self.lab.set_target(self.qs[0])
             self.lab.step_to(st.sim_time)
             # what the follower reports: the lab arm's joints, following the tick it was sent
             q_lab, dq_lab = self.lab.joint_state()

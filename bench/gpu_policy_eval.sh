@@ -25,14 +25,16 @@ for run in "$runs"/run-*; do
   ok=$(python -c "import json; r=json.load(open('$OUT/eval-$n-0.9/report.json')); \
 print(r['policies'][0]['summary']['success']['k'])" 2>/dev/null || echo 0)
   echo "$n successes at 0.9: $ok"
-  if python -c "import sys; sys.exit(0 if float('$ok') > float('$best_ok') else 1)"; then
-    best=$ck; best_ok=$ok
-  fi
+  if [ "$ok" -gt "$best_ok" ]; then best=$ck; best_ok=$ok; fi
 done
 echo "best: $best ($best_ok)"
 [ -n "$best" ] || exit 0
 python - <<'PY'
+import math
+
 import numpy as np
+import yaml
+
 from realissim.clients.teleop.episodes import random_starts
 from realissim.protocol.poses import yaw_from_quat
 from realissim.twind.eval_cli import load_starts
@@ -40,7 +42,6 @@ from realissim.twind.scene import load_scene
 
 g = load_scene("pusht").body("tblock").goal
 goal = np.array([g.pos[0], g.pos[1], yaw_from_quat(g.quat)])
-import math, yaml
 s = np.vstack([load_starts("pusht-mine"), random_starts(60, 78, goal)])
 rows = [[float(x), float(y), math.degrees(yaw)] for x, y, yaw in s]
 open("/tmp/mine120.starts", "w").write(yaml.safe_dump({"scene": "pusht", "starts": rows}))
@@ -50,10 +51,9 @@ timeout 200 python -m realissim.twind.cli eval --checkpoint "$best" --starts /tm
   --repeats 1 --seed 500 --envs 120 --backend "$backend" --device "$device" --max-sim-s "$max_s" --stop-progress 0.9 \
   --save-failures "$OUT/mined.npz" --save-short --out "$OUT/eval-mine" --no-progress 2>&1 | f | tail -4
 python - "$best" <<'PY'
-import pathlib, sys, torch
-b = torch.load(sys.argv[1], map_location="cpu", weights_only=True)
-b["model"], b["optimizer"] = b["ema"]["model"], {}
-out = pathlib.Path(__import__("os").environ["OUT"]) / ("best-" + pathlib.Path(sys.argv[1]).name)
-torch.save(b, out)
-print("best checkpoint (EMA weights) ->", out, out.stat().st_size // 1024, "KiB")
+import os, pathlib, sys
+from realissim.policy.cfm import deploy_copy
+src = pathlib.Path(sys.argv[1])
+out = deploy_copy(src, pathlib.Path(os.environ["OUT"]) / ("best-" + src.name))
+print("best checkpoint (deploy copy) ->", out, out.stat().st_size // 1024, "KiB")
 PY

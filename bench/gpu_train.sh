@@ -1,8 +1,10 @@
 # Issue 10: train the state policy on the GPU machine (torch only: no wheels to stage).
 # Carry the exported demos: `bench/bench_policy_lab.py --demos-dir D --virtual-demos V
 # --export-demos .gputrain/demos_mixed.pkl` here, then in one call: `bash bench/gpu_train.sh`.
-# What comes back: the logs, and the last two checkpoints of each run (whole: they resume)
-# and its loss.csv in one tar split into 15 MB parts (`cat ckpts.tar.part-* | tar x`).
+# What comes back: the logs, and the last two checkpoints of each run as deploy copies (EMA
+# weights, no optimiser: they load for eval and the runner, and a run resumes from one with a
+# fresh optimiser) with its loss.csv, in one tar split into 15 MB parts
+# (`cat ckpts.tar.part-* | tar x`).
 nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
 demos=${DEMOS:-.gputrain/demos_mixed.pkl}
@@ -25,10 +27,18 @@ IFS=';' read -ra specs <<< "$runs"
 for spec in "${specs[@]}"; do run "${spec%%=*}" "${spec#*=}" & done
 wait
 tail -c 400 "$OUT"/train-*.log
-mkdir -p "$HOME/last"
-for run in "$HOME"/run-*; do  # the last two checkpoints of each run, whole (they resume)
-  mkdir -p "$HOME/last/$(basename "$run")"
-  cp $(ls "$run"/ckpt-*.pt | tail -2) "$run/loss.csv" "$HOME/last/$(basename "$run")/"
-done
+# the last two checkpoints of each run as deploy copies: whole ones are 20 MB each and a
+# call brings back ~64 MB (the tenth session lost a tar part); deploy copies resume too
+python - <<'PY'
+import pathlib, shutil
+from realissim.policy.cfm import deploy_copy
+home = pathlib.Path.home()
+for run in sorted(home.glob("run-*")):
+    (home / "last" / run.name).mkdir(parents=True, exist_ok=True)
+    for p in sorted(run.glob("ckpt-*.pt"))[-2:]:
+        deploy_copy(p, home / "last" / run.name / p.name)
+    if (run / "loss.csv").exists():
+        shutil.copy(run / "loss.csv", home / "last" / run.name / "loss.csv")
+PY
 tar cf - -C "$HOME/last" . | split -b 15M - "$OUT/ckpts.tar.part-"
 ls -la "$OUT"

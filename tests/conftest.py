@@ -19,6 +19,20 @@ from realissim.protocol.keys import Keys
 from realissim.protocol.session import open_session
 
 
+def square_dilate(mask, r: int):
+    """(C, H, W) bool mask grown by a square of ``r`` pixels each way (the host reference of
+    the correction's arm margin)."""
+    import numpy as np
+
+    c, h, w = mask.shape
+    pad = np.pad(mask, ((0, 0), (r, r), (r, r)))
+    out = np.zeros_like(mask)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out |= pad[:, dy:dy + h, dx:dx + w]
+    return out
+
+
 def free_port() -> int:
     """A TCP port that is free on 127.0.0.1 right now."""
     with socket.socket() as s:

@@ -32,7 +32,7 @@ from realissim.twind.scene import (
 from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
 
-from .conftest import Collector, Daemon
+from .conftest import Collector, Daemon, square_dilate
 
 W, H = 96, 54  # small real cameras: warp's CPU device renders them in a few ms
 TRUE_POS = np.array([0.55, 0.0, 0.0])
@@ -279,11 +279,7 @@ def test_the_drawn_arm_and_a_margin_around_it_are_not_compared(scene):
     cover, _, _ = e.r_static.forward(e.means_s, e.quats_s, e.w_scales_s, e.w_opac_s, e.w_arm_col)
     arm = cover.numpy()[..., 0] > 0.25
     assert arm.any(axis=(1, 2)).all(), "the arm is in view of every camera at its start pose"
-    near = np.zeros_like(arm)
-    pad = np.pad(arm, ((0, 0), (r, r), (r, r)))
-    for dy in range(2 * r + 1):
-        for dx in range(2 * r + 1):
-            near |= pad[:, dy:dy + H, dx:dx + W]
+    near = square_dilate(arm, r)
     assert not m1[near].any(), "a pixel of the arm or its margin is still compared"
     np.testing.assert_array_equal(m1[~near], m0[~near])
     assert m0[near].any()  # the margin took pixels the static layer had compared

@@ -22,6 +22,8 @@ from realissim.twind.scene import load_scene, parse_scene, quat_from_yaw, with_r
 from realissim.twind.twin import Twin
 from realissim.twind.views import SceneRenderer
 
+from .conftest import square_dilate
+
 W, H = 96, 54
 # the corrector on every warp device here: CPU always, CUDA too when the machine has one
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
@@ -305,13 +307,7 @@ def static_reference(c: VisualCorrector, lp: np.ndarray, lq: np.ndarray) -> tupl
         arm_col = c.w_arm_col.numpy()
         cover, _, _ = rasterize(means, quats, c.g.scale[s], c.g.opacity[s], arm_col, views, Ks,
                                 c.W, c.H, device="cpu")
-        arm = cover[..., 0] > 0.25
-        pad = np.pad(arm, ((0, 0), (r, r), (r, r)))
-        near = np.zeros_like(arm)
-        for dy in range(2 * r + 1):
-            for dx in range(2 * r + 1):
-                near |= pad[:, dy:dy + c.H, dx:dx + c.W]
-        covered &= ~near
+        covered &= ~square_dilate(cover[..., 0] > 0.25, r)
     return rgb, covered
 
 

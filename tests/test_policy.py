@@ -19,6 +19,7 @@ from realissim.policy.cfm import (
     Policy,
     PolicyConfig,
     build_dataset,
+    deploy_copy,
     load_checkpoint,
     train,
 )
@@ -175,10 +176,9 @@ def test_a_deploy_copy_resumes_with_a_fresh_optimiser(demos, one_thread, tmp_pat
     cfg = PolicyConfig(**SMALL)
     data = build_dataset(demos, cfg)
     train(cfg, data, tmp_path / "a", 10, 10, progress=None)
-    blob = torch.load(tmp_path / "a" / "ckpt-0000010.pt", weights_only=True)
-    blob["model"], blob["optimizer"] = blob["ema"]["model"], {}
-    (tmp_path / "b").mkdir()
-    torch.save(blob, tmp_path / "b" / "ckpt-0000010.pt")
+    deploy_copy(tmp_path / "a" / "ckpt-0000010.pt", tmp_path / "b" / "ckpt-0000010.pt")
+    blob = load_checkpoint(tmp_path / "b" / "ckpt-0000010.pt")
+    assert not blob["optimizer"]
     res = train(cfg, data, tmp_path / "b", 15, 5, progress=None)
     assert res.resumed_from == tmp_path / "b" / "ckpt-0000010.pt" and res.step == 15
     kb = load_checkpoint(tmp_path / "b" / "ckpt-0000015.pt")

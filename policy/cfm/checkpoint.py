@@ -67,3 +67,19 @@ def load_checkpoint(path: str | Path, *, repr: str | None = None, scene_hash: st
         if diff:
             raise CheckpointMismatch(f"{path}: shape differs (checkpoint, wanted): {diff}")
     return blob
+
+
+def deploy_copy(src: str | Path, dst: str | Path) -> Path:
+    """Write ``src`` as a deploy copy: its EMA weights as the model, no optimiser state (a
+    quarter of the size; it loads for eval and the runner, and training resumes from it with a
+    fresh optimiser)."""
+    blob = torch.load(Path(src), map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointMismatch(f"{src}: not a {FORMAT} checkpoint")
+    blob["model"], blob["optimizer"] = blob["ema"]["model"], None
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, dst)
+    return dst

@@ -86,7 +86,7 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
         blob = load_checkpoint(prev, repr=cfg.repr, scene_hash=data.scene_hash, config=cfg)
         net.load_state_dict(blob["model"])
         ema.load_state_dict(blob["ema"])
-        if blob["optimizer"]:  # a deploy copy (EMA weights, no optimiser): a fresh optimiser
+        if blob["optimizer"]:  # a deploy_copy has none: a fresh optimiser
             opt.load_state_dict(blob["optimizer"])
         gen.set_state(blob["rng"]["batch"])
         obs_norm = Normalizer.from_dict(blob["normalizer"]["obs"])
