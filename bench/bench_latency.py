@@ -1,12 +1,14 @@
 """End-to-end latencies on loopback, with and without Zenoh shared memory.
 
 * camera → corrected state: the lab (real time) captures frames; the twin corrects
-  from them; per tick, ``sync.cameras[c].age_ms`` is the age of the newest frame when
-  the correction used it, and ``state.wall_time - frame stamp`` adds the rest of the
-  tick (correction, physics, publish) plus the delivery of the state to a client.
-  The twin's own share, frame arrival → state, is measured beside it from the newest
-  frame's arrival at the bench's client (the same machine as the twin): the rest of
-  capture → state is the camera's (here the lab's render and publish).
+  from them. Per tick, ``sync.cameras[c]`` names the frame whose refinement acts in
+  that tick's wrench (``frame_stamp``, its capture stamp; with ``--correction-pipelined``
+  the frame of the tick before) and ``age_ms`` its age then. Capture → state is the
+  arrival of that tick's ``state`` at the bench's client minus the newest acting frame's
+  capture stamp. The twin's own share, frame arrival → state, is measured beside it from
+  that frame's arrival at the bench's client (the same machine as the twin): the rest of
+  capture → state is the camera's (here the lab's render and publish). (Before the
+  eleventh session both used the newest frame at the client instead of the acting one.)
 * twin tick → follower: ``robot/q`` stamped at publish, received by the follower
   (``--fake`` backend, ``robot/measured`` at 1 kHz), whose measured message names the
   newest twin seq it had taken: measured stamp − robot/q stamp of that seq (the
@@ -88,14 +90,14 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     time.sleep(2.0)
     s = open_session("client", connect=[ep], shm=shm)
     stamps: dict[int, float] = {}
-    frames: dict[tuple[str, int], float] = {}
     ages, cam_to_state, q_to_follower = [], [], []
     ticks: list[float] = []
     overruns: list[int] = []
     n_states = [0]
     lock = threading.Lock()
-    last_used: dict[str, float] = {}
-    arrived: dict[str, float] = {}  # wall time the newest frame of each camera arrived here
+    arrived: dict[tuple[str, float], float] = {}  # (camera, capture stamp) -> arrival here
+    acting: dict[int, tuple[str, float]] = {}  # tick seq -> its newest acting frame
+    state_at: dict[int, float] = {}  # tick seq -> its state's arrival here
     arrival_to_state: list[float] = []
     phases: dict[str, list[float]] = {}  # ms per tick phase, every tick
     phases_over: dict[str, list[float]] = {}  # the same for the ticks that overran
@@ -111,9 +113,7 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
         f = CameraFrame.decode(smp.payload.to_bytes())
         now = time.time()
         with lock:
-            frames[(cam, f.seq)] = f.stamp
-            last_used[cam] = f.stamp
-            arrived[cam] = now
+            arrived[(cam, f.stamp)] = now
 
     def on_sync(smp):
         m = Sync.decode(smp.payload.to_bytes())
@@ -125,21 +125,35 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
                 phases.setdefault(k, []).append(v)
                 if late:
                     phases_over.setdefault(k, []).append(v)
+            used = [(c["frame_stamp"], cam) for cam, c in m.cameras.items()
+                    if c.get("used") and c.get("frame_stamp") is not None]
             for c in m.cameras.values():
                 if c.get("used"):
                     ages.append(c["age_ms"])
+            if used:
+                stamp, cam = max(used)
+                acting[m.seq] = (cam, stamp)
+                _pair(m.seq)
 
     def on_state(smp):
         m = State.decode(smp.payload.to_bytes())
         now = time.time()
         with lock:
             n_states[0] += 1
-            if last_used:
-                newest = max(last_used.values())
-                cam_to_state.append((now - newest) * 1e3)
-                # the twin's share: from the newest frame's arrival here (the twin's machine)
-                arrival_to_state.append((now - max(arrived.values())) * 1e3)
+            state_at[m.seq] = now
+            _pair(m.seq)
         del m
+
+    def _pair(seq: int) -> None:
+        """Once a tick's state and sync are both here: its latencies (under the lock)."""
+        if seq not in state_at or seq not in acting:
+            return
+        now = state_at.pop(seq)
+        cam, stamp = acting.pop(seq)
+        cam_to_state.append((now - stamp) * 1e3)
+        # the twin's share: from that frame's arrival here (the twin's machine)
+        if (cam, stamp) in arrived:
+            arrival_to_state.append((now - arrived[(cam, stamp)]) * 1e3)
 
     def on_meas(smp):
         m = RobotMeasured.decode(smp.payload.to_bytes())

@@ -322,14 +322,15 @@ def test_twind_logs_each_event_once_and_a_client_leaving_is_no_warning():
 
 
 def test_serve_takes_fewer_correction_iterations_and_refuses_absurd_ones():
-    d = Daemon("--correction-iterations", "1")
+    d = Daemon("--correction-iterations", "1", "--correction-pipelined")
     s = d.client()
     try:
         d.wait_ready(s)
     finally:
         s.close()
         assert d.stop() == 0
-    assert "visual correction 1 iterations per frame" in d.output(), d.output()[-2000:]
+    assert "visual correction 1 iterations per frame, pipelined" in d.output(), \
+        d.output()[-2000:]
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "serve",
                         "--correction-iterations", "99", "--listen", "tcp/127.0.0.1:1"],
                        capture_output=True, text=True, timeout=60)

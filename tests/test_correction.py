@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -21,6 +22,7 @@ from realissim.protocol.messages import (
 )
 from realissim.protocol.poses import quat_to_rotvec, rotvec_to_quat
 from realissim.twind.correction import VisualCorrector
+from realissim.twind.correction.interface import WorldView
 from realissim.twind.physics.mujoco_backend import MujocoPhysics
 from realissim.twind.scene import (
     load_scene,
@@ -73,6 +75,11 @@ def test_rotation_vector_round_trip():
         v = rng.normal(size=3)
         v *= rng.uniform(0, 3.0) / np.linalg.norm(v)  # angles below pi are unique
         assert np.allclose(quat_to_rotvec(rotvec_to_quat(v)), v, atol=1e-9)
+
+
+def pipelined(scene):
+    return dataclasses.replace(scene, correction=dataclasses.replace(scene.correction,
+                                                                     pipelined=True))
 
 
 def run_in_process(scene, images, ticks, reset=None, brightness=1.0, noise=0.0,
@@ -136,6 +143,44 @@ def test_online_appearance_refinement_learns_the_table_where_no_body_is(scene, t
     resid = e1.bg_resid.numpy().reshape(imgs.shape)
     assert (alpha > 0.5).sum() > 20 and np.all(resid[alpha > 0.5] == 0.0)
     assert not hasattr(res[0.0][2], "bg_resid")  # off by default: no residual at all
+
+
+def test_pipelined_correction_acts_one_tick_later_and_the_same(scene, truth_images):
+    # open loop: the same frames and the same (held) twin pose into both correctors
+    twin = Twin(scene, mode="online")
+    twin.apply_reset(displaced())
+    obs = twin.state.observe()
+    world = WorldView(0.0, obs.q[0], obs.body_pos[0], obs.body_quat[0], obs.body_linvel[0],
+                      obs.body_angvel[0], obs.link_pos[0], obs.link_quat[0])
+    real = [c for c in scene.cameras if c.real]
+    m, idx = twin.physics.model, twin.physics.idx
+    ref, pipe = VisualCorrector(scene, m, idx), VisualCorrector(pipelined(scene), m, idx)
+    wrenches: dict[str, list] = {"now": [], "pipe": []}
+    estimates: dict[str, list] = {"now": [], "pipe": []}
+    acted: dict[str, list] = {"now": [], "pipe": []}  # the frame whose refinement acts
+    for i in range(12):
+        frames = {c.name: CameraFrame.from_image(truth_images[k], i // 2, 100.0 + i // 2 / 30)
+                  for k, c in enumerate(real)}  # a new frame every second tick
+        for name, corr in (("now", ref), ("pipe", pipe)):
+            c = corr.correct(frames, world, 100.0 + i / 60)
+            wrenches[name].append(c.wrench)
+            acted[name].append(c.cameras["front"].get("frame_stamp"))
+            estimates[name].append(None if corr.estimate is None else corr.estimate.com)
+        if i == 7:
+            for corr in (ref, pipe):
+                corr.reset()
+    assert np.abs(wrenches["now"][0]).max() > 0  # the frame pulls at once without the pipeline
+    for k in (0, 8):  # the first tick of an estimate: its result acts from the next tick
+        assert np.abs(wrenches["pipe"][k]).max() == 0
+    for k in list(range(7)) + list(range(8, 11)):
+        np.testing.assert_array_equal(wrenches["pipe"][k + 1], wrenches["now"][k])
+        np.testing.assert_array_equal(estimates["pipe"][k + 1], estimates["now"][k])
+        assert acted["pipe"][k + 1] == acted["now"][k] is not None
+    assert acted["pipe"][0] is None and acted["pipe"][8] is None
+    # closed loop: the twin still converges to the frames' pose
+    _, outs = run_in_process(pipelined(scene), truth_images, 90, displaced())
+    dp, dyaw = pose_error(outs[-1].state)
+    assert dp < 3e-3 and dyaw < 2.0, f"{dp * 1e3:.2f} mm, {dyaw:.2f} deg"
 
 
 def test_camera_that_stops_is_ignored(scene, truth_images):
@@ -244,11 +289,15 @@ def test_virtual_camera_renders_published(tmp_path):
         w = wrist.wait_for(lambda m: True, 30)
         assert (w.width, w.height) == (64, 48)
         time.sleep(1.0)
-        seqs = [m.state_seq for m in top.snapshot()]
+        got = top.snapshot()
+        seqs = [m.state_seq for m in got]
         # 10 Hz of a 60 Hz tick: the worker beside the tick renders the newest poses when a slot
         # comes and skips slots while it is busy, so a late render shifts one gap, not the rate
+        # (on a loaded 2-core machine the median gap was once 6.5 ticks: within one tick)
         gaps = np.diff(seqs)
-        assert len(seqs) >= 5 and np.all(gaps > 0) and np.median(gaps) == 6, seqs
+        assert len(seqs) >= 5 and np.all(gaps > 0) and 5 <= np.median(gaps) <= 7, seqs
+        dt = np.median(np.diff([m.stamp for m in got]))
+        assert 0.08 < dt < 0.125, f"renders every {dt * 1e3:.0f} ms, not 100"
     finally:
         s.close()
         assert dm.stop() == 0

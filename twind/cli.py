@@ -97,6 +97,8 @@ def cmd_serve(args) -> int:
         # a higher tick rate leaves less time per tick: fewer refinement steps per frame
         scene.correction = dataclasses.replace(scene.correction,
                                                iterations=args.correction_iterations)
+    if args.correction_pipelined:
+        scene.correction = dataclasses.replace(scene.correction, pipelined=True)
     rate = args.rate or scene.physics.rate
     if abs(rate - scene.physics.rate) > 1e-9:
         scene.physics.rate = rate  # the physics dt follows the tick rate
@@ -232,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--correction-iterations", type=int, default=None, metavar="N",
                    help="refinement iterations per new frame (default: the scene's "
                    "correction.iterations); fewer keep a fast tick within its period")
+    s.add_argument("--correction-pipelined", action="store_true",
+                   help="read each tick's refinement at the next tick, so it runs on the "
+                   "GPU beside the physics and publishing (a frame acts one tick later)")
     s.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="where rendering and correction run (warp device)")
     s.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default=None,

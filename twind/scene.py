@@ -241,6 +241,10 @@ class CorrectionConfig:
     # its silhouette that mismatch pulls the estimate of a body beside it. Off (0) by
     # default: it also hides the block's edge where the pusher touches it (bench/RESULTS.md)
     robot_margin: float = 0.0
+    # the refinement launched at one tick is read at the next, so the device work runs
+    # beside the host's physics and publishing instead of inside the tick: a new frame
+    # acts one tick later. For fast ticks on the GPU (bench/RESULTS.md); off by default
+    pipelined: bool = False
 
 
 @dataclass
@@ -558,7 +562,8 @@ def parse_scene(text: str, path: str = "", base_dir: Path | None = None) -> Scen
         masks = _masks(c, base_dir, [k.name for k in cams if k.real]) if c.has("masks") else {}
         corr = CorrectionConfig(iterations=c.int("iterations", d.iterations, lo=0),
                                 loss=c.str("loss", d.loss, choices=("l1", "l2", "huber")),
-                                masks=masks, **num)
+                                masks=masks, pipelined=c.bool("pipelined", d.pipelined),
+                                **num)
         c.done()
     appearance = ""
     if r.has("appearance"):

@@ -479,9 +479,11 @@ class TwinServer:
         """Tick at the fixed rate until stopped (signal, ``stop()``) or ``duration`` s."""
         if self._scope is None:
             raise RuntimeError("TwinServer.run outside its `with` block (call open() first)")
-        iters = getattr(getattr(self.twin.corrector, "cfg", None), "iterations", None)
-        how = (f"visual correction {iters} iterations per frame" if iters is not None
-               and self.twin.mode == "online" else "no visual correction")
+        cfg = getattr(self.twin.corrector, "cfg", None)
+        iters = getattr(cfg, "iterations", None)
+        how = (f"visual correction {iters} iterations per frame"
+               + (", pipelined (a frame acts one tick later)" if cfg.pipelined else "")
+               if iters is not None and self.twin.mode == "online" else "no visual correction")
         self.event("info", f"twind started: scene {self.twin.scene.name}, "
                    f"{self.loop.rate:g} Hz, backend {self.backend}, {how}", "twind")
         self.publish_initial()

@@ -6,6 +6,10 @@ decides which camera's newest frame is fresh), the device estimate
 (:class:`~.controller.PoseController`), whose wrench pulls the twin toward the
 estimate. A camera whose newest frame is older than ``stale_s`` is ignored; with no
 fresh camera the wrench is zero. Offline mode never calls it.
+
+With ``correction.pipelined`` the device tick launched at one tick is collected at
+the next: the refinement runs on the GPU while the host steps the physics and
+publishes, and each new frame acts one tick later than without.
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ class VisualCorrector:
                                          e.inertia, e.iquat, e.dof_mask)
         self.estimate: Estimate | None = None  # None: restart from the twin next tick
         self._frame_seq: dict[str, tuple[int, float]] = {}  # last staged (seq, stamp)
+        self._launched: dict[str, CameraFrame] = {}  # pipelined: the frames on the device
         self._errors = np.zeros(e.C)  # last refinement's loss per camera (held between)
 
     # ------------------------------------------------------------ the interface
@@ -84,7 +89,12 @@ class VisualCorrector:
         """One correction: the wrench (B, 6) world frame at each COM, per-camera info."""
         nb = len(self.scene.bodies)
         wrench = np.zeros((nb, 6))
-        weights, new_frames, info = self._ingest(frames, world.sim_time, wall_now)
+        # pipelined: the tick launched last time has run on the device meanwhile; its
+        # result gives this tick's wrench, and once it is collected the staging buffers
+        # may take the new frames
+        prev = self.estimator.collect() if self.cfg.pipelined else None
+        acted, self._launched = self._launched, {}
+        weights, new_frames, info, used = self._ingest(frames, world.sim_time, wall_now)
         e = self.estimator
         com, quat = e.twin_pose(world.body_pos, world.body_quat)
         vel = world.body_linvel[self.bodies]
@@ -93,6 +103,7 @@ class VisualCorrector:
         if init:
             self.controller.reset()
             self.estimate = Estimate(com.copy(), quat.copy())
+            prev = None  # launched before the reset: it tracked another estimate
         if not weights.any() or self.cfg.iterations == 0:
             self.estimate = None  # nothing to track: start again from the twin when frames return
             self._errors = np.zeros(e.C)
@@ -102,13 +113,24 @@ class VisualCorrector:
         # kept within a trust region around the twin instead. It is refined only when a
         # camera brought a new frame (cameras run at 30 Hz, the twin at 60+): in between
         # it is held and the wrench still acts.
-        out = e.tick(weights, com, quat, init, new_frames, world.q, world.link_pos,
+        if self.cfg.pipelined:
+            e.launch(weights, com, quat, init, new_frames, world.q, world.link_pos,
                      world.link_quat)
+            self._launched = used
+            # sync.cameras tells which frames act in this tick's wrench: the last tick's
+            info = self._acting(info, acted if prev is not None else {}, world.sim_time,
+                                wall_now)
+            if prev is None:  # a new estimate: its first result acts from the next tick
+                return Correction(wrench, info)
+            out = prev
+        else:
+            out = e.tick(weights, com, quat, init, new_frames, world.q, world.link_pos,
+                         world.link_quat)
         if out.nonfinite or not (np.isfinite(out.est_com).all()
                                  and np.isfinite(out.est_quat).all()):
             self.estimate = None
             return Correction(wrench, info, "non-finite correction gradient; estimate reset")
-        if new_frames:
+        if out.refined:
             self._errors = out.losses
         for k, cam in enumerate(self.cams):
             info[cam.name].update(error=float(self._errors[k]),
@@ -121,12 +143,14 @@ class VisualCorrector:
 
     # ------------------------------------------------------------ frames
     def _ingest(self, frames: Mapping[str, CameraFrame], sim_now: float, wall_now: float
-                ) -> tuple[np.ndarray, bool, dict[str, dict]]:
+                ) -> tuple[np.ndarray, bool, dict[str, dict], dict[str, CameraFrame]]:
         """Stage the new fresh frames; (per-camera weights 1 fresh / 0 stale or missing,
-        whether any frame is new, the per-camera info with its current age)."""
+        whether any frame is new, the per-camera info with its current age, the frames
+        used)."""
         e = self.estimator
         w = np.zeros(e.C, np.float32)
         info: dict[str, dict] = {}
+        used: dict[str, CameraFrame] = {}
         new = False
         for k, cam in enumerate(self.cams):
             f = frames.get(cam.name)
@@ -146,10 +170,26 @@ class VisualCorrector:
                 self._frame_seq[cam.name] = (f.seq, f.stamp)
                 new = True
             w[k] = 1.0
-            c["used"] = True
+            c.update(used=True, frame_stamp=f.stamp)
+            used[cam.name] = f
         if new:
             e.upload_frames()
-        return w, new, info
+        return w, new, info, used
+
+    def _acting(self, info: dict[str, dict], acted: Mapping[str, CameraFrame],
+                sim_now: float, wall_now: float) -> dict[str, dict]:
+        """``info`` as of the frames that act now (pipelined: those launched last tick)."""
+        out = {}
+        for name, c in info.items():
+            c = {k: v for k, v in c.items() if k not in ("used", "frame_stamp")}
+            f = acted.get(name)
+            if f is not None:
+                c.update(used=True, age_ms=self.clock.age(f, wall_now, sim_now) * 1e3,
+                         frame_stamp=f.stamp)
+            else:
+                c["used"] = False
+            out[name] = c
+        return out
 
 
 def _rgb8(f: CameraFrame, h: int, w: int) -> np.ndarray | None:

@@ -90,6 +90,7 @@ class EstimatorOutput:
     nonfinite: bool  # a gradient was NaN/inf: the estimate was left alone
     overflow_dyn: bool  # the corrected bodies' rasterizer lost Gaussian-tile overlaps
     overflow_static: bool  # the static layer's rasterizer did
+    refined: bool = False  # the tick refined on new frames (else it held the estimate)
 
 
 @dataclass(frozen=True)
@@ -318,6 +319,13 @@ class PoseEstimator:
         self.flags = wp.zeros(1, dtype=int, device=d)
         self.tick_in = wp.zeros(self.inputs.size, dtype=float, device=d)
         self.tick_out = wp.zeros(self.outputs.size, dtype=float, device=d)
+        # their host ends, pinned on CUDA: both copies are async, so a launched tick runs
+        # on while the host goes on (collect() waits for it)
+        self.tick_in_host = wp.zeros(self.inputs.size, dtype=float, device="cpu", pinned=pinned)
+        self.tick_out_host = wp.zeros(self.outputs.size, dtype=float, device="cpu",
+                                      pinned=pinned)
+        self._done = wp.Event(d) if d.is_cuda else None
+        self._pending: tuple[bool, bool] | None = None  # (refine, static) of a launched tick
         self._graphs: dict[str, object] = {}
         self.means_d = wp.zeros(nd, dtype=wp.vec3, device=d)
         self.quats_d = wp.zeros(nd, dtype=wp.vec4, device=d)
@@ -525,39 +533,77 @@ class PoseEstimator:
                 return
         wp.capture_launch(graph)
 
-    def _run_tick(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
-                  refine: bool, static: bool = False) -> EstimatorOutput:
-        """Upload the tick's inputs, run it on the device, read its outputs (one copy each).
+    def _launch(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
+                refine: bool, static: bool = False) -> None:
+        """Queue the tick on the device: inputs up, the graph, outputs down (all async).
 
         ``static``: redraw the static layer first (the link poses are staged)."""
-        self.tick_in.assign(self.inputs.pack(weights, com, quat, init))
+        self.tick_in_host.numpy()[:] = self.inputs.pack(weights, com, quat, init)
+        wp.copy(self.tick_in, self.tick_in_host)
         if refine and static:
             self._replay("refine_static", self._refine_static_ops)
         elif refine:
             self._replay("refine", self._refine_ops)
         else:
             self._replay("hold", self._hold_ops)
-        return self.outputs.read(self.tick_out.numpy().astype(np.float64))
+        wp.copy(self.tick_out_host, self.tick_out)
+        if self._done is not None:
+            wp.get_stream(self.device).record_event(self._done)
+
+    def _read(self) -> EstimatorOutput:
+        """The launched tick's outputs, once the device has finished it."""
+        if self._done is not None:
+            wp.synchronize_event(self._done)
+        return self.outputs.read(self.tick_out_host.numpy().astype(np.float64))
+
+    def _run_tick(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
+                  refine: bool, static: bool = False) -> EstimatorOutput:
+        """Upload the tick's inputs, run it on the device, read its outputs (one copy each)."""
+        self._launch(weights, com, quat, init, refine, static)
+        return self._read()
 
     # ------------------------------------------------------------ the tick
-    def tick(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
-             refine: bool, q: np.ndarray, link_pos: np.ndarray,
-             link_quat: np.ndarray) -> EstimatorOutput:
-        """One device tick: refine on the staged frames (``refine``) or hold the estimate.
+    def launch(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
+               refine: bool, q: np.ndarray, link_pos: np.ndarray, link_quat: np.ndarray
+               ) -> None:
+        """Start one device tick: refine on the staged frames (``refine``) or hold.
 
         ``weights`` (C,) 1 for a fresh camera; ``com``/``quat`` the twin's pose of the
         corrected bodies; ``init`` restarts the estimate from it; the robot's ``q`` and
-        the link poses redraw the static layer when a refinement needs it."""
+        the link poses redraw the static layer when a refinement needs it. The tick runs
+        on the device until ``collect()``; the staging buffers (frames, links) must not
+        be written before then."""
+        if self._pending is not None:
+            raise RuntimeError("the previous device tick was not collected")
         # the static layer is redrawn, inside the tick's graph, when the robot has moved
         # since it was last drawn (it is only needed by refinements)
         static = refine and self.static_stale(q)
         if static:
             self._stage_links(link_pos, link_quat)
             self._static_q = np.array(q, np.float64)
-        out = self._run_tick(weights, com, quat, init, refine, static)
+        self._launch(weights, com, quat, init, refine, static)
+        self._pending = (refine, static)
+
+    def collect(self) -> EstimatorOutput | None:
+        """Wait for the launched tick and return its outputs (None: none was launched)."""
+        if self._pending is None:
+            return None
+        refine, static = self._pending
+        self._pending = None
+        out = self._read()
+        out.refined = refine
         if refine and out.overflow_dyn:
             self._grow("r_dyn")  # this tick lost some overlaps; the next one will not
         if static and out.overflow_static:
             self._grow("r_static")
             self._static_q = None  # drawn with missing overlaps: draw it again
+        return out
+
+    def tick(self, weights: np.ndarray, com: np.ndarray, quat: np.ndarray, init: bool,
+             refine: bool, q: np.ndarray, link_pos: np.ndarray,
+             link_quat: np.ndarray) -> EstimatorOutput:
+        """One device tick, waited for: ``launch`` then ``collect``."""
+        self.launch(weights, com, quat, init, refine, q, link_pos, link_quat)
+        out = self.collect()
+        assert out is not None
         return out

@@ -34,7 +34,7 @@ class Correction:
     """One correction: the wrench on every body and what ``sync.cameras`` reports."""
 
     wrench: np.ndarray  # (B, 6) world frame at each body's COM
-    cameras: dict[str, dict] = field(default_factory=dict)  # used, age_ms, error, gain
+    cameras: dict[str, dict] = field(default_factory=dict)  # used, age_ms, frame_stamp, ...
     warning: str | None = None  # a stage that failed this tick and recovered
 
 

@@ -1,0 +1,235 @@
+"""Where a batch tick of the offline engine goes (issue 11): kernels, launches, phases.
+
+    python bench/profile_tick.py --device cuda --worlds 20,4096 --out $OUT/profile.json
+    python bench/profile_tick.py --device cpu --worlds 4 --ticks 3        # a smoke run
+
+For each N, most important first:
+
+1. graph replay of one tick (mujoco-warp, ``substeps`` steps): step only (ticks issued
+   back to back, one sync at the end) and step + ``state()`` (the eval loop's pattern),
+   ms per tick, on bench_physics's contact-rich push;
+2. the same tick launched kernel by kernel under warp's CUDA activity timer: launches
+   per tick and device time per kernel (summed over the tick), the top ``--top``. On the
+   GPU the sum of kernel times against the replayed tick says whether the tick is
+   launch-bound (sum << tick) or compute-bound (sum ~ tick). Eager launches add host
+   gaps, so only the kernel sums and counts are read from this part;
+3. the eval loop (``twind.evaluate``) with the small state policy of bench/data/eval-ckpt,
+   one batch of N episodes of ``--sim-s`` s, its phases timed with a device sync at each
+   end: physics step, state read-back, trajectory, policy. The syncs cost a little: the
+   phase sum is compared with the same run untimed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+def _sync(device: str) -> None:
+    import warp as wp
+
+    wp.synchronize_device(device)
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+    except ImportError:
+        pass
+
+
+def replay(scene, n: int, targets: np.ndarray, device: str, ticks: int) -> dict:
+    """ms per tick of the captured graph: step only, and step + state()."""
+    from realissim.twind.physics.warp_backend import WarpPhysics
+
+    ph = WarpPhysics(scene, n, device)
+    q = targets[np.arange(len(targets))[:, None], np.arange(n)[None] % targets.shape[1]]
+    for t in range(3):
+        ph.step(q[t])
+    ph.state()
+    t0 = time.perf_counter()
+    for t in range(ticks):
+        ph.step(q[t % len(q)])
+    _sync(device)
+    step_ms = (time.perf_counter() - t0) * 1e3 / ticks
+    t0 = time.perf_counter()
+    for t in range(ticks):
+        ph.step(q[t % len(q)])
+        ph.state()
+    both_ms = (time.perf_counter() - t0) * 1e3 / ticks
+    return {"step_ms": step_ms, "step_state_ms": both_ms}
+
+
+def kernels(scene, n: int, targets: np.ndarray, device: str, ticks: int, top: int) -> dict:
+    """Launches and device time per kernel over ``ticks`` eagerly launched ticks."""
+    import warp as wp
+    import warp._src.context as ctx
+
+    from realissim.twind.physics.warp_backend import WarpPhysics
+
+    counts: collections.Counter = collections.Counter()
+
+    def counting(orig):
+        def launch(kernel, *a, **k):
+            dim = k.get("dim", a[0] if a else 1)
+            if int(np.prod(dim if isinstance(dim, tuple | list) else (dim,))) > 0:
+                counts[getattr(kernel, "key", str(kernel))] += 1
+            return orig(kernel, *a, **k)
+        return launch
+
+    # launch_tiled goes through launch: count launch only
+    saved = ctx.launch, wp.launch
+    ph = WarpPhysics(scene, n, device, graph=False)
+    q = targets[np.arange(len(targets))[:, None], np.arange(n)[None] % targets.shape[1]]
+    for t in range(3):
+        ph.step(q[t])
+    _sync(device)
+    ctx.launch = wp.launch = counting(ctx.launch)
+    timed = device.startswith("cuda")
+    try:
+        if timed:
+            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        for t in range(ticks):
+            ph.step(q[(t + 3) % len(q)])
+        _sync(device)
+        results = wp.timing_end() if timed else []
+    finally:
+        ctx.launch, wp.launch = saved
+    per: dict[str, float] = collections.defaultdict(float)
+    for r in results:
+        per[r.name] += r.elapsed / ticks
+    total = sum(per.values())
+    launches = sum(counts.values()) / ticks
+    rows = sorted(per.items(), key=lambda kv: -kv[1])[:top]
+    return {"launches_per_tick": launches, "distinct_kernels": len(counts),
+            "kernel_ms_per_tick": total if timed else None,
+            "top": [{"kernel": k, "ms_per_tick": v, "share": v / total if total else None,
+                     "launches_per_tick": counts[k] / ticks if k in counts else None}
+                    for k, v in rows],
+            "top_by_count": counts.most_common(top) if not timed else None}
+
+
+def eval_phases(scene, n: int, device: str, sim_s: float) -> dict:
+    """The eval loop's phases (synced timers) and its untimed wall for the same batch."""
+    from realissim.policy.cfm import load_checkpoint_policy
+    from realissim.twind import evaluate as ev
+    from realissim.twind import trajectory
+    from realissim.twind.core import build
+    from realissim.twind.eval_cli import load_starts
+    from realissim.twind.physics import warp_backend
+
+    backend = "mujoco-warp"
+    model = build(scene, backend, device)
+    ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
+    pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
+                                 scene_hash=scene.hash, body_names=model.body_names,
+                                 tick_dt=model.dt)
+    starts = load_starts("pusht")
+    eps = ev.episodes_for(starts, -(-n // len(starts)))[:n]
+    cfg = ev.EvalConfig(max_sim_s=sim_s)
+    ev.evaluate_sweep(model, [pol], eps[: min(n, 4)], min(n, 4), ev.EvalConfig(max_sim_s=0.6))
+    t0 = time.perf_counter()
+    res = ev.evaluate_sweep(model, [pol], eps, n, cfg)
+    untimed = time.perf_counter() - t0
+    ticks = sum(r.world_ticks for r in res) / n
+
+    spent: dict[str, float] = collections.defaultdict(float)
+    calls: collections.Counter = collections.Counter()
+    patches = [(warp_backend.WarpPhysics, "__init__", "setup (worlds built, graph captured)"),
+               (warp_backend.WarpPhysics, "step", "physics step"),
+               (warp_backend.WarpPhysics, "state", "state read-back"),
+               (warp_backend.WarpPhysics, "get_exact", "exact state read-back"),
+               (trajectory.TrajectoryBatch, "at", "trajectory"),
+               (trajectory.TrajectoryBatch, "start_many", "trajectory"),
+               (type(pol), "act_batch", "policy")]
+    saved = []
+    for cls, name, phase in patches:
+        orig = getattr(cls, name, None)
+        if orig is None:
+            continue
+        saved.append((cls, name, orig))
+
+        def timed(*a, _orig=orig, _phase=phase, **k):
+            _sync(device)
+            t = time.perf_counter()
+            out = _orig(*a, **k)
+            _sync(device)
+            spent[_phase] += time.perf_counter() - t
+            calls[_phase] += 1
+            return out
+        setattr(cls, name, timed)
+    try:
+        t0 = time.perf_counter()
+        ev.evaluate_sweep(model, [pol], eps, n, cfg)
+        wall = time.perf_counter() - t0
+    finally:
+        for cls, name, orig in saved:
+            setattr(cls, name, orig)
+    phases = {k: {"ms_per_tick": v * 1e3 / ticks, "calls": calls[k]} for k, v in spent.items()}
+    rest = wall - sum(spent.values())
+    phases["rest (the eval loop's own host work)"] = {"ms_per_tick": rest * 1e3 / ticks,
+                                                      "calls": None}
+    return {"worlds": n, "ticks": ticks, "untimed_wall_s": untimed,
+            "untimed_ms_per_tick": untimed * 1e3 / ticks, "timed_wall_s": wall,
+            "world_ticks_per_s": n * ticks / untimed, "phases": phases}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--worlds", default="20,4096")
+    p.add_argument("--ticks", type=int, default=20)
+    p.add_argument("--sim-s", type=float, default=3.0)
+    p.add_argument("--top", type=int, default=25)
+    p.add_argument("--parts", default="123")
+    p.add_argument("--out", default="bench/out/profile.json")
+    a = p.parse_args(argv)
+
+    from bench_physics import push_targets
+
+    from realissim.twind.scene import load_scene
+
+    scene = load_scene("pusht")
+    targets = push_targets(scene, max(a.ticks + 6, 60))
+    doc: dict = {"host": platform.node(), "device": a.device, "scene_hash": scene.hash,
+                 "worlds": {}}
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            doc["gpu"] = torch.cuda.get_device_name()
+    except ImportError:
+        pass
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for n in [int(x) for x in a.worlds.split(",")]:
+        row = doc["worlds"][str(n)] = {}
+        parts = {"1": (replay, (scene, n, targets, a.device, a.ticks)),
+                 "2": (kernels, (scene, n, targets, a.device, a.ticks, a.top)),
+                 "3": (eval_phases, (scene, n, a.device, a.sim_s))}
+        for part, (fn, args) in parts.items():
+            if part not in a.parts:
+                continue
+            t0 = time.perf_counter()
+            try:
+                row[part] = fn(*args)
+            except Exception as e:  # noqa: BLE001 - a profile records what failed, goes on
+                row[part] = {"error": f"{type(e).__name__}: {e}"}
+            print(f"N={n} part {part} ({time.perf_counter() - t0:.0f} s):",
+                  json.dumps(row[part], default=float)[:1500], flush=True)
+            out.write_text(json.dumps(doc, indent=2, default=float))
+    return doc
+
+
+if __name__ == "__main__":
+    main()
