@@ -12,12 +12,14 @@ lat() {  # name rate seconds twind-args
     --height 270 --seconds "$3" --lab-fps 60 --lab-renderer warp --configs shm-corr \
     --twind-args="$4" --out "$OUT/lat-$1.json" 2>&1 | f | tail -3
 }
-lat it1-sync 240 "$s" "--correction-iterations 1"  # the first run also compiles the kernels
-lat it1-pipe 240 "$s" "--correction-iterations 1 --correction-pipelined"
-lat it3-sync 240 "$s" "--correction-iterations 3"
-lat it3-pipe 240 "$s" "--correction-iterations 3 --correction-pipelined"
-lat it1-pipe-b 240 "$s" "--correction-iterations 1 --correction-pipelined"
-lat it1-sync-b 240 "$s" "--correction-iterations 1"
-[ -z "$SHORT" ] && lat 500-pipe 500 20 "--correction-iterations 1 --correction-pipelined"
+declare -A args=([sync1]="--correction-iterations 1" [pipe1]="--correction-iterations 1 --correction-pipelined"
+  [sync3]="--correction-iterations 3" [pipe3]="--correction-iterations 3 --correction-pipelined")
+# ROWS: which runs at 240 Hz, in order (the first also compiles the kernels); a run's name
+# may repeat (alternation): "sync1 pipe1 sync3 pipe3 pipe1 sync1" by default
+i=0
+for r in ${ROWS:-sync1 pipe1 sync3 pipe3 pipe1 sync1}; do
+  i=$((i + 1)); echo "== $i $r"; lat "$i-$r" 240 "$s" "${args[$r]}"
+done
+[ -z "$SHORT" ] && lat 500-pipe1 500 20 "${args[pipe1]}"
 timeout 240 python bench/profile_tick.py --device cuda --worlds 20,4096 --ticks 20 \
   --out "$OUT/profile.json" 2>&1 | f | cut -c1-400
