@@ -87,7 +87,8 @@ class Bench:
         from realissim.policy.cfm import load_checkpoint_policy
 
         return load_checkpoint_policy(ckpt, device=self.args.device, scene_hash=self.scene.hash,
-                                      body_names=model.body_names, tick_dt=model.dt)
+                                      body_names=model.body_names, tick_dt=model.dt,
+                                      cuda_graphs=not self.args.no_cuda_graphs)
 
     def engines(self):
         return [b for b in ("mujoco-warp", "mujoco") if b in self.models]
@@ -253,6 +254,8 @@ def main() -> int:
     p.add_argument("--cpu-max-worlds", type=int, default=1024)
     p.add_argument("--wrist-worlds", default="20,256,1024")
     p.add_argument("--cpu-max-wrist", type=int, default=256)
+    p.add_argument("--no-cuda-graphs", action="store_true",
+                   help="sample the policy's flow eagerly (the baseline of its CUDA graphs)")
     p.add_argument("--out", default="bench/out/eval.json")
     a = p.parse_args()
     a.worlds = [int(w) for w in a.worlds.split(",")]

@@ -1,8 +1,10 @@
 """Flow-matching policy speed: inference latency per chunk and training steps per second.
 
 * inference: one ``Policy.act`` call (normalise, ``--flow-steps`` Euler steps of the
-  denoiser, decode, clip) for one observation, batch 1, as the runner calls it;
-  median and p90 over ``--reps`` calls after warm-up (CUDA synchronised).
+  denoiser, decode, clip) for ``--infer-batch`` observations (1: as the runner calls it);
+  median and p90 over ``--reps`` calls after warm-up (CUDA synchronised). On CUDA the
+  flow replays as a captured graph (the default) and runs eagerly, alternated, and the
+  largest difference between the two's chunks is reported.
 * training: optimiser steps per second of ``train`` on a synthetic chunk dataset of
   ``--samples`` pairs (speed does not depend on the numbers), batch ``--batch``.
 
@@ -64,26 +66,43 @@ def sync(dev: str) -> None:
 
 
 def bench_inference(cfg: PolicyConfig, dev: str, steps: int, reps: int,
-                    frame: tuple[int, int] = (120, 160)) -> dict:
+                    frame: tuple[int, int] = (120, 160), batch: int = 1) -> dict:
+    """Latency of one call for ``batch`` observations; on CUDA eager and graph-replayed
+    alternated (``eager_*``), with the largest difference between their chunks."""
     data = synthetic(cfg, 256)
-    pol = Policy(cfg, make_net(cfg), Normalizer.fit(data.obs), Normalizer.fit(data.actions), dev)
-    q = data.obs[0, :DOF]
-    qd = data.obs[0, DOF:2 * DOF]
+    net = make_net(cfg)
+    norms = Normalizer.fit(data.obs), Normalizer.fit(data.actions)
+    modes = {"": Policy(cfg, net, *norms, dev)}
+    if dev.startswith("cuda"):
+        modes["eager_"] = Policy(cfg, net, *norms, dev, cuda_graphs=False)
+    rows = np.arange(batch) % len(data.obs)
+    q = data.obs[rows, :DOF]
+    qd = data.obs[rows, DOF:2 * DOF]
     pos = quat = img = None
     if cfg.images:
-        img = np.random.default_rng(0).integers(0, 256, (*frame, 3), dtype=np.uint8)
+        img = np.random.default_rng(0).integers(0, 256, (batch, *frame, 3), dtype=np.uint8)
     else:
-        pos, quat = data.obs[0, 14:17], data.obs[0, 17:]
-    for _ in range(5):
-        pol.act(q, qd, pos, quat, seed=0, steps=steps, image=img)
-    ts = []
+        pos, quat = data.obs[rows, 14:17], data.obs[rows, 17:]
+    for pol in modes.values():
+        for _ in range(5):
+            pol.act(q, qd, pos, quat, seed=0, steps=steps, image=img)
+    ts: dict[str, list[float]] = {m: [] for m in modes}
     for k in range(reps):
-        sync(dev)
-        t0 = time.perf_counter()
-        pol.act(q, qd, pos, quat, seed=k, steps=steps, image=img)
-        sync(dev)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": float(np.median(ts)), "p90_ms": float(np.percentile(ts, 90))}
+        for m, pol in modes.items():
+            sync(dev)
+            t0 = time.perf_counter()
+            pol.act(q, qd, pos, quat, seed=k, steps=steps, image=img)
+            sync(dev)
+            ts[m].append((time.perf_counter() - t0) * 1e3)
+    out = {}
+    for m, t in ts.items():
+        out[m + "median_ms"] = float(np.median(t))
+        out[m + "p90_ms"] = float(np.percentile(t, 90))
+    if len(modes) > 1:
+        a, b = (pol.act(q, qd, pos, quat, seed=7, steps=steps, image=img)
+                for pol in modes.values())
+        out["graph_vs_eager_max_abs"] = float(np.abs(a - b).max())
+    return out
 
 
 def bench_train(cfg: PolicyConfig, dev: str, steps: int, samples: int) -> float:
@@ -94,6 +113,13 @@ def bench_train(cfg: PolicyConfig, dev: str, steps: int, samples: int) -> float:
         train(cfg, data, Path(d) / "t", steps, 10**9, dev, progress=None)
         sync(dev)
         return steps / (time.perf_counter() - t0)
+
+
+def _cell(lat: dict) -> str:
+    c = f"{lat['median_ms']:.2f} ({lat['p90_ms']:.2f})"
+    if "eager_median_ms" in lat:
+        c += f" [eager {lat['eager_median_ms']:.2f}, diff {lat['graph_vs_eager_max_abs']:.1e}]"
+    return c
 
 
 def main() -> None:
@@ -108,6 +134,8 @@ def main() -> None:
                    help="training steps timed for image reprs (default --train-steps)")
     p.add_argument("--flow-steps", default="1,4,10")
     p.add_argument("--reps", type=int, default=50)
+    p.add_argument("--infer-batch", type=int, default=1,
+                   help="observations per inference call (1: the runner; 60: a 60-world eval)")
     p.add_argument("--train-steps", type=int, default=60)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--samples", type=int, default=4096)
@@ -123,7 +151,8 @@ def main() -> None:
             cfg = PolicyConfig(repr=repr, batch=a.batch, **NETS[name],
                                **(img if repr != "state" else {}))
             n_par = sum(x.numel() for x in make_net(cfg).parameters())
-            lat = {s: bench_inference(cfg, a.device, int(s), a.reps, parse_size(a.frame))
+            lat = {s: bench_inference(cfg, a.device, int(s), a.reps, parse_size(a.frame),
+                                      a.infer_batch)
                    for s in a.flow_steps.split(",")}
             n_train = a.image_train_steps if cfg.images and a.image_train_steps else \
                 a.train_steps
@@ -134,15 +163,15 @@ def main() -> None:
     dev = (torch.cuda.get_device_name() if a.device.startswith("cuda")
            else f"{platform.machine()}, {os.cpu_count()} cores")
     print(f"device {a.device} ({dev}), torch {torch.__version__}, "
-          f"threads {torch.get_num_threads()}, chunk 32x8, batch-1 inference, images "
+          f"threads {torch.get_num_threads()}, chunk 32x8, batch-{a.infer_batch} inference, "
+          f"{'CUDA graph (eager) ' if a.device.startswith('cuda') else ''}images "
           f"{a.image_size} (ResNet-18 width {a.vision_width}) from {a.frame} frames")
     steps = a.flow_steps.split(",")
     head = "| repr | net | params | " + " | ".join(f"{s} steps ms (p90)" for s in steps)
     print(head + f" | train steps/s (batch {a.batch}) |")
     print("|" + "---|" * (4 + len(steps)))
     for r in rows:
-        cells = " | ".join(f"{r['latency'][s]['median_ms']:.2f} ({r['latency'][s]['p90_ms']:.2f})"
-                           for s in steps)
+        cells = " | ".join(_cell(r["latency"][s]) for s in steps)
         print(f"| {r['repr']} | {r['net']} | {r['params'] / 1e6:.2f} M | {cells} | "
               f"{r['train_steps_s']:.2f} |")
     out = Path(a.out)

@@ -296,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", default=None, help="refuse a checkpoint of another camera")
     p.add_argument("--image-size", default=None, metavar="WxH",
                    help="refuse a checkpoint of another image size")
+    p.add_argument("--no-cuda-graphs", action="store_true",
+                   help="on a CUDA device, run the flow's steps eagerly instead of replaying "
+                   "them as a captured graph")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: a batch of one gains nothing from more, "
                    "and they would compete with a twin on the same machine)")
@@ -318,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
 
             size = parse_size(args.image_size)
         policy = Policy.from_checkpoint(args.checkpoint, args.device, ema=not args.raw,
-                                        repr=args.repr, camera=args.camera, image_size=size)
+                                        repr=args.repr, camera=args.camera, image_size=size,
+                                        cuda_graphs=not args.no_cuda_graphs)
     except (ValueError, OSError, CheckpointMismatch) as e:
         print(f"realissim-policy: {e}", file=sys.stderr)
         return 2

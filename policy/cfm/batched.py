@@ -73,9 +73,11 @@ class CFMBatchPolicy:
 def load_checkpoint_policy(path: str | Path, device: str = "cpu", scene_hash: str | None = None,
                            body_names: Sequence[str] | None = None, period_s: float = 0.5,
                            tick_dt: float = 1.0 / 60.0, steps: int | None = None,
-                           ema: bool = True) -> CFMBatchPolicy:
-    """A checkpoint as a batched policy; refuses one of another scene or of an unknown body."""
-    pol = Policy.from_checkpoint(path, device, ema=ema, scene_hash=scene_hash)
+                           ema: bool = True, cuda_graphs: bool = True) -> CFMBatchPolicy:
+    """A checkpoint as a batched policy; refuses one of another scene or of an unknown body.
+    ``cuda_graphs``: on a CUDA device, replay the flow as a captured graph."""
+    pol = Policy.from_checkpoint(path, device, ema=ema, scene_hash=scene_hash,
+                                 cuda_graphs=cuda_graphs)
     body = 0
     if not pol.cfg.images:
         names = list(body_names) if body_names is not None else [pol.cfg.body]

@@ -13,6 +13,7 @@ from .checkpoint import load_checkpoint
 from .config import PolicyConfig
 from .dataset import lowdim_observation, observation
 from .flow import sample
+from .graphed import GraphedSampler
 from .images import resize
 from .net import TemporalUNet
 from .normalize import Normalizer
@@ -40,10 +41,13 @@ class Policy:
 
     def __init__(self, cfg: PolicyConfig, net: torch.nn.Module, obs_norm: Normalizer,
                  act_norm: Normalizer, device: str = "cpu", scene_hash: str = "",
-                 step: int | None = None):
+                 step: int | None = None, cuda_graphs: bool = True):
         self.cfg = cfg
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
+        # on the GPU the Euler loop is launch-bound: replay it as a captured graph
+        self._graphed = (GraphedSampler(self.net)
+                         if cuda_graphs and self.device.type == "cuda" else None)
         self.obs_norm, self.act_norm = obs_norm, act_norm
         self.scene_hash = scene_hash
         self.step = step  # the training step of the checkpoint (None: not from one)
@@ -52,9 +56,10 @@ class Policy:
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", ema: bool = True,
                         repr: str | None = None, scene_hash: str | None = None,
                         camera: str | None = None,
-                        image_size: tuple[int, int] | None = None) -> Policy:
+                        image_size: tuple[int, int] | None = None,
+                        cuda_graphs: bool = True) -> Policy:
         """Load the EMA (or raw) weights; refuses a checkpoint of another repr, scene, camera
-        or image size (those given)."""
+        or image size (those given). ``cuda_graphs``: replay the flow as a CUDA graph there."""
         blob = load_checkpoint(path, repr=repr, scene_hash=scene_hash, camera=camera,
                                image_size=image_size)
         cfg = blob["config"]
@@ -62,7 +67,7 @@ class Policy:
         net.load_state_dict(blob["ema"]["model"] if ema else blob["model"])
         norm = blob["normalizer"]
         return cls(cfg, net, Normalizer.from_dict(norm["obs"]), Normalizer.from_dict(norm["act"]),
-                   device, blob["scene_hash"], int(blob["step"]))
+                   device, blob["scene_hash"], int(blob["step"]), cuda_graphs)
 
     def sample(self, q: np.ndarray, q_des: np.ndarray, pos: np.ndarray | None = None,
                quat: np.ndarray | None = None, seed: int | None = None,
@@ -100,9 +105,19 @@ class Policy:
         with torch.no_grad():
             cond = self.net.condition(o, img)
         shape = (self.cfg.chunk, self.cfg.action_dim)
-        x0 = None if noise is None else torch.as_tensor(
-            np.asarray(noise, np.float32).reshape(-1, *shape))
-        z = sample(self.net, cond, shape, steps or self.cfg.flow_steps, g, x0)
+        steps = steps or self.cfg.flow_steps
+        if noise is not None:
+            x0 = torch.as_tensor(np.asarray(noise, np.float32).reshape(-1, *shape)).to(
+                self.device)
+        elif self._graphed is not None:  # the same draws as flow.sample's
+            x0 = torch.randn((len(cond), *shape), generator=g, device=self.device,
+                             dtype=cond.dtype)
+        else:
+            x0 = None
+        if self._graphed is not None:
+            z = self._graphed(cond, x0, steps)
+        else:
+            z = sample(self.net, cond, shape, steps, g, x0)
         a = self.act_norm.decode(z.double().cpu().numpy())
         a[..., :DOF] += np.asarray(q_des, np.float64).reshape(-1, 1, DOF)
         return a.reshape(*lead, self.cfg.chunk, self.cfg.action_dim)
