@@ -64,8 +64,9 @@ class Bench:
         self.args = args
         self.scene = load_scene("pusht")
         self.starts = load_starts("pusht")
-        self.models = {"mujoco": build(self.scene)}
-        if args.device.startswith("cuda"):
+        engines = args.engines.split(",")
+        self.models = {"mujoco": build(self.scene)} if "mujoco" in engines else {}
+        if args.device.startswith("cuda") and "mujoco-warp" in engines:
             self.models["mujoco-warp"] = build(self.scene, "mujoco-warp", args.device)
         self.doc = {"host": platform.node(), "cpus": os.cpu_count(), "device": args.device,
                     "checkpoints": [p.name for p in CKPTS], "parts": {}}
@@ -254,6 +255,8 @@ def main() -> int:
     p.add_argument("--cpu-max-worlds", type=int, default=1024)
     p.add_argument("--wrist-worlds", default="20,256,1024")
     p.add_argument("--cpu-max-wrist", type=int, default=256)
+    p.add_argument("--engines", default="mujoco-warp,mujoco",
+                   help="which engines run (mujoco-warp needs a CUDA --device)")
     p.add_argument("--no-cuda-graphs", action="store_true",
                    help="sample the policy's flow eagerly (the baseline of its CUDA graphs)")
     p.add_argument("--out", default="bench/out/eval.json")

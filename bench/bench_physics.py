@@ -44,14 +44,15 @@ def push_targets(scene, ticks: int) -> np.ndarray:
     """Joint targets (ticks, NVAR, 7): lower the pusher before the stem, then sweep +y."""
     try:
         from realissim.policy.kinematics import PandaKinematics
-    except ImportError:
+
+        kin = PandaKinematics.from_scene(scene)
+    except ImportError:  # no Pinocchio, or no example-robot-data for its Panda
         with np.load(TARGETS_FILE) as f:
             if str(f["scene_hash"]) != scene.hash or len(f["q"]) < ticks:
                 raise RuntimeError(f"{TARGETS_FILE} is for another scene or fewer ticks; "
                                    "compute them where Pinocchio is installed") from None
             return f["q"][:ticks].copy()
 
-    kin = PandaKinematics.from_scene(scene)
     rate = scene.physics.rate
     out = np.zeros((ticks, NVAR, 7))
     for v, x in enumerate(np.linspace(0.53, 0.59, NVAR)):
@@ -67,6 +68,11 @@ def push_targets(scene, ticks: int) -> np.ndarray:
             q, _ = kin.solve(p, q)
             out[i, v] = q
     return out
+
+
+def write_targets(scene, ticks: int = 400) -> None:
+    """Precompute the targets for machines without Pinocchio (``--write-targets``)."""
+    np.savez_compressed(TARGETS_FILE, q=push_targets(scene, ticks), scene_hash=scene.hash)
 
 
 def _stats(ms: list[float]) -> dict:
@@ -251,7 +257,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--scene", default="pusht.yaml")
     ap.add_argument("--no-rollout", action="store_true", help="skip the MuJoCo CPU baseline")
     ap.add_argument("--out", default=None, help="JSON path (default bench/out/physics-<dev>.json)")
+    ap.add_argument("--write-targets", action="store_true",
+                    help=f"only precompute the push targets into {TARGETS_FILE.name} (for a "
+                    "machine without Pinocchio) and exit")
     a = ap.parse_args(argv)
+    if a.write_targets:
+        from realissim.twind.scene import load_scene
+
+        write_targets(load_scene(a.scene))
+        print(f"wrote {TARGETS_FILE}")
+        return 0
     try:
         worlds = [int(w) for w in a.worlds.split(",") if w.strip()]
     except ValueError:

@@ -21,5 +21,5 @@ for r in ${ROWS:-sync1 pipe1 sync3 pipe3 pipe1 sync1}; do
   i=$((i + 1)); echo "== $i $r"; lat "$i-$r" 240 "$s" "${args[$r]}"
 done
 [ -z "$SHORT" ] && lat 500-pipe1 500 20 "${args[pipe1]}"
-timeout 240 python bench/profile_tick.py --device cuda --worlds 20,4096 --ticks 20 \
+[ -z "$NOPROFILE" ] && timeout 240 python bench/profile_tick.py --device cuda --worlds 20,4096 --ticks 20 \
   --out "$OUT/profile.json" 2>&1 | f | cut -c1-400

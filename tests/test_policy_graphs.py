@@ -41,14 +41,16 @@ def test_graph_replay_matches_the_eager_loop_for_every_batch():
     graphed = GraphedSampler(net)
     g = torch.Generator(device="cuda").manual_seed(3)
     shape = (cfg.chunk, cfg.action_dim)
-    for n in (1, 3, 5, 60, 3):
+    for n in (1, 3, 5, 60, 3, 1):
         cond = torch.randn((n, cfg.obs_dim), generator=g, device="cuda")
         x0 = torch.randn((n, *shape), generator=g, device="cuda")
         want = sample(net, cond, shape, 4, x0=x0)
+        junk = [torch.randn(1 << 16, device="cuda") for _ in range(8)]  # reuse freed memory
         got = graphed(cond, x0, 4)
+        del junk
         assert got.shape == (n, *shape)
         assert torch.allclose(got, want, atol=1e-4, rtol=1e-4), (n, (got - want).abs().max())
-    # 3 and 5 share no graph; the second 3 replayed the first one's
+    # 3 and 5 share no graph; the second 3 and 1 replayed the first ones'
     assert sorted(k[0] for k in graphed.captured) == [1, 4, 8, 64]
 
 

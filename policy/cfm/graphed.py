@@ -31,11 +31,13 @@ class _Graph:
         self.x0 = torch.zeros((rows, *shape), device=device, dtype=dtype)
         self.cond = torch.zeros((rows, cond_dim), device=device, dtype=dtype)
         dt = 1.0 / steps
-        ts = [torch.full((rows,), k * dt, device=device, dtype=dtype) for k in range(steps)]
+        # held by the graph's owner: the graph reads these addresses on every replay, and
+        # memory freed after capture would be reused by other tensors
+        self.ts = [torch.full((rows,), k * dt, device=device, dtype=dtype) for k in range(steps)]
 
         def loop() -> torch.Tensor:
             x = self.x0
-            for t in ts:
+            for t in self.ts:
                 x = x + dt * net(x, t, self.cond)
             return x
 
