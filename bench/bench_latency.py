@@ -9,6 +9,12 @@
   that frame's arrival at the bench's client (the same machine as the twin): the rest of
   capture → state is the camera's (here the lab's render and publish). (Before the
   eleventh session both used the newest frame at the client instead of the acting one.)
+  A frame acts on every tick while it is the camera's freshest, so at 240 Hz with 60 fps
+  cameras these two include up to a frame interval of the frame's acting life: they
+  say how old the visual information in a state is.
+* capture → first corrected state: per frame, the first tick it acts in (its camera's
+  ``frame_stamp`` changes to it): how soon a capture moves the twin, the latency the
+  < 10 ms target is about. Beside it the twin's share, arrival → first state.
 * twin tick → follower: ``robot/q`` stamped at publish, received by the follower
   (``--fake`` backend, ``robot/measured`` at 1 kHz), whose measured message names the
   newest twin seq it had taken: measured stamp − robot/q stamp of that seq (the
@@ -99,6 +105,10 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
     acting: dict[int, tuple[str, float]] = {}  # tick seq -> its newest acting frame
     state_at: dict[int, float] = {}  # tick seq -> its state's arrival here
     arrival_to_state: list[float] = []
+    first_to_state: list[float] = []  # capture -> the first state a frame acts in
+    arrival_to_first: list[float] = []
+    firsts: dict[int, list[tuple[str, float]]] = {}  # tick seq -> frames first acting in it
+    last_acting: dict[str, float] = {}  # camera -> the stamp of its frame acting last tick
     phases: dict[str, list[float]] = {}  # ms per tick phase, every tick
     phases_over: dict[str, list[float]] = {}  # the same for the ticks that overran
     period_ms = 1e3 / (rate or base.physics.rate)
@@ -130,6 +140,10 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
             for c in m.cameras.values():
                 if c.get("used"):
                     ages.append(c["age_ms"])
+            new = [(cam, st) for st, cam in used if last_acting.get(cam) != st]
+            last_acting.update({cam: st for st, cam in used})
+            if new:
+                firsts[m.seq] = new
             if used:
                 stamp, cam = max(used)
                 acting[m.seq] = (cam, stamp)
@@ -154,6 +168,10 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
         # the twin's share: from that frame's arrival here (the twin's machine)
         if (cam, stamp) in arrived:
             arrival_to_state.append((now - arrived[(cam, stamp)]) * 1e3)
+        for cam, stamp in firsts.pop(seq, ()):
+            first_to_state.append((now - stamp) * 1e3)
+            if (cam, stamp) in arrived:
+                arrival_to_first.append((now - arrived[(cam, stamp)]) * 1e3)
 
     def on_meas(smp):
         m = RobotMeasured.decode(smp.payload.to_bytes())
@@ -176,7 +194,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
                                   stdout=log, stderr=subprocess.STDOUT, env=env))
     time.sleep(5.0 if device == "cpu" else 25.0)  # start-up (CUDA: kernel builds, capture)
     with lock:
-        for a in (ages, cam_to_state, arrival_to_state, q_to_follower, ticks, overruns):
+        for a in (ages, cam_to_state, arrival_to_state, first_to_state, arrival_to_first,
+                  q_to_follower, ticks, overruns):
             a.clear()
         phases.clear()
         phases_over.clear()
@@ -190,6 +209,8 @@ def run(shm: bool, seconds: float, size: tuple[int, int], correction: bool = Tru
                "frame_age_at_correction_ms": _stats(ages),
                "capture_to_state_at_client_ms": _stats(cam_to_state),
                "frame_arrival_to_state_at_client_ms": _stats(arrival_to_state),
+               "capture_to_first_state_at_client_ms": _stats(first_to_state),
+               "frame_arrival_to_first_state_at_client_ms": _stats(arrival_to_first),
                "twin_tick_to_follower_ms": _stats(q_to_follower),
                "phases_ms": {k: _stats(v) for k, v in phases.items()},
                "phases_ms_overran": {k: _stats(v) for k, v in phases_over.items()}}
@@ -238,6 +259,11 @@ def main() -> None:
         a2s = r["frame_arrival_to_state_at_client_ms"]
         print(f"  frame arrival -> state (the twin's share): {a2s.get('p50', float('nan')):.2f} / "
               f"{a2s.get('p99', float('nan')):.2f} ms")
+        c2f, a2f = (r[k] for k in ("capture_to_first_state_at_client_ms",
+                                   "frame_arrival_to_first_state_at_client_ms"))
+        print(f"  capture -> first state it acts in: {c2f.get('p50', float('nan')):.2f} / "
+              f"{c2f.get('p99', float('nan')):.2f} ms; from arrival (the twin's share) "
+              f"{a2f.get('p50', float('nan')):.2f} / {a2f.get('p99', float('nan')):.2f} ms")
         for name, ph in (("every tick", r["phases_ms"]), ("overran", r["phases_ms_overran"])):
             if ph:
                 print(f"  phases p50/p99 ms, {name}: " + ", ".join(

@@ -4,7 +4,7 @@
 # 60 (a 60-world eval), training steps/s; the same on the machine's CPU cores as the baseline.
 nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
-timeout 120 python -m pytest -q -p no:cacheprovider tests/test_policy_graphs.py 2>&1 | tail -3
+timeout 120 python -m pytest -q -p no:cacheprovider --noconftest tests/test_policy_graphs.py 2>&1 | tail -3
 timeout 200 python bench/bench_policy.py --device cuda --reprs state,wrist --reps 50 \
   --out "$OUT/policy-cuda.json" 2>&1 | tail -6
 timeout 120 python bench/bench_policy.py --device cuda --reprs state,wrist --reps 30 \
