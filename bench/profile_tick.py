@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 def _sync(device: str) -> None:
     import warp as wp
 
+    wp.init()  # a no-op once done; the C engine's run never started warp
     wp.synchronize_device(device)
     try:
         import torch
@@ -119,17 +120,18 @@ def kernels(scene, n: int, targets: np.ndarray, device: str, ticks: int, top: in
             "top_by_count": counts.most_common(top) if not timed else None}
 
 
-def eval_phases(scene, n: int, device: str, sim_s: float) -> dict:
-    """The eval loop's phases (synced timers) and its untimed wall for the same batch."""
+def eval_phases(scene, n: int, device: str, sim_s: float, backend: str = "mujoco-warp") -> dict:
+    """The eval loop's phases (synced timers) and its untimed wall for the same batch
+    (``backend`` mujoco: the C engine, whose host phases are the GPU loop's too)."""
     from realissim.policy.cfm import load_checkpoint_policy
     from realissim.twind import evaluate as ev
     from realissim.twind import trajectory
     from realissim.twind.core import build
     from realissim.twind.eval_cli import load_starts
-    from realissim.twind.physics import warp_backend
+    from realissim.twind.physics import mujoco_backend, warp_backend
 
-    backend = "mujoco-warp"
     model = build(scene, backend, device)
+    physics = warp_backend.WarpPhysics if backend == "mujoco-warp" else mujoco_backend.MujocoPhysics
     ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
     pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
                                  scene_hash=scene.hash, body_names=model.body_names,
@@ -145,10 +147,10 @@ def eval_phases(scene, n: int, device: str, sim_s: float) -> dict:
 
     spent: dict[str, float] = collections.defaultdict(float)
     calls: collections.Counter = collections.Counter()
-    patches = [(warp_backend.WarpPhysics, "__init__", "setup (worlds built, graph captured)"),
-               (warp_backend.WarpPhysics, "step", "physics step"),
-               (warp_backend.WarpPhysics, "state", "state read-back"),
-               (warp_backend.WarpPhysics, "get_exact", "exact state read-back"),
+    patches = [(physics, "__init__", "setup (worlds built, graph captured)"),
+               (physics, "step", "physics step"),
+               (physics, "state", "state read-back"),
+               (physics, "get_exact", "exact state read-back"),
                (trajectory.TrajectoryBatch, "at", "trajectory"),
                (trajectory.TrajectoryBatch, "start_many", "trajectory"),
                (type(pol), "act_batch", "policy")]
@@ -179,7 +181,7 @@ def eval_phases(scene, n: int, device: str, sim_s: float) -> dict:
     rest = wall - sum(spent.values())
     phases["rest (the eval loop's own host work)"] = {"ms_per_tick": rest * 1e3 / ticks,
                                                       "calls": None}
-    return {"worlds": n, "ticks": ticks, "untimed_wall_s": untimed,
+    return {"worlds": n, "backend": backend, "ticks": ticks, "untimed_wall_s": untimed,
             "untimed_ms_per_tick": untimed * 1e3 / ticks, "timed_wall_s": wall,
             "world_ticks_per_s": n * ticks / untimed, "phases": phases}
 
@@ -192,6 +194,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--sim-s", type=float, default=3.0)
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--parts", default="123")
+    p.add_argument("--eval-backend", default="mujoco-warp", choices=("mujoco-warp", "mujoco"),
+                   help="part 3's engine (mujoco: the C engine, for the host phases on a CPU)")
     p.add_argument("--out", default="bench/out/profile.json")
     a = p.parse_args(argv)
 
@@ -216,7 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
         row = doc["worlds"][str(n)] = {}
         parts = {"1": (replay, (scene, n, targets, a.device, a.ticks)),
                  "2": (kernels, (scene, n, targets, a.device, a.ticks, a.top)),
-                 "3": (eval_phases, (scene, n, a.device, a.sim_s))}
+                 "3": (eval_phases, (scene, n, a.device, a.sim_s, a.eval_backend))}
         for part, (fn, args) in parts.items():
             if part not in a.parts:
                 continue
