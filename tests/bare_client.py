@@ -198,8 +198,21 @@ def main(endpoint: str, twin: str) -> dict:
         wp[k, 7] = (k + 1) / m
     w.put("cmd/trajectory", {"waypoints": nd(wp), "horizon": 0.5, "state_seq": s["seq"],
                              "id": "bare-1"})
-    for _ in range(int(0.5 * rate) + 30):
-        s = tick()
+    run = [tick() for _ in range(int(0.5 * rate) + 30)]
+    s = run[-1]
+    # it replaces the active one at the start of the next tick, whose target is the q' in
+    # force at arrival (the hold); a tick later q' is one period along the first segment
+    check(run[0]["traj"]["id"] == "bare-1", f"active from the next tick: {run[0]['traj']}")
+    check(np.allclose(run[0]["q_des"], q0, atol=1e-12), "the first tick holds the previous q'")
+    want = q0 + (wp[0, :7] - q0) * (1.0 / rate) / (0.5 / m)
+    check(np.allclose(run[1]["q_des"], want, atol=1e-9),
+          f"q' one period in: {run[1]['q_des']} != {want}")
+    end = int(round(0.5 * rate))  # the last waypoint, H after the start: exactly on a tick
+    check(np.allclose(run[end]["q_des"], target, atol=1e-9) and
+          not np.allclose(run[end - 1]["q_des"], target, atol=1e-6),
+          "the last waypoint is reached H after the tick the trajectory started in")
+    reached = next(i for i, m_ in enumerate(run) if m_["traj"]["done"])
+    report.update(traj_done_after_ticks=reached + 1)
     check(s["traj"]["id"] == "bare-1" and s["traj"]["done"] is True, f"traj {s['traj']}")
     check(np.allclose(s["q_des"], target, atol=1e-9), "q' holds the last waypoint")
     q_err = float(np.abs(np.asarray(s["q"]) - target).max())

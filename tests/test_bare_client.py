@@ -29,6 +29,8 @@ def test_a_client_from_the_readme_alone_paces_resets_and_drives_the_twin():
     assert report["ticks_paced"] == 20 and report["republished_in_300ms"] >= 5
     assert report["reset_pos_err_mm"] < 2.0 and report["reset_yaw_err_deg"] < 0.5
     assert report["traj_q_err_rad"] < 0.02
+    # the last waypoint is reached H = 0.5 s after the tick the trajectory started in
+    assert abs(report["traj_done_after_ticks"] - 31) <= 1
     assert "joint" in report["rejected_reason"] or "waypoints" in report["rejected_reason"]
     assert len(report["cameras"]) == 3 and report["body"]
     print(report)
