@@ -73,3 +73,20 @@ def test_a_cuda_policy_acts_as_its_eager_twin():
     noise = rng.normal(size=(6, cfg.chunk, cfg.action_dim))
     np.testing.assert_allclose(fast.sample(q, q, pos, quat, noise=noise),
                                slow.sample(q, q, pos, quat, noise=noise), atol=1e-4)
+
+
+@needs_cuda
+def test_an_image_policy_replays_its_flow_after_an_eager_encoder():
+    cfg = PolicyConfig(repr="wrist", channels=(32, 64), cond_dim=64, vision_width=16,
+                       image_size=(32, 32))
+    net = _net(cfg)
+    rng = np.random.default_rng(1)
+    norms = (Normalizer.fit(rng.normal(size=(64, 2 * 7))),  # an image policy's low-dim obs
+             Normalizer.fit(rng.normal(size=(64, cfg.action_dim))))
+    fast = Policy(cfg, net, *norms, "cuda")
+    slow = Policy(cfg, net, *norms, "cuda", cuda_graphs=False)
+    q = rng.uniform(-0.5, 0.5, (3, 7))
+    img = rng.integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
+    for seed in (0, 1):
+        np.testing.assert_allclose(fast.act(q, q, seed=seed, steps=4, image=img),
+                                   slow.act(q, q, seed=seed, steps=4, image=img), atol=1e-4)
