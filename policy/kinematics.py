@@ -9,6 +9,7 @@ scripted expert, the dashboard's link poses and scripted pushes in tests.
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from typing import Any
 
@@ -44,8 +45,22 @@ def _robot() -> Any:
 
 
 @lru_cache(maxsize=1)
+def _full_model() -> pin.Model:
+    """example-robot-data's Panda; without that package, the URDF ``REALISSIM_PANDA_URDF``
+    names (the twin's, e.g. its panda_collision.urdf: the same joints and frames)."""
+    try:
+        import example_robot_data  # noqa: F401 - only whether it is there
+    except ImportError:
+        path = os.environ.get("REALISSIM_PANDA_URDF")
+        if not path:
+            raise
+        return pin.buildModelFromUrdf(path)
+    return _robot().model
+
+
+@lru_cache(maxsize=1)
 def _arm_model() -> pin.Model:
-    full = _robot().model
+    full = _full_model()
     lock = [full.getJointId(n) for n in FINGER_JOINTS if full.existJointName(n)]
     return pin.buildReducedModel(full, lock, pin.neutral(full))
 

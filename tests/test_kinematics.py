@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import mujoco
 import numpy as np
 import pytest
@@ -9,7 +14,7 @@ import pytest
 from realissim.policy.kinematics import LINKS, KinematicsError, PandaKinematics, polyline
 from realissim.protocol.limits import Q_MAX, Q_MIN
 from realissim.twind.describe import describe_scene
-from realissim.twind.physics.model import build_model
+from realissim.twind.physics.model import build_model, panda_urdf
 from realissim.twind.scene import load_scene, parse_scene
 
 MOVED_BASE = "base: {pos: [0.1, -0.05, 0.02], yaw_deg: 30}"
@@ -66,3 +71,29 @@ def test_bad_input_is_named():
         kin.solve([np.inf, 0, 0], np.zeros(7))
     with pytest.raises(KinematicsError, match="not a frame"):
         PandaKinematics(tool_link="panda_hnd")
+
+
+_WITHOUT_ERD = """
+import sys, json, importlib.abc
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "example_robot_data":
+            raise ImportError("blocked: " + name)
+sys.meta_path.insert(0, Block())
+from realissim.policy.kinematics import PandaKinematics
+k = PandaKinematics("panda_hand", 0.1)
+print(json.dumps(k.tip([0.1, -0.4, 0.2, -2.0, 0.1, 1.7, 0.6]).tolist()))
+"""
+
+
+def test_without_example_robot_data_the_twins_urdf_gives_the_same_kinematics():
+    env = dict(os.environ, REALISSIM_PANDA_URDF=panda_urdf())
+    out = subprocess.run([sys.executable, "-c", _WITHOUT_ERD], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    want = PandaKinematics("panda_hand", 0.1).tip([0.1, -0.4, 0.2, -2.0, 0.1, 1.7, 0.6])
+    np.testing.assert_allclose(json.loads(out.stdout.strip().splitlines()[-1]), want, atol=1e-12)
+    env.pop("REALISSIM_PANDA_URDF")
+    out = subprocess.run([sys.executable, "-c", _WITHOUT_ERD], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode != 0 and "example_robot_data" in out.stderr
