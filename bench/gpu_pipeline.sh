@@ -10,7 +10,7 @@ s=${SECONDS_EACH:-30}
 lat() {  # name rate seconds twind-args
   timeout $(($3 + 90)) python bench/bench_latency.py --device cuda --rate "$2" --width 480 \
     --height 270 --seconds "$3" --lab-fps 60 --lab-renderer warp --configs shm-corr \
-    --twind-args="$4" --out "$OUT/lat-$1.json" 2>&1 | f | tail -3
+    --twind-args="$4" --out "$OUT/lat-$1.json" 2>&1 | f | tail -5
 }
 declare -A args=([sync1]="--correction-iterations 1" [pipe1]="--correction-iterations 1 --correction-pipelined"
   [sync3]="--correction-iterations 3" [pipe3]="--correction-iterations 3 --correction-pipelined")

@@ -49,13 +49,12 @@ def _full_model() -> pin.Model:
     """example-robot-data's Panda; without that package, the URDF ``REALISSIM_PANDA_URDF``
     names (the twin's, e.g. its panda_collision.urdf: the same joints and frames)."""
     try:
-        import example_robot_data  # noqa: F401 - only whether it is there
+        return _robot().model
     except ImportError:
         path = os.environ.get("REALISSIM_PANDA_URDF")
         if not path:
             raise
         return pin.buildModelFromUrdf(path)
-    return _robot().model
 
 
 @lru_cache(maxsize=1)

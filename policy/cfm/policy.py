@@ -109,15 +109,13 @@ class Policy:
         if noise is not None:
             x0 = torch.as_tensor(np.asarray(noise, np.float32).reshape(-1, *shape)).to(
                 self.device)
-        elif self._graphed is not None:  # the same draws as flow.sample's
+        else:
             x0 = torch.randn((len(cond), *shape), generator=g, device=self.device,
                              dtype=cond.dtype)
-        else:
-            x0 = None
         if self._graphed is not None:
             z = self._graphed(cond, x0, steps)
         else:
-            z = sample(self.net, cond, shape, steps, g, x0)
+            z = sample(self.net, cond, shape, steps, x0=x0)
         a = self.act_norm.decode(z.double().cpu().numpy())
         a[..., :DOF] += np.asarray(q_des, np.float64).reshape(-1, 1, DOF)
         return a.reshape(*lead, self.cfg.chunk, self.cfg.action_dim)
