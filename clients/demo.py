@@ -47,9 +47,12 @@ def _yaw_deg(qa: np.ndarray, qb: np.ndarray) -> float:
 
 
 class _Tracker:
-    """Pairs twin states with lab truth by sim time and keeps the errors."""
+    """Pairs twin states with lab truth and keeps the errors: by sim time in lockstep (one
+    clock), by wall clock in real time, where the twin's and the lab's sim clocks start apart
+    (the error then includes how far the block moved during the twin's latency)."""
 
-    def __init__(self) -> None:
+    def __init__(self, by_wall: bool = False) -> None:
+        self.by_wall = by_wall
         self.truth: list[LabTruth] = []
         self.errors: list[tuple[float, float, float]] = []  # (sim time, mm, deg)
         self.lock = threading.Lock()
@@ -68,16 +71,20 @@ class _Tracker:
             st = State.decode(sample.payload.to_bytes())
         except ProtocolError:
             return
+        t = st.wall_time if self.by_wall else st.sim_time
         with self.lock:
             if not self.truth:
                 return
-            tr = min(self.truth, key=lambda m: abs(m.sim_time - st.sim_time))
-        if abs(tr.sim_time - st.sim_time) > 0.02:
+            tr = min(self.truth, key=lambda m: abs(self._time(m) - t))
+        if abs(self._time(tr) - t) > 0.02:
             return
         dp = np.linalg.norm(st.bodies.pos[0, :2] - tr.bodies.pos[0, :2]) * 1e3
         with self.lock:
             self.errors.append((st.sim_time, float(dp),
                                 _yaw_deg(st.bodies.quat[0], tr.bodies.quat[0])))
+
+    def _time(self, truth: LabTruth) -> float:
+        return truth.stamp if self.by_wall else truth.sim_time
 
 
 def _report_goal(session, keys: Keys, tr: _Tracker) -> None:
@@ -230,7 +237,7 @@ def run_demo(args: argparse.Namespace) -> int:
             except SessionError:
                 pass
         keys = Keys(twin)
-        tr = _Tracker()
+        tr = _Tracker(by_wall=args.device == "cuda")
         subs = [session.declare_subscriber(keys.lab_truth, tr.on_truth),
                 session.declare_subscriber(keys.state, tr.on_state)]
         for name in [n for n in cmds if n != "twind"]:
@@ -238,6 +245,8 @@ def run_demo(args: argparse.Namespace) -> int:
                                            stderr=subprocess.STDOUT, env=env)
             print(f"  started {name}: {' '.join(cmds[name][2:5])} ...", flush=True)
         t_report = time.monotonic() + 5
+        # no pairs at all (no lab truth, or clocks apart): stop on the wall clock all the same
+        t_give_up = time.monotonic() + args.duration + 60.0
         while not stop.is_set():
             time.sleep(0.2)
             # the pusher (expert or policy) may finish before --duration; the rest must live
@@ -256,6 +265,10 @@ def run_demo(args: argparse.Namespace) -> int:
                       f"{np.median(recent[:, 1]):5.1f} mm, {np.median(recent[:, 2]):4.1f} deg "
                       f"(median of the last {len(recent)} ticks)", flush=True)
             if errs and errs[-1][0] >= args.duration:
+                break
+            if not errs and time.monotonic() > t_give_up:
+                print("demo: no twin state could be paired with the lab's truth; see the logs "
+                      f"in {folder}", flush=True)
                 break
         for s in subs:
             s.undeclare()

@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
+
 from realissim.protocol.messages import State
 from realissim.protocol.session import make_config
 
@@ -160,6 +162,35 @@ def test_the_gpu_demo_runs_the_lab_in_real_time_without_opengl():
     r = subprocess.run([sys.executable, "-m", "realissim.clients.demo", "--fps", "0"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--fps must lie in 1..240" in r.stderr
+
+
+def test_the_real_time_demo_pairs_twin_and_lab_by_wall_clock():
+    """In real time the twin's and the lab's sim clocks start apart (each counts from its own
+    start): the GPU demo pairs a state with the truth of the same wall time, where pairing by
+    sim time (the lockstep demo's one clock) finds nothing and the demo never reported."""
+    from realissim.clients.demo import _Tracker
+    from realissim.protocol.messages import BodyState, LabTruth, State
+
+    class Sample:
+        def __init__(self, msg):
+            self.payload = type("P", (), {"to_bytes": staticmethod(msg.encode)})
+
+    def bodies(x):
+        return BodyState(["tblock"], np.array([[x, 0.0, 0.02]]), np.array([[1.0, 0, 0, 0]]),
+                         np.zeros((1, 3)), np.zeros((1, 3)))
+
+    truth = LabTruth(0, 1000.0, 7.0, np.zeros(7), bodies(0.500))
+    state = State(3, 2.0, 1000.005, "online", np.zeros(7), np.zeros(7), np.zeros(7),
+                  bodies(0.503), np.zeros(3), "", 0, 0.0, False)
+    for by_wall, n in ((True, 1), (False, 0)):
+        tr = _Tracker(by_wall=by_wall)
+        tr.on_truth(Sample(truth))
+        tr.on_state(Sample(state))
+        assert len(tr.errors) == n
+    tr = _Tracker(by_wall=True)
+    tr.on_truth(Sample(truth))
+    tr.on_state(Sample(state))
+    assert tr.errors[0][0] == 2.0 and abs(tr.errors[0][1] - 3.0) < 1e-6
 
 
 ENTRY_POINTS = {  # console script -> the module whose main() it runs (pyproject.toml)

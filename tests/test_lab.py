@@ -440,6 +440,42 @@ def test_lab_process_real_time(router):
     assert out.count("rejected: ") <= 6 + 20, "every rejection was logged: the log floods"
 
 
+def test_real_time_lab_starts_its_clock_once_the_cameras_render(router):
+    """A renderer that takes seconds to build (warp's modules and BVH on a fresh GPU machine)
+    must not run the world meanwhile: no robot state before the cameras can render, then an
+    unbroken ~1 kHz stream and no clock slip (the follower stops on a lab state 0.5 s old)."""
+    from realissim.clients.lab.node import LabNode
+
+    session, _ = router
+    node = LabNode(session, small(), twin="labslow")
+    opened: list[float] = []
+    real_open = node.cameras.open
+
+    def slow_open():
+        time.sleep(1.5)
+        real_open()
+        opened.append(time.time())
+
+    node.cameras.open = slow_open
+    stamps: list[float] = []
+    sub = session.declare_subscriber(node.keys.lab_robot_state,
+                                     lambda s: stamps.append(time.time()))
+    stop = threading.Event()
+    t = threading.Thread(target=node.run, args=(stop, 3.0))
+    t0 = time.time()
+    t.start()
+    t.join(30)
+    sub.undeclare()
+    node.close()
+    assert not t.is_alive() and node.failure is None
+    assert opened and stamps
+    assert stamps[0] >= opened[0] - 0.05, "the world ran before its cameras could render"
+    assert np.diff(stamps).max() < 0.25
+    assert node.stats.slips == 0
+    # the world's clock counted from the cameras being ready, not from the start
+    assert node.world.time < 3.0 - (opened[0] - t0) + 0.3
+
+
 def make_state(seq: int, t: float) -> State:
     z = np.zeros(7)
     bodies = BodyState(["tblock"], np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)),

@@ -275,9 +275,16 @@ class LabNode:
         mailbox: list[_Snapshot | None] = [None]
         cond = threading.Condition()
         done = threading.Event()  # either thread ending ends both
-        render_thread = threading.Thread(target=self._render_loop, args=(done, mailbox, cond),
+        ready = threading.Event()
+        render_thread = threading.Thread(target=self._render_loop,
+                                         args=(done, mailbox, cond, ready),
                                          name="lab-render", daemon=True)
         render_thread.start()
+        # The world's clock starts once the cameras can render: building a renderer (warp's
+        # module load, the scene's BVH) holds the GIL for seconds, and a clock running meanwhile
+        # would stall the robot's state stream (the follower stops on a stale lab) and then slip.
+        while not (ready.wait(0.1) or stop.is_set() or done.is_set()):
+            pass
         t0, n0 = time.perf_counter(), w.nstep
         next_frame = 0.0  # sim time of the next capture
         next_truth = next_state = w.nstep
@@ -321,12 +328,13 @@ class LabNode:
         if self.failure is not None:
             raise RuntimeError("lab camera thread failed") from self.failure
 
-    def _render_loop(self, stop: threading.Event, mailbox: list, cond: threading.Condition
-                     ) -> None:
+    def _render_loop(self, stop: threading.Event, mailbox: list, cond: threading.Condition,
+                     ready: threading.Event) -> None:
         cams = self.cameras
         lat = self.cfg.gap.frame_latency
         try:
             cams.open()
+            ready.set()
             cams.publish_info()
             next_info = time.monotonic() + self.cfg.publish.info_period
             while not stop.is_set():
