@@ -33,7 +33,7 @@ import numpy as np
 
 from realissim.protocol.cli import add_common, entry
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import LabTruth, ProtocolError, State
+from realissim.protocol.messages import Event, LabTruth, ProtocolError, State
 from realissim.protocol.poses import yaw_from_quat
 from realissim.protocol.session import DEFAULT_PORT, SessionError, open_session
 
@@ -85,6 +85,29 @@ class _Tracker:
 
     def _time(self, truth: LabTruth) -> float:
         return truth.stamp if self.by_wall else truth.sim_time
+
+
+def _on_event(sample, engaged: threading.Event) -> None:
+    """Set ``engaged`` once the follower reports that it follows the twin."""
+    try:
+        ev = Event.decode(sample.payload.to_bytes())
+    except ProtocolError:
+        return
+    if ev.kind == "follower" and ev.detail.get("status") == "following":
+        engaged.set()
+
+
+def _await_follower(engaged: threading.Event, procs: dict, stop: threading.Event,
+                    timeout: float = 120.0) -> bool:
+    """Wait until the follower follows before anything moves the twin's robot: a twin that
+    moved first leaves the robot too far from it, and the follower refuses to start (in real
+    time the lab's cameras take seconds to come up, and the twin does not wait for them)."""
+    t_end = time.monotonic() + timeout
+    while not (engaged.wait(0.2) or stop.is_set()):
+        f = procs.get("follower")
+        if time.monotonic() > t_end or (f is not None and f.poll() is not None):
+            return False
+    return engaged.is_set()
 
 
 def _report_goal(session, keys: Keys, tr: _Tracker) -> None:
@@ -240,7 +263,16 @@ def run_demo(args: argparse.Namespace) -> int:
         tr = _Tracker(by_wall=args.device == "cuda")
         subs = [session.declare_subscriber(keys.lab_truth, tr.on_truth),
                 session.declare_subscriber(keys.state, tr.on_state)]
+        engaged = threading.Event()
+        subs.append(session.declare_subscriber(keys.events, lambda s: _on_event(s, engaged)))
+        pushers = [n for n in cmds if n in ("expert", "policy")]
         for name in [n for n in cmds if n != "twind"]:
+            if name in pushers and not _await_follower(engaged, procs, stop):
+                if stop.is_set():
+                    return 0
+                print("demo: the follower never followed the twin; see "
+                      f"{folder / 'follower.log'}", flush=True)
+                return 1
             procs[name] = subprocess.Popen(cmds[name], stdout=logs[name],
                                            stderr=subprocess.STDOUT, env=env)
             print(f"  started {name}: {' '.join(cmds[name][2:5])} ...", flush=True)

@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -90,6 +91,15 @@ def test_demo_runs_the_whole_loop_and_stops_cleanly():
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "ticks compared; median error" in r.stdout and "demo: stopped" in r.stdout
     assert "exited" not in r.stdout, r.stdout  # no process died on the way
+    # the expert starts only once the follower follows: a twin moved first leaves the robot
+    # too far from it, and the follower refuses to start (as it did on the GPU machine)
+    folder = re.search(r"logs in (\S+);", r.stdout).group(1)
+    follower = (Path(folder) / "follower.log").read_text()
+    twind = (Path(folder) / "twind.log").read_text()
+    t_follow = re.search(r"^(\S+ \S+) .*waiting -> following", follower, re.M).group(1)
+    t_expert = re.search(r"^(\S+ \S+) .*presence: \[teleop/\S+\] \S+ joined", twind,
+                         re.M).group(1)
+    assert t_expert >= t_follow, (t_expert, t_follow)
 
 
 def test_demo_with_a_policy_drives_the_lab_through_the_twin_and_reports_the_goal(tmp_path):
