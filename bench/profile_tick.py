@@ -181,9 +181,46 @@ def eval_phases(scene, n: int, device: str, sim_s: float, backend: str = "mujoco
     rest = wall - sum(spent.values())
     phases["rest (the eval loop's own host work)"] = {"ms_per_tick": rest * 1e3 / ticks,
                                                       "calls": None}
-    return {"worlds": n, "backend": backend, "ticks": ticks, "untimed_wall_s": untimed,
-            "untimed_ms_per_tick": untimed * 1e3 / ticks, "timed_wall_s": wall,
-            "world_ticks_per_s": n * ticks / untimed, "phases": phases}
+    out = {"worlds": n, "backend": backend, "ticks": ticks, "untimed_wall_s": untimed,
+           "untimed_ms_per_tick": untimed * 1e3 / ticks, "timed_wall_s": wall,
+           "world_ticks_per_s": n * ticks / untimed, "phases": phases}
+    if backend == "mujoco-warp" and device.startswith("cuda"):
+        out["physics_gpu"] = physics_gpu_time(model, pol, eps, n, cfg, physics)
+    return out
+
+
+def physics_gpu_time(model, pol, eps, n: int, cfg, physics) -> dict:
+    """The device time of each physics step inside the eval loop, between CUDA events on the
+    stream (no host sync added): against the replay's step it says whether the loop's physics
+    phase is heavier work or host-side waiting."""
+    import warp as wp
+
+    from realissim.twind import evaluate as ev
+
+    pairs: list[tuple] = []
+    orig = physics.step
+
+    def step(self, *a, **k):
+        stream = wp.get_stream(self.device)
+        e0, e1 = wp.Event(self.device, enable_timing=True), wp.Event(self.device,
+                                                                      enable_timing=True)
+        stream.record_event(e0)
+        orig(self, *a, **k)
+        stream.record_event(e1)
+        pairs.append((e0, e1))
+
+    physics.step = step
+    try:
+        t0 = time.perf_counter()
+        ev.evaluate_sweep(model, [pol], eps, n, cfg)
+        wall = time.perf_counter() - t0
+    finally:
+        physics.step = orig
+    wp.synchronize()
+    ms = np.array([wp.get_event_elapsed_time(a, b) for a, b in pairs])
+    return {"steps": len(ms), "gpu_ms_per_step_p50": float(np.median(ms)),
+            "gpu_ms_per_step_mean": float(ms.mean()), "gpu_ms_per_step_p95":
+            float(np.percentile(ms, 95)), "wall_ms_per_step": wall * 1e3 / max(1, len(ms))}
 
 
 def main(argv: list[str] | None = None) -> dict:
