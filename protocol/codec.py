@@ -34,7 +34,12 @@ def _hook(d: dict) -> Any:
             dtype = np.dtype(d["dtype"])
             if d["dtype"] not in _DTYPES:
                 raise DecodeError(f"array dtype {d['dtype']!r} not supported")
-            shape = tuple(int(s) for s in d["shape"])
+            if not isinstance(d["shape"], list | tuple) or not all(
+                    isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                    for s in d["shape"]):
+                raise DecodeError(f"array shape must be a list of integers >= 0, "
+                                  f"got {d['shape']!r}")
+            shape = tuple(d["shape"])
             data = d["data"]
             if not isinstance(data, bytes | bytearray | memoryview):
                 raise DecodeError("array data must be bytes")

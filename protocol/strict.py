@@ -58,6 +58,13 @@ def to_array(v: Any, name: str, shape: Sequence[int], error: type[Exception] = S
     """``v`` as float64 of ``shape`` (-1: any length on that axis), or ``error`` naming ``name``."""
     if isinstance(v, _NOT_ARRAYS):
         raise error(f"{name}: is not a numeric array, got {show(v)}")
+    if isinstance(v, np.ndarray):
+        if v.dtype.kind not in "fiu":  # numpy would read True as 1.0 and "2" as 2.0
+            raise error(f"{name}: is not a numeric array (dtype {v.dtype})")
+    elif isinstance(v, list | tuple):
+        bad = _non_number(v)
+        if bad is not None:
+            raise error(f"{name}: is not a numeric array (holds {show(bad)})")
     try:
         a = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as e:
@@ -79,6 +86,18 @@ def to_array(v: Any, name: str, shape: Sequence[int], error: type[Exception] = S
     if lo is not None and np.any(a < lo):
         raise error(f"{name}: values must be >= {lo}")
     return a
+
+
+def _non_number(v: list | tuple) -> Any:
+    """The first item of nested lists that is not an int or float (bools are not), or None."""
+    stack = [v]
+    while stack:
+        for x in stack.pop():
+            if isinstance(x, list | tuple):
+                stack.append(x)
+            elif not is_number(x):
+                return x
+    return None
 
 
 class Fields:

@@ -10,7 +10,7 @@ import pytest
 
 from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol import request
-from realissim.protocol.codec import encode
+from realissim.protocol.codec import decode, encode
 from realissim.protocol.keys import SCHEMA_VERSION, Keys
 from realissim.protocol.limits import Q_MAX
 from realissim.protocol.messages import (
@@ -410,4 +410,37 @@ def test_twin_views_of_real_cameras_follow_their_calibration():
         seen.close()
         events.close()
         client.close()
+        session.close()
+
+
+def test_a_control_request_not_taken_in_time_is_withdrawn(monkeypatch):
+    """A ctl/reset the tick thread does not take within the control timeout is answered
+    'not applied', and it is not applied later either (the answer stays true)."""
+    from realissim.protocol.messages import BodyPose, ResetRequest
+    from realissim.twind import server as srv_mod
+
+    monkeypatch.setattr(srv_mod, "CONTROL_TIMEOUT_S", 0.05)
+    twin = Twin(SCENE)
+    keys = Keys("withdrawn")
+    session = open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"])
+    answers = []
+
+    class Query:  # what _apply_in_tick reads of a zenoh.Query
+        key_expr = keys.ctl_reset
+        payload = type("P", (), {"to_bytes": staticmethod(ResetRequest(
+            {"tblock": BodyPose(np.array([0.62, 0.05, 0.0]), np.array([1.0, 0, 0, 0]))}
+        ).encode)})
+
+        def reply(self, key, payload):
+            answers.append(decode(payload))
+
+    try:
+        with TwinServer(twin, session, keys, 60.0) as srv:
+            before = twin.pose()["body_pos"].copy()
+            srv._on_reset(Query())  # no tick runs: the request times out
+            assert answers and answers[0]["ok"] is False
+            assert "not applied" in answers[0]["reason"]
+            srv.tick_once()  # the tick thread now drains the inbox: the job must not run
+            assert np.abs(twin.pose()["body_pos"][:, :2] - before[:, :2]).max() < 1e-6
+    finally:
         session.close()

@@ -277,3 +277,27 @@ def test_strict_reader_paths_unknown_fields_and_error_type():
         q.array("q", 3)
     with pytest.raises(MyError, match="missing field 'z'"):
         q.get("z")
+
+
+@pytest.mark.parametrize("q", [
+    ["0", -0.5, 0.0, "-2", 0.0, 2.0, 0.7],          # numbers as strings
+    [True, False, 0.0, -2.0, 0.0, 2.0, 0.7],         # booleans are not numbers
+    np.array([1, 0, 0, 1, 0, 1, 1], bool),           # nor is a boolean array
+    [[0.0], 0.0, 0.0, -2.0, 0.0, 2.0, 0.7],          # ragged
+])
+def test_arrays_hold_numbers_only(q):
+    """Inside arrays too, numbers are never booleans or strings (numpy would read them)."""
+    with pytest.raises(ProtocolError, match="field 'q': is not a numeric array"):
+        RobotQ.from_wire({"v": SCHEMA_VERSION, "seq": 1, "stamp": 1.0, "q": q})
+    ok = RobotQ.from_wire({"v": SCHEMA_VERSION, "seq": 1, "stamp": 1.0,
+                           "q": np.array([0, 0, 0, -2, 0, 2, 1], np.int64)})
+    assert ok.q.dtype == np.float64 and ok.q[3] == -2.0
+
+
+@pytest.mark.parametrize("shape", [[7.0], [True], [-7], 7])
+def test_an_array_shape_must_be_a_list_of_integers(shape):
+    import msgpack
+
+    raw = msgpack.packb({"__nd__": True, "dtype": "<f8", "shape": shape, "data": b"\0" * 56})
+    with pytest.raises(DecodeError, match="array shape must be a list of integers"):
+        decode(raw)

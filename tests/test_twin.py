@@ -146,3 +146,59 @@ def test_the_correction_sees_the_arm_where_the_follower_measured_it():
                                           twin_seq=0))
     twin_off.tick()
     assert not np.allclose(seen_off.worlds[-1].q, q_real, atol=1e-3)
+
+
+def _bp(pos, quat=(1.0, 0, 0, 0)):
+    from realissim.protocol.messages import BodyPose
+
+    return BodyPose(np.asarray(pos, float), np.asarray(quat, float))
+
+
+def test_a_refused_reset_moves_nothing(twin, tmp_path):
+    """A reset to a saved start with a pose off the table is refused before anything moves:
+    the twin stays where it was, not at the start state."""
+    twin.tick({})
+    saved = tmp_path / "starts.npz"
+    twin.save(saved)
+    twin.load(saved)
+    twin.apply_reset(ResetRequest({"tblock": _bp([0.60, -0.10, 0.0])}))
+    before = twin.pose()
+    with pytest.raises(CommandError, match="outside the scene"):
+        twin.apply_reset(ResetRequest({"tblock": _bp([9.0, 0.0, 0.0])}, start=0))
+    with pytest.raises(CommandError, match="out of range"):
+        twin.apply_reset(ResetRequest({"tblock": _bp([0.5, 0.0, 0.0])}, start=7))
+    after = twin.pose()
+    for k in before:
+        assert np.array_equal(before[k], after[k]), k
+
+
+def test_reset_clamps_q_within_the_wire_tolerance_and_clears_the_trajectory_id(twin):
+    """``q`` 5e-4 rad past a limit passes the wire's check and is held on the limit; the
+    cancelled trajectory's id goes with it."""
+    from realissim.protocol.limits import Q_MAX
+
+    q0 = twin.scene.robot.q_init
+    twin.apply_trajectory(Trajectory(np.column_stack([np.tile(q0, (4, 1)), np.linspace(0, 1, 4)]),
+                                     1.0, id="abc"))
+    assert twin.tick({}).state.traj_id == "abc"
+    q = q0.copy()
+    q[0] = Q_MAX[0] + 5e-4
+    twin.apply_reset(ResetRequest.decode(ResetRequest(q=q).encode()))
+    assert twin.pose()["q"][0] == pytest.approx(Q_MAX[0], abs=1e-6)
+    st = twin.tick({}).state
+    assert st.traj_id == "" and st.traj_index == -1 and st.traj_done
+
+
+def test_reset_bounds_follow_the_ground_center():
+    """A table centred away from the origin: a pose on it is taken, one as far on the other
+    side of the origin is refused."""
+    import dataclasses
+
+    scene = load_scene("pusht")
+    g = scene.ground
+    moved = dataclasses.replace(scene, ground=dataclasses.replace(g, center=np.array([3.0, 0.0])))
+    t = Twin(moved)
+    t.apply_reset(ResetRequest({"tblock": _bp([3.5, 0.0, g.z])}))
+    assert t.pose()["body_pos"][0][0] == pytest.approx(3.5)
+    with pytest.raises(CommandError, match="outside the scene"):
+        t.apply_reset(ResetRequest({"tblock": _bp([-2.5, 0.0, g.z])}))

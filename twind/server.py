@@ -50,6 +50,10 @@ from .twin import CommandError, TickOutput, Twin
 
 log = logging.getLogger("twind")
 
+# How long a control query waits for the tick thread to take it (a first tick on a GPU
+# can take longer while kernels load).
+CONTROL_TIMEOUT_S = 2.0
+
 
 def _version(pkg: str) -> str:
     try:
@@ -288,8 +292,17 @@ class TwinServer:
             return
         done = threading.Event()
         result: dict = {}
+        # "pending" until the tick thread takes the job; a request that times out while
+        # pending is withdrawn (its "not applied" answer stays true), one already running
+        # is waited for and answered with what it did
+        state = ["pending"]
+        lock = threading.Lock()
 
         def job() -> None:
+            with lock:
+                if state[0] == "withdrawn":
+                    return
+                state[0] = "running"
             try:
                 result.update(apply(req))
                 result["ok"] = True
@@ -300,8 +313,15 @@ class TwinServer:
                 done.set()
 
         self.inbox.put(job)
-        if not done.wait(2.0):
-            result.update(ok=False, reason="twin did not apply the request within 2 s")
+        if not done.wait(CONTROL_TIMEOUT_S):
+            with lock:
+                if state[0] == "pending":
+                    state[0] = "withdrawn"
+            if state[0] == "withdrawn":
+                result.update(ok=False, reason="twin did not take the request within "
+                              f"{CONTROL_TIMEOUT_S:g} s: not applied")
+            else:
+                done.wait()
         ok = result.pop("ok", False)
         self._answer(query, reply(ok, **result))
 

@@ -105,9 +105,11 @@ class TrajectoryBatch:
             self.waypoints = grown
 
     def hold(self, world: int, q: np.ndarray) -> None:
-        """Cancel ``world``'s trajectory and hold ``q`` (after a reset)."""
+        """Cancel ``world``'s trajectory and hold ``q`` (after a reset): no trajectory, so
+        its id is cleared too."""
         self.q_hold[world] = q
         self.m[world] = 0
+        self.ids[world] = ""
         self.last_q[world] = q
         self.last_index[world] = -1
         self.last_progress[world] = 0.0

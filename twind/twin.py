@@ -17,6 +17,7 @@ import numpy as np
 
 from realissim.protocol.limits import Q_MAX, Q_MIN
 from realissim.protocol.messages import (
+    Q_TOLERANCE,
     BodyState,
     CameraFrame,
     ModeRequest,
@@ -41,9 +42,10 @@ class CommandError(ValueError):
     """A well-formed command that cannot be applied to this scene (unknown body...)."""
 
 
-# How far outside the ground plane (m) and above it a reset may put a body.
+# How far outside the ground plane (m), above it and below it a reset may put a body.
 RESET_MARGIN_M = 0.5
 RESET_MAX_HEIGHT_M = 2.0
+RESET_MAX_DEPTH_M = 0.05
 
 
 @dataclass
@@ -111,33 +113,43 @@ class Twin:
         self.state.start_trajectory(0, t.waypoints, t.horizon, t.id)
 
     def apply_reset(self, r: ResetRequest) -> None:
-        """Teleport bodies and/or the robot; the trajectory is cancelled."""
+        """Teleport bodies and/or the robot; the trajectory is cancelled. Everything is
+        checked before anything moves: a refused reset leaves the twin as it was."""
         unknown = [n for n in r.bodies if n not in self.body_names]
         if unknown:
             raise CommandError(f"ctl/reset: unknown body {unknown[0]!r} "
                                f"(scene bodies: {self.body_names})")
         if r.start is not None:
+            self._check_start(r.start)
+        poses = {}
+        for name, pose in r.bodies.items():
+            try:
+                poses[name] = (self._check_position(name, pose.pos), quat_normalize(pose.quat))
+            except ValueError as e:
+                raise CommandError(f"ctl/reset: bodies.{name}.quat: {e}") from None
+        q_new = None
+        if r.q is not None:
+            q_new = np.asarray(r.q, np.float64)
+            if np.any(q_new < Q_MIN - Q_TOLERANCE) or np.any(q_new > Q_MAX + Q_TOLERANCE):
+                raise CommandError("ctl/reset: q outside the Franka joint limits")
+            # within the wire's tolerance of a limit: clamped onto it, as the twin holds it
+            q_new = np.clip(q_new, Q_MIN, Q_MAX)
+        if r.start is not None:
             self._reset_to_start(r.start)
+            if not r.bodies and r.q is None:
+                self._after_teleport()
+                return  # exactly the saved state, bit for bit
         cur = self.pose()
         pos, quat, q = cur["body_pos"], cur["body_quat"], cur["q"]
-        if r.start is not None and not r.bodies and r.q is None:
-            self._after_teleport()
-            return  # exactly the saved state, bit for bit
         if r.to_initial:
             pos = np.array([b.init.pos for b in self.scene.bodies]).reshape(pos.shape)
             quat = np.array([b.init.quat for b in self.scene.bodies]).reshape(quat.shape)
             q = self.scene.robot.q_init.copy()
-        for name, pose in r.bodies.items():
+        for name, (p_k, q_k) in poses.items():
             k = self.body_names.index(name)
-            pos[k] = self._check_position(name, pose.pos)
-            try:
-                quat[k] = quat_normalize(pose.quat)
-            except ValueError as e:
-                raise CommandError(f"ctl/reset: bodies.{name}.quat: {e}") from None
-        if r.q is not None:
-            q = np.asarray(r.q, np.float64)
-            if np.any(q < Q_MIN - 1e-9) or np.any(q > Q_MAX + 1e-9):
-                raise CommandError("ctl/reset: q outside the Franka joint limits")
+            pos[k], quat[k] = p_k, q_k
+        if q_new is not None:
+            q = q_new
         self.state.reset_world(0, q=q, body_pos=pos, body_quat=quat)
         self._after_teleport()
 
@@ -148,12 +160,14 @@ class Twin:
         if self.corrector is not None:
             self.corrector.reset()
 
-    def _reset_to_start(self, k: int) -> None:
+    def _check_start(self, k: int) -> None:
         if self.starts is None:
             raise CommandError("ctl/reset: 'start' needs start states (twind serve --start-from)")
         if not 0 <= k < self.starts.nworld:
             raise CommandError(f"ctl/reset: start {k} out of range: {self.starts.nworld} "
                                "start states were loaded")
+
+    def _reset_to_start(self, k: int) -> None:
         # the saved physics state exactly, except that sim time and seq go on (clients and
         # lockstep worlds rely on both increasing)
         seq, now = self.state.seq[0], self.sim_time()
@@ -166,9 +180,10 @@ class Twin:
 
     def _check_position(self, name: str, p: np.ndarray) -> np.ndarray:
         g = self.scene.ground
-        half = np.asarray(g.size, np.float64)  # the plane's half extents about the origin
-        lo = np.array([*(-half - RESET_MARGIN_M), g.z - 0.05])
-        hi = np.array([*(half + RESET_MARGIN_M), g.z + RESET_MAX_HEIGHT_M])
+        half = np.asarray(g.size, np.float64)  # the plane's half extents about its center
+        c = np.asarray(g.center, np.float64)
+        lo = np.array([*(c - half - RESET_MARGIN_M), g.z - RESET_MAX_DEPTH_M])
+        hi = np.array([*(c + half + RESET_MARGIN_M), g.z + RESET_MAX_HEIGHT_M])
         p = np.asarray(p, np.float64)
         if not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
             raise CommandError(f"ctl/reset: bodies.{name}.pos {p.tolist()} is outside the "
@@ -181,9 +196,9 @@ class Twin:
         changed = m.mode != self.mode
         self.mode = m.mode
         if m.mode == "offline":
-            # frames from before are forgotten; new ones are still taken (they pace a
-            # lockstep twin in either mode)
-            self.frames.clear()
+            # the correction stops, but the frames stay: they pace a lockstep twin in either
+            # mode (a world that sent this state's frame set before the switch would otherwise
+            # stall the twin), and online again a frame acts only while it is fresh
             self.wrench[:] = 0.0
             if self.corrector is not None:
                 self.corrector.reset()
