@@ -9,7 +9,14 @@ import pytest
 
 from realissim.protocol import request
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import CameraFrame, ModeRequest, ResetRequest, State, Trajectory
+from realissim.protocol.messages import (
+    CameraFrame,
+    Event,
+    ModeRequest,
+    ResetRequest,
+    State,
+    Trajectory,
+)
 from realissim.twind.scene import load_scene, with_real_cameras
 
 from .conftest import Collector, Daemon
@@ -126,6 +133,31 @@ def test_lockstep_twin_holds_without_frames_and_reset_answers(tmp_path):
         assert ans["ok"]
         ans = request(s, d.keys.ctl_reset, ResetRequest(to_initial=True))
         assert ans["ok"] and ans["seq"] == 0  # the last state published before the reset
+        states.close()
+    finally:
+        s.close()
+        assert d.stop() == 0
+
+
+def test_a_waiting_lockstep_twin_reports_a_suppressed_flood_before_its_next_tick(tmp_path):
+    """The rate limit's report comes while the twin waits for frames, not seconds later."""
+    d = Daemon("--scene", _scene_file(tmp_path), "--lockstep", "--mode", "offline",
+               "--no-correction")
+    s = d.client()
+    try:
+        states = Collector(s, d.keys.state, State.decode)
+        events = Collector(s, d.keys.events, Event.decode)
+        # no world: tick 1 comes after the 5 s wait; the flood starts right after it, so the
+        # next tick is 5 s away
+        states.wait_for(lambda m: m.seq == 1, timeout=30)
+        pub = s.declare_publisher(d.keys.cmd_trajectory)
+        for _ in range(100):
+            pub.put(b"not msgpack")
+        report = events.wait_for(lambda e: e.kind == "suppressed", timeout=4.0)
+        assert report.detail["suppressed"]["rejected"] > 0
+        assert states.latest().seq == 1  # still waiting for tick 2
+        pub.undeclare()
+        events.close()
         states.close()
     finally:
         s.close()

@@ -429,6 +429,8 @@ class TwinServer:
     def _republish(self) -> None:
         if self._last_state is not None:
             self.pub_state.put(self._last_state)
+        # a lockstep wait can last seconds: a flood's report must not wait for the next tick
+        self.events.flush()
 
     def _pace(self) -> None:
         """Lockstep: hold the tick until the simulated world has caught up with the twin."""
