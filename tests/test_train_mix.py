@@ -61,6 +61,27 @@ def test_batches_draw_real_and_virtual_demos_by_their_weights():
     assert torch.equal(batch_indices(only, 64, g1), torch.randint(len(only), (64,), generator=g2))
 
 
+@pytest.mark.parametrize("hold", [0.0, 0.15])
+def test_a_virtual_demo_from_midway_keeps_the_progress_of_the_state_it_starts_from(hold):
+    """The expert's demo from a mined state (here: the tail of a real demo) labels the same
+    states with the same progress as the real demo, not from 0 at its start."""
+    cfg = PolicyConfig(channels=(16, 32), cond_dim=32, goal_hold=hold)
+    real = demo(600, 0)  # 10 s
+    k = 420
+    tail = DemoArrays(real.t[k:] - real.t[k] + 3.0, real.q[k:], real.q_des[k:],
+                      real.body_names, real.body_pos[k:], real.body_quat[k:],
+                      scene_hash=SCENE.hash, name="virtual")
+    data = build_mixed_dataset([real], [tail], cfg)
+    prog_real = data.actions[data.demo == 0, :, -1]
+    prog_virtual = data.actions[data.demo == 1, :, -1]
+    assert len(prog_virtual) == len(prog_real) - k  # the same goal hold in seconds
+    assert prog_virtual[0, 0] > 0.6  # 7 of 10 s done; not 0
+    np.testing.assert_allclose(prog_virtual, prog_real[k:], atol=1e-9)
+    # virtual demos alone have nothing to measure against: from 0, as real ones
+    alone = build_mixed_dataset([], [tail], cfg)
+    assert alone.actions[0, 0, -1] < 0.02
+
+
 def test_bad_weights_are_refused():
     real, virtual = [demo(20, 0)], [demo(20, 1)]
     with pytest.raises(ValueError, match=r"\[0, 1\]"):

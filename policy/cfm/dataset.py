@@ -4,7 +4,10 @@ A chunk at time t holds the next ``horizon`` seconds of q' resampled to ``chunk`
 waypoints at t + (k+1)·H/m (the times the twin reaches them), as offsets from the
 q' in force at t: the twin starts a new trajectory from that q', so a chunk continues
 the command without a jump (the measured joints lag q' by centimetres in fast moves).
-Progress is elapsed time over the demo's length: every demo ends at 1, at its goal.
+Progress is elapsed time over the demo's length: every demo ends at 1, at its goal. A
+virtual demo (the expert from a mined failure state, often near the goal) starts part of
+the way: mixed with real demos, its progress counts down to 1 over the real demos' median
+length (or its own, if longer), so that one state gets one progress in both sets.
 ``PolicyConfig.goal_hold`` appends a hold at the last state (the goal) to every demo first,
 so that the progress the runner stops at (0.9) falls where the block is already there.
 """
@@ -105,12 +108,14 @@ def _interp(t: np.ndarray, tq: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def with_goal_hold(demo: DemoArrays, frac: float) -> DemoArrays:
-    """The demo with ``frac`` of its length appended at its last state, held still."""
+def with_goal_hold(demo: DemoArrays, frac: float, length: float | None = None) -> DemoArrays:
+    """The demo with ``frac`` of its length (or of ``length`` s) appended at its last state,
+    held still."""
     if frac <= 0:
         return demo
     dt = float(np.median(np.diff(demo.t)))
-    k = int(round(frac * float(demo.t[-1] - demo.t[0]) / dt))
+    own = float(demo.t[-1] - demo.t[0])
+    k = int(round(frac * (own if length is None else length) / dt))
     if k < 1:
         return demo
 
@@ -126,8 +131,10 @@ def with_goal_hold(demo: DemoArrays, frac: float) -> DemoArrays:
                                images=images)
 
 
-def demo_chunks(demo: DemoArrays, cfg: PolicyConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Observations (T, obs_dim) and action chunks (T, chunk, 8) of one demo."""
+def demo_chunks(demo: DemoArrays, cfg: PolicyConfig,
+                span: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (T, obs_dim) and action chunks (T, chunk, 8) of one demo; progress
+    reaches 1 at its end, rising over ``span`` s (default: its length, 0 at its start)."""
     if cfg.images:
         obs = lowdim_observation(demo.q, demo.q_des)
     else:
@@ -136,23 +143,42 @@ def demo_chunks(demo: DemoArrays, cfg: PolicyConfig) -> tuple[np.ndarray, np.nda
     t0, t1 = float(demo.t[0]), float(demo.t[-1])
     ts = demo.t[:, None] + (np.arange(cfg.chunk) + 1) * (cfg.horizon / cfg.chunk)
     q_future = _interp(demo.t, ts, demo.q_des)  # (T, m, 7)
-    progress = np.clip((ts - t0) / (t1 - t0), 0.0, 1.0)
+    if span is None:
+        progress = np.clip((ts - t0) / (t1 - t0), 0.0, 1.0)
+    else:
+        progress = np.clip(1.0 - (t1 - ts) / span, 0.0, 1.0)
     act = np.concatenate([q_future - demo.q_des[:, None, :], progress[..., None]], -1)
     return obs, act
 
 
-def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig) -> ChunkDataset:
-    """Every state of every demo becomes one pair; all demos must share one scene."""
+def _length(d: DemoArrays) -> float:
+    return float(d.t[-1] - d.t[0])
+
+
+def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig,
+                  nreal: int | None = None) -> ChunkDataset:
+    """Every state of every demo becomes one pair; all demos must share one scene. Demos
+    from index ``nreal`` on are virtual: their progress is measured against the median
+    length of the real ones before them (see the module's docstring)."""
     if not demos:
         raise ValueError("no demonstrations")
     hashes = {d.scene_hash for d in demos}
     if len(hashes) != 1:
         raise ValueError(f"demos come from different scenes: {sorted(hashes)}")
+    nreal = len(demos) if nreal is None else nreal
+    ref = float(np.median([_length(d) for d in demos[:nreal]])) if nreal else None
     obs, act, src, imgs, iidx = [], [], [], [], []
     base = 0
     for k, d in enumerate(demos):
-        d = with_goal_hold(d, cfg.goal_hold)
-        o, a = demo_chunks(d, cfg)
+        if k < nreal or ref is None:
+            d = with_goal_hold(d, cfg.goal_hold)
+            o, a = demo_chunks(d, cfg)
+        else:
+            length = max(ref, _length(d))
+            held = with_goal_hold(d, cfg.goal_hold, length)
+            # the hold in seconds as a real demo of that length gets it
+            o, a = demo_chunks(held, cfg, length + _length(held) - _length(d))
+            d = held
         obs.append(o)
         act.append(a)
         src.append(np.full(len(o), k))
@@ -184,7 +210,7 @@ def build_mixed_dataset(real: Sequence[DemoArrays], virtual: Sequence[DemoArrays
     if virtual_weight is not None and ((virtual_weight > 0 and not virtual)
                                        or (virtual_weight < 1 and not real)):
         raise ValueError(f"virtual weight {virtual_weight} needs both real and virtual demos")
-    data = build_dataset(list(real) + list(virtual), cfg)
+    data = build_dataset(list(real) + list(virtual), cfg, len(real))
     if virtual_weight is None:
         return data
     is_virtual = data.demo >= len(real)
