@@ -137,6 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-hold", type=float, default=d.goal_hold, metavar="FRAC",
                    help="append FRAC of each demo's length as a hold at its goal, so that "
                    "progress 0.9 comes at the goal (e.g. 0.15; saved with the policy)")
+    p.add_argument("--virtual-progress", choices=("elapsed", "remaining"),
+                   default=d.virtual_progress,
+                   help="progress labels of --virtual-demos: from 0 at their start, or "
+                   "against the real demos' median length (saved with the policy)")
     p.add_argument("--body", default=d.body, help="the object the state representation sees")
     p.add_argument("--camera", default="", help="the image representations' camera "
                    "(default: top for static, wrist for wrist, front for real)")
@@ -188,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = PolicyConfig(repr=args.repr, body=args.body, batch=args.batch, lr=args.lr,
                            channels=tuple(int(c) for c in args.channels.split(",")),
                            cond_dim=args.cond_dim, flow_steps=args.flow_steps, seed=args.seed,
-                           goal_hold=args.goal_hold, **img)
+                           goal_hold=args.goal_hold,
+                           virtual_progress=args.virtual_progress, **img)
     except ValueError as e:
         print(f"realissim-train: {e}", file=sys.stderr)
         return 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -65,7 +66,8 @@ def test_batches_draw_real_and_virtual_demos_by_their_weights():
 def test_a_virtual_demo_from_midway_keeps_the_progress_of_the_state_it_starts_from(hold):
     """The expert's demo from a mined state (here: the tail of a real demo) labels the same
     states with the same progress as the real demo, not from 0 at its start."""
-    cfg = PolicyConfig(channels=(16, 32), cond_dim=32, goal_hold=hold)
+    cfg = PolicyConfig(channels=(16, 32), cond_dim=32, goal_hold=hold,
+                       virtual_progress="remaining")
     real = demo(600, 0)  # 10 s
     k = 420
     tail = DemoArrays(real.t[k:] - real.t[k] + 3.0, real.q[k:], real.q_des[k:],
@@ -80,6 +82,12 @@ def test_a_virtual_demo_from_midway_keeps_the_progress_of_the_state_it_starts_fr
     # virtual demos alone have nothing to measure against: from 0, as real ones
     alone = build_mixed_dataset([], [tail], cfg)
     assert alone.actions[0, 0, -1] < 0.02
+    # the default labels every demo from 0 at its start
+    elapsed = build_mixed_dataset([real], [tail], dataclasses.replace(
+        cfg, virtual_progress="elapsed"))
+    assert elapsed.actions[elapsed.demo == 1, 0, -1][0] < 0.02
+    with pytest.raises(ValueError, match="virtual_progress"):
+        PolicyConfig(virtual_progress="later")
 
 
 def test_bad_weights_are_refused():

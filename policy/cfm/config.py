@@ -8,6 +8,7 @@ from typing import Any
 from realissim.protocol.limits import DOF
 
 REPRESENTATIONS = ("state", "static", "wrist", "real")
+VIRTUAL_PROGRESS = ("elapsed", "remaining")
 IMAGE_REPRS = ("static", "wrist", "real")
 # the camera an image representation sees unless told otherwise (pusht.yaml's names)
 DEFAULT_CAMERA = {"static": "top", "wrist": "wrist", "real": "front"}
@@ -41,6 +42,10 @@ class PolicyConfig:
     # every demo gets this fraction of its length appended as a hold at its last state (the
     # goal), so that progress 0.9 falls where the block is at the goal, not a second before
     goal_hold: float = 0.0
+    # progress labels of virtual demos (mixed with real ones): "elapsed", from 0 at their start
+    # as every demo; "remaining", against the real demos' median length (a mined state near
+    # the goal starts near 1). Measured no better so far (bench/RESULTS.md, fourteenth session)
+    virtual_progress: str = "elapsed"
 
     def __post_init__(self) -> None:
         if self.repr not in REPRESENTATIONS:
@@ -69,6 +74,9 @@ class PolicyConfig:
         if not 0.0 <= self.goal_hold <= 1.0:
             raise ValueError(f"goal_hold {self.goal_hold} must lie in [0, 1] (a fraction of "
                              "each demo's length)")
+        if self.virtual_progress not in VIRTUAL_PROGRESS:
+            raise ValueError(f"virtual_progress {self.virtual_progress!r} is not one of "
+                             f"{VIRTUAL_PROGRESS}")
         if self.flow_steps < 1 or self.batch < 1 or not 0 <= self.ema_decay < 1:
             raise ValueError("flow_steps and batch must be >= 1, ema_decay in [0, 1)")
 

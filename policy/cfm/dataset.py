@@ -4,10 +4,11 @@ A chunk at time t holds the next ``horizon`` seconds of q' resampled to ``chunk`
 waypoints at t + (k+1)·H/m (the times the twin reaches them), as offsets from the
 q' in force at t: the twin starts a new trajectory from that q', so a chunk continues
 the command without a jump (the measured joints lag q' by centimetres in fast moves).
-Progress is elapsed time over the demo's length: every demo ends at 1, at its goal. A
-virtual demo (the expert from a mined failure state, often near the goal) starts part of
-the way: mixed with real demos, its progress counts down to 1 over the real demos' median
-length (or its own, if longer), so that one state gets one progress in both sets.
+Progress is elapsed time over the demo's length: every demo ends at 1, at its goal. With
+``PolicyConfig.virtual_progress = "remaining"`` a virtual demo (the expert from a mined
+failure state, often near the goal) starts part of the way instead: mixed with real demos,
+its progress counts down to 1 over the real demos' median length (or its own, if longer),
+so that one state gets one progress in both sets.
 ``PolicyConfig.goal_hold`` appends a hold at the last state (the goal) to every demo first,
 so that the progress the runner stops at (0.9) falls where the block is already there.
 """
@@ -158,15 +159,16 @@ def _length(d: DemoArrays) -> float:
 def build_dataset(demos: Sequence[DemoArrays], cfg: PolicyConfig,
                   nreal: int | None = None) -> ChunkDataset:
     """Every state of every demo becomes one pair; all demos must share one scene. Demos
-    from index ``nreal`` on are virtual: their progress is measured against the median
-    length of the real ones before them (see the module's docstring)."""
+    from index ``nreal`` on are virtual: with ``cfg.virtual_progress`` "remaining" their
+    progress is measured against the median length of the real ones before them."""
     if not demos:
         raise ValueError("no demonstrations")
     hashes = {d.scene_hash for d in demos}
     if len(hashes) != 1:
         raise ValueError(f"demos come from different scenes: {sorted(hashes)}")
     nreal = len(demos) if nreal is None else nreal
-    ref = float(np.median([_length(d) for d in demos[:nreal]])) if nreal else None
+    ref = (float(np.median([_length(d) for d in demos[:nreal]]))
+           if nreal and cfg.virtual_progress == "remaining" else None)
     obs, act, src, imgs, iidx = [], [], [], [], []
     base = 0
     for k, d in enumerate(demos):
