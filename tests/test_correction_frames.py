@@ -175,11 +175,16 @@ def test_age_keeps_growing_after_a_camera_stops(scene):
     assert all(b > a for a, b in zip(ages[2:], ages[3:])), ages  # never frozen
     assert ages[-1] == pytest.approx(900.0)
     assert out.cameras["front"]["used"] is False and out.cameras["left"]["used"] is True
-    # frames forgotten (offline and back): the entry says there is no frame, no old age
+    # offline and back keeps the frames (they pace lockstep): ages go on, a fresh frame acts
     twin.apply_mode(ModeRequest("offline"))
     twin.apply_mode(ModeRequest("online"))
     out = twin.tick({})
-    assert all(out.cameras[n] == {"used": False, "age_ms": None} for n in real), out.cameras
+    assert out.cameras["front"]["age_ms"] == pytest.approx(1000.0)
+    assert out.cameras["front"]["used"] is False and out.cameras["left"]["used"] is True
+    # ... but only while fresh: once past stale_s nothing acts and no force is left
+    now[0] += scene.correction.stale_s
+    out = twin.tick({})
+    assert not any(out.cameras[n]["used"] for n in real), out.cameras
     assert np.all(twin.wrench == 0)
 
 
