@@ -120,9 +120,14 @@ def test_lockstep_world_drives_the_twin_repeatably(tmp_path, mode):
         assert a[0] == b[0] and np.array_equal(a[1], b[1]), (k, a, b)
 
 
+def _idle_twin(tmp_path) -> Daemon:
+    """A lockstep twin that no world paces: it waits up to 5 s before each tick."""
+    return Daemon("--scene", _scene_file(tmp_path), "--lockstep", "--mode", "offline",
+                  "--no-correction")
+
+
 def test_lockstep_twin_holds_without_frames_and_reset_answers(tmp_path):
-    d = Daemon("--scene", _scene_file(tmp_path), "--lockstep", "--mode", "offline",
-               "--no-correction")
+    d = _idle_twin(tmp_path)
     s = d.client()
     try:
         states = Collector(s, d.keys.state, State.decode)
@@ -141,8 +146,7 @@ def test_lockstep_twin_holds_without_frames_and_reset_answers(tmp_path):
 
 def test_a_waiting_lockstep_twin_reports_a_suppressed_flood_before_its_next_tick(tmp_path):
     """The rate limit's report comes while the twin waits for frames, not seconds later."""
-    d = Daemon("--scene", _scene_file(tmp_path), "--lockstep", "--mode", "offline",
-               "--no-correction")
+    d = _idle_twin(tmp_path)
     s = d.client()
     try:
         states = Collector(s, d.keys.state, State.decode)
