@@ -192,15 +192,12 @@ def test_the_real_time_demo_pairs_twin_and_lab_by_wall_clock():
     truth = LabTruth(0, 1000.0, 7.0, np.zeros(7), bodies(0.500))
     state = State(3, 2.0, 1000.005, "online", np.zeros(7), np.zeros(7), np.zeros(7),
                   bodies(0.503), np.zeros(3), "", 0, 0.0, False)
-    for by_wall, n in ((True, 1), (False, 0)):
+    for by_wall, n in ((False, 0), (True, 1)):
         tr = _Tracker(by_wall=by_wall)
         tr.on_truth(Sample(truth))
         tr.on_state(Sample(state))
         assert len(tr.errors) == n
-    tr = _Tracker(by_wall=True)
-    tr.on_truth(Sample(truth))
-    tr.on_state(Sample(state))
-    assert tr.errors[0][0] == 2.0 and abs(tr.errors[0][1] - 3.0) < 1e-6
+    assert tr.errors[0][0] == 2.0 and abs(tr.errors[0][1] - 3.0) < 1e-6  # the wall-clock pair
 
 
 ENTRY_POINTS = {  # console script -> the module whose main() it runs (pyproject.toml)

@@ -163,8 +163,9 @@ def test_a_refused_reset_moves_nothing(twin, tmp_path):
     twin.load(saved)
     twin.apply_reset(ResetRequest({"tblock": _bp([0.60, -0.10, 0.0])}))
     before = twin.pose()
-    with pytest.raises(CommandError, match="outside the scene"):
+    with pytest.raises(CommandError, match="outside the scene") as refused:
         twin.apply_reset(ResetRequest({"tblock": _bp([9.0, 0.0, 0.0])}, start=0))
+    assert "quat" not in str(refused.value)  # the position is named, not the quaternion
     with pytest.raises(CommandError, match="out of range"):
         twin.apply_reset(ResetRequest({"tblock": _bp([0.5, 0.0, 0.0])}, start=7))
     after = twin.pose()

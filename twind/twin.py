@@ -123,8 +123,9 @@ class Twin:
             self._check_start(r.start)
         poses = {}
         for name, pose in r.bodies.items():
+            pos = self._check_position(name, pose.pos)  # its own CommandError, not a quat's
             try:
-                poses[name] = (self._check_position(name, pose.pos), quat_normalize(pose.quat))
+                poses[name] = (pos, quat_normalize(pose.quat))
             except ValueError as e:
                 raise CommandError(f"ctl/reset: bodies.{name}.quat: {e}") from None
         q_new = None
