@@ -237,6 +237,12 @@ def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, o
         done.join(120)
         assert not done.is_alive(), "the runner did not stop"
         res = runner.result
+        # the runner's subscriber and ours get each state separately: wait until ours has
+        # the one the runner stopped on, or the checks below race the last delivery
+        ids = {t.id for t in res.sent}
+        if res.reason == "progress":
+            states.wait_for(lambda m: m.traj_id in ids
+                            and abs(m.traj_progress - res.progress) < 1e-12, timeout=5.0)
         seen = states.snapshot()
     finally:
         if states is not None:
