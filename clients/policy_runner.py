@@ -292,6 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Euler steps per chunk (default: the checkpoint's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--raw", action="store_true", help="use the raw weights, not the EMA")
+    p.add_argument("--progress-noise", action="store_true",
+                   help="draw the progress channel's flow start from noise, as in training "
+                   "(default: from 0, so the stop does not fire on a lucky draw)")
     p.add_argument("--repr", default=None, help="refuse a checkpoint of another representation")
     p.add_argument("--camera", default=None, help="refuse a checkpoint of another camera")
     p.add_argument("--image-size", default=None, metavar="WxH",
@@ -322,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
             size = parse_size(args.image_size)
         policy = Policy.from_checkpoint(args.checkpoint, args.device, ema=not args.raw,
                                         repr=args.repr, camera=args.camera, image_size=size,
-                                        cuda_graphs=not args.no_cuda_graphs)
+                                        cuda_graphs=not args.no_cuda_graphs,
+                                        progress_noise=args.progress_noise)
     except (ValueError, OSError, CheckpointMismatch) as e:
         print(f"realissim-policy: {e}", file=sys.stderr)
         return 2

@@ -17,6 +17,7 @@ from realissim.policy.cfm import PolicyConfig, load_checkpoint_policy, save_chec
 from realissim.policy.cfm.normalize import Normalizer
 from realissim.policy.cfm.policy import make_net
 from realissim.policy.kinematics import PandaKinematics
+from realissim.protocol.limits import DOF
 from realissim.twind.core import build
 from realissim.twind.eval_cli import load_starts
 from realissim.twind.evaluate import EvalConfig, HoldStill, episodes_for, evaluate, evaluate_sweep
@@ -175,6 +176,15 @@ def test_eval_takes_the_runners_period_and_flow_steps(model, ckpts):
     assert step == 100 and pol.period == round(0.25 / model.dt) and pol.steps == 3
     pol, _ = make_policy(str(ckpts[0]), model, "cpu")
     assert pol.period == round(0.5 / model.dt) and pol.steps is None
+    # progress's flow start is 0 unless asked (calm_progress), in every world's draw
+    pol.reset(3, [0, 1, 2])
+    calm = pol.noise(np.arange(3))
+    assert np.all(calm[..., DOF] == 0) and np.all(calm[..., :DOF] != 0)
+    noisy, _ = make_policy(str(ckpts[0]), model, "cpu", progress_noise=True)
+    noisy.reset(3, [0, 1, 2])
+    drawn = noisy.noise(np.arange(3))
+    assert np.all(drawn[..., DOF] != 0)
+    np.testing.assert_array_equal(drawn[..., :DOF], calm[..., :DOF])
     for bad, why in ((["--period", "1.5"], "must lie in (0, horizon"),
                      (["--period", "0"], "--period must be > 0"),
                      (["--flow-steps", "0"], "--flow-steps >= 1")):

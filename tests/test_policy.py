@@ -149,6 +149,29 @@ def test_checkpoint_round_trips_exactly(run, demos, tmp_path):
     assert blob["config"] == PolicyConfig(**SMALL)
 
 
+def test_progress_flows_from_zero_unless_asked(run, demos):
+    """Progress's flow start is 0 (calm_progress): a chunk does not depend on the progress
+    noise handed in, and for one state progress varies less between draws than when drawn."""
+    ck = last_checkpoint(run)
+    calm, noisy = Policy.from_checkpoint(ck), Policy.from_checkpoint(ck, progress_noise=True)
+    d, k = demos[0], 64
+    i = len(d.t) // 2
+    obs = [np.repeat(a[None], k, 0) for a in (d.q[i], d.q_des[i], d.body_pos[i, 0],
+                                              d.body_quat[i, 0])]
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal((k, calm.cfg.chunk, calm.cfg.action_dim))
+    other = noise.copy()
+    other[..., DOF] = rng.standard_normal(other.shape[:-1])
+    kept = noise.copy()
+    a = calm.sample(*obs, noise=noise)
+    np.testing.assert_array_equal(noise, kept)  # the caller's noise is not zeroed in place
+    np.testing.assert_array_equal(a, calm.sample(*obs, noise=other))
+    b = noisy.sample(*obs, noise=noise)
+    assert not np.allclose(b, noisy.sample(*obs, noise=other))
+    spread_calm, spread_noisy = a[..., DOF].std(0).mean(), b[..., DOF].std(0).mean()
+    assert spread_calm < 0.5 * spread_noisy, (spread_calm, spread_noisy)
+
+
 def test_resume_continues_exactly(demos, one_thread, tmp_path):
     cfg = PolicyConfig(**SMALL)
     data = build_dataset(demos, cfg)

@@ -48,11 +48,12 @@ def load_starts(spec: str) -> list[tuple[float, float, float]]:
 
 
 def make_policy(spec: str, model, device: str, period_s: float = 0.5,
-                flow_steps: int | None = None):
+                flow_steps: int | None = None, progress_noise: bool = False):
     """A policy from its command-line name: ``hold``, ``expert`` or a checkpoint path.
 
     ``period_s`` (replanning period) and ``flow_steps`` (Euler steps per chunk, None: the
-    checkpoint's) apply to checkpoints, as the runner's ``--period`` and ``--flow-steps``.
+    checkpoint's) apply to checkpoints, as the runner's ``--period`` and ``--flow-steps``;
+    so does ``progress_noise`` (its ``--progress-noise``).
     """
     from .evaluate import HoldStill
 
@@ -71,7 +72,8 @@ def make_policy(spec: str, model, device: str, period_s: float = 0.5,
 
     pol = load_checkpoint_policy(path, device=device, scene_hash=model.scene.hash,
                                  body_names=model.body_names, tick_dt=model.dt,
-                                 period_s=period_s, steps=flow_steps)
+                                 period_s=period_s, steps=flow_steps,
+                                 progress_noise=progress_noise)
     step = getattr(pol, "step", None)
     if step is None:
         m = re.search(r"(\d+)", path.stem)
@@ -103,6 +105,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--flow-steps", type=int, default=None,
                    help="Euler steps per chunk (the runner's --flow-steps; default: the "
                    "checkpoint's)")
+    e.add_argument("--progress-noise", action="store_true",
+                   help="draw the progress channel's flow start from noise, as in training "
+                   "(the runner's --progress-noise; default: from 0, so the stop does not "
+                   "fire on a lucky draw)")
     e.add_argument("--backend", choices=("mujoco", "mujoco-warp"), default="mujoco")
     e.add_argument("--device", default="cpu", help="warp device of mujoco-warp / the policy")
     e.add_argument("--out", default="eval-out", help="report folder (default ./eval-out)")
@@ -162,7 +168,7 @@ def cmd_eval(args) -> int:
         try:
             done = evaluate_on_ray(args.scene, args.backend, args.device, specs, episodes,
                                    args.envs, cfg, args.ray_address, args.period,
-                                   args.flow_steps,
+                                   args.flow_steps, args.progress_noise,
                                    log=lambda m: print(m, file=sys.stderr))
         except (FileNotFoundError, ValueError, ImportError) as e:
             print(f"twind eval: {e}", file=sys.stderr)
@@ -175,7 +181,7 @@ def cmd_eval(args) -> int:
         for spec in specs:
             try:
                 policy, step = make_policy(spec, model, args.device, args.period,
-                                           args.flow_steps)
+                                           args.flow_steps, args.progress_noise)
             except (FileNotFoundError, ValueError, ImportError) as e:
                 print(f"twind eval: {e}", file=sys.stderr)
                 return 2

@@ -42,6 +42,7 @@ class Job:
     config: EvalConfig
     period_s: float = 0.5  # a checkpoint's replanning period
     flow_steps: int | None = None  # Euler steps per chunk (None: the checkpoint's)
+    progress_noise: bool = False  # progress's flow start drawn too (calm_progress)
 
 
 def run_job(job: Job) -> list[tuple[str, int | None, EvalResult]]:
@@ -60,7 +61,8 @@ def run_job(job: Job) -> list[tuple[str, int | None, EvalResult]]:
                 (Path(tmp) / f"{k:04d}").mkdir()
                 path = str(Path(tmp) / f"{k:04d}" / Path(spec).name)
                 Path(path).write_bytes(blob)
-            pol, step = make_policy(path, model, job.device, job.period_s, job.flow_steps)
+            pol, step = make_policy(path, model, job.device, job.period_s, job.flow_steps,
+                                    job.progress_noise)
             pols.append(pol)
             steps.append(step)
         res = evaluate_sweep(model, pols, list(job.episodes), job.nworld, job.config)
@@ -90,7 +92,7 @@ def workers(resources: dict) -> tuple[int, bool]:
 def evaluate_on_ray(scene: str, backend: str, device: str, specs: list[str],
                     episodes: list[Episode], nworld: int, config: EvalConfig,
                     address: str | None = None, period_s: float = 0.5,
-                    flow_steps: int | None = None, log=None
+                    flow_steps: int | None = None, progress_noise: bool = False, log=None
                     ) -> list[tuple[str, int | None, EvalResult]]:
     """Evaluate ``specs`` on a Ray cluster (``address``, or a local one on 127.0.0.1)."""
     if not available():
@@ -120,7 +122,8 @@ def evaluate_on_ray(scene: str, backend: str, device: str, specs: list[str],
         if gpu and (backend == "mujoco-warp" or device.startswith("cuda")):
             dev = "cuda"  # each task sees its one GPU as cuda:0, whatever its index here
         refs = [task.remote(Job(scene, backend, dev, tuple(p), tuple(_blob(s) for s in p),
-                                tuple(episodes), nworld, config, period_s, flow_steps))
+                                tuple(episodes), nworld, config, period_s, flow_steps,
+                                progress_noise))
                 for p in parts]
         out = []
         for part in ray.get(refs):

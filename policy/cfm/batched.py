@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from realissim.protocol.limits import DOF
+
 from ..base import GroupPolicy
 from .policy import Policy, clip_chunk
 
@@ -47,7 +49,10 @@ class CFMBatchPolicy:
     def noise(self, worlds: np.ndarray) -> np.ndarray:
         """The flow's start (k, m, 8) of these worlds' next chunks, from their generators."""
         shape = (self.policy.cfg.chunk, self.policy.cfg.action_dim)
-        return np.stack([self._rngs[w].standard_normal(shape) for w in worlds])
+        x = np.stack([self._rngs[w].standard_normal(shape) for w in worlds])
+        if not self.policy.progress_noise:
+            x[..., DOF] = 0  # as Policy.sample does (calm_progress); the stacked path needs it
+        return x
 
     def act_batch(self, obs, pts, active: np.ndarray, images: np.ndarray | None = None):
         """(worlds, waypoints (k, m, 8), horizon) for the active worlds; ``images`` (N, H, W, 3)
@@ -73,11 +78,13 @@ class CFMBatchPolicy:
 def load_checkpoint_policy(path: str | Path, device: str = "cpu", scene_hash: str | None = None,
                            body_names: Sequence[str] | None = None, period_s: float = 0.5,
                            tick_dt: float = 1.0 / 60.0, steps: int | None = None,
-                           ema: bool = True, cuda_graphs: bool = True) -> CFMBatchPolicy:
+                           ema: bool = True, cuda_graphs: bool = True,
+                           progress_noise: bool = False) -> CFMBatchPolicy:
     """A checkpoint as a batched policy; refuses one of another scene or of an unknown body.
-    ``cuda_graphs``: on a CUDA device, replay the flow as a captured graph."""
+    ``cuda_graphs``: on a CUDA device, replay the flow as a captured graph;
+    ``progress_noise``: see ``calm_progress``."""
     pol = Policy.from_checkpoint(path, device, ema=ema, scene_hash=scene_hash,
-                                 cuda_graphs=cuda_graphs)
+                                 cuda_graphs=cuda_graphs, progress_noise=progress_noise)
     body = 0
     if not pol.cfg.images:
         names = list(body_names) if body_names is not None else [pol.cfg.body]

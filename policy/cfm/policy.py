@@ -28,6 +28,17 @@ def clip_chunk(w: np.ndarray) -> np.ndarray:
     return w
 
 
+def calm_progress(x0: torch.Tensor) -> torch.Tensor:
+    """The flow's start with the progress channel at 0, in place; returns ``x0``.
+
+    Drawn like the joints, progress varies by ~0.1 (sd) between samples for one state, so a
+    stop on "progress > 0.9" fires on a lucky draw centimetres short of the goal; from 0 it
+    follows the flow's central path (sd ~0.02, about what the median of 16 draws gives).
+    """
+    x0[..., DOF] = 0
+    return x0
+
+
 def make_net(cfg: PolicyConfig) -> torch.nn.Module:
     """The network the config describes: the denoiser, behind an image encoder for images."""
     unet = TemporalUNet(cfg.action_dim, cfg.obs_dim, cfg.channels, cfg.cond_dim)
@@ -41,8 +52,11 @@ class Policy:
 
     def __init__(self, cfg: PolicyConfig, net: torch.nn.Module, obs_norm: Normalizer,
                  act_norm: Normalizer, device: str = "cpu", scene_hash: str = "",
-                 step: int | None = None, cuda_graphs: bool = True):
+                 step: int | None = None, cuda_graphs: bool = True,
+                 progress_noise: bool = False):
         self.cfg = cfg
+        # True: progress starts from noise as in training (see calm_progress)
+        self.progress_noise = progress_noise
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         # on the GPU the Euler loop is launch-bound: replay it as a captured graph
@@ -57,9 +71,10 @@ class Policy:
                         repr: str | None = None, scene_hash: str | None = None,
                         camera: str | None = None,
                         image_size: tuple[int, int] | None = None,
-                        cuda_graphs: bool = True) -> Policy:
+                        cuda_graphs: bool = True, progress_noise: bool = False) -> Policy:
         """Load the EMA (or raw) weights; refuses a checkpoint of another repr, scene, camera
-        or image size (those given). ``cuda_graphs``: replay the flow as a CUDA graph there."""
+        or image size (those given). ``cuda_graphs``: replay the flow as a CUDA graph there;
+        ``progress_noise``: draw progress's flow start too (see ``calm_progress``)."""
         blob = load_checkpoint(path, repr=repr, scene_hash=scene_hash, camera=camera,
                                image_size=image_size)
         cfg = blob["config"]
@@ -67,7 +82,7 @@ class Policy:
         net.load_state_dict(blob["ema"]["model"] if ema else blob["model"])
         norm = blob["normalizer"]
         return cls(cfg, net, Normalizer.from_dict(norm["obs"]), Normalizer.from_dict(norm["act"]),
-                   device, blob["scene_hash"], int(blob["step"]), cuda_graphs)
+                   device, blob["scene_hash"], int(blob["step"]), cuda_graphs, progress_noise)
 
     def sample(self, q: np.ndarray, q_des: np.ndarray, pos: np.ndarray | None = None,
                quat: np.ndarray | None = None, seed: int | None = None,
@@ -78,7 +93,8 @@ class Policy:
         ``q`` are the measured joints, ``q_des`` the q' in force (the chunk continues it),
         ``pos``/``quat`` the object's origin pose (state), ``image`` the camera's
         (…, H, W, 3) uint8 view (image representations; resized to the policy's size);
-        ``noise`` (…, m, 8) the flow's start instead of draws seeded by ``seed``.
+        ``noise`` (…, m, 8) the flow's start instead of draws seeded by ``seed`` (its progress
+        channel is zeroed unless ``progress_noise``).
         """
         if self.cfg.images:
             if image is None:
@@ -112,6 +128,8 @@ class Policy:
         else:
             x0 = torch.randn((len(cond), *shape), generator=g, device=self.device,
                              dtype=cond.dtype)
+        if not self.progress_noise:
+            x0 = calm_progress(x0.clone() if noise is not None else x0)
         if self._graphed is not None:
             z = self._graphed(cond, x0, steps)
         else:
