@@ -14,10 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from realissim.protocol.limits import DOF
-
 from ..base import GroupPolicy
-from .policy import Policy, clip_chunk
+from .policy import Policy, calm_progress, clip_chunk
 
 
 class CFMBatchPolicy:
@@ -50,9 +48,8 @@ class CFMBatchPolicy:
         """The flow's start (k, m, 8) of these worlds' next chunks, from their generators."""
         shape = (self.policy.cfg.chunk, self.policy.cfg.action_dim)
         x = np.stack([self._rngs[w].standard_normal(shape) for w in worlds])
-        if not self.policy.progress_noise:
-            x[..., DOF] = 0  # as Policy.sample does (calm_progress); the stacked path needs it
-        return x
+        # as Policy.sample does: the stacked sweep takes this noise and never calls it
+        return x if self.policy.progress_noise else calm_progress(x)
 
     def act_batch(self, obs, pts, active: np.ndarray, images: np.ndarray | None = None):
         """(worlds, waypoints (k, m, 8), horizon) for the active worlds; ``images`` (N, H, W, 3)

@@ -28,8 +28,8 @@ def clip_chunk(w: np.ndarray) -> np.ndarray:
     return w
 
 
-def calm_progress(x0: torch.Tensor) -> torch.Tensor:
-    """The flow's start with the progress channel at 0, in place; returns ``x0``.
+def calm_progress(x0: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+    """The flow's start (…, m, 8) with the progress channel at 0, in place; returns ``x0``.
 
     Drawn like the joints, progress varies by ~0.1 (sd) between samples for one state, so a
     stop on "progress > 0.9" fires on a lucky draw centimetres short of the goal; from 0 it
