@@ -26,12 +26,8 @@ import torch
 
 from realissim.policy.cfm import Policy
 from realissim.protocol.limits import DOF
+from realissim.protocol.poses import yaw_from_quat
 from realissim.twind.scene import load_scene
-
-
-def yaw_of(q: np.ndarray) -> float:
-    """Yaw of a w-x-y-z quaternion."""
-    return math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
 
 
 def real_demos(path: str) -> list:
@@ -56,7 +52,7 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(2)
     body = load_scene(a.scene).body("tblock")
-    goal_xy, goal_yaw = body.goal.pos[:2], yaw_of(body.goal.quat)
+    goal_xy, goal_yaw = body.goal.pos[:2], yaw_from_quat(body.goal.quat)
     ways = {"drawn": Policy.from_checkpoint(a.checkpoint, progress_noise=True),
             "from 0": Policy.from_checkpoint(a.checkpoint)}
     cfg = ways["from 0"].cfg
@@ -72,7 +68,8 @@ def main() -> None:
             b = d.body_index(cfg.body)
             pos, quat = d.body_pos[i, b], d.body_quat[i, b]
             acc["dist"].append(np.linalg.norm(pos[:2] - goal_xy))
-            acc["yaw"].append(abs((yaw_of(quat) - goal_yaw + math.pi) % (2 * math.pi) - math.pi))
+            dy = (yaw_from_quat(quat) - goal_yaw + math.pi) % (2 * math.pi) - math.pi
+            acc["yaw"].append(abs(dy))
             span = (d.t[-1] - d.t[0]) * (1 + cfg.goal_hold)
             acc["label"].append((d.t[i] - d.t[0]) / span)
             noise = rng.standard_normal((a.draws, cfg.chunk, cfg.action_dim))
