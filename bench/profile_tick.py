@@ -2,6 +2,7 @@
 
     python bench/profile_tick.py --device cuda --worlds 20,4096 --out $OUT/profile.json
     python bench/profile_tick.py --device cpu --worlds 4 --ticks 3        # a smoke run
+    python bench/profile_tick.py --device cpu --worlds 20 --parts 4       # the solver's load
 
 For each N, most important first:
 
@@ -16,7 +17,11 @@ For each N, most important first:
 3. the eval loop (``twind.evaluate``) with the small state policy of bench/data/eval-ckpt,
    one batch of N episodes of ``--sim-s`` s, its phases timed with a device sync at each
    end: physics step, state read-back, trajectory, policy. The syncs cost a little: the
-   phase sum is compared with the same run untimed.
+   phase sum is compared with the same run untimed;
+4. the solver's load per tick in part 1's replay and in part 3's eval loop: constraint rows
+   per world (``data.nefc``) and solver iterations (``data.solver_niter``, the tick's last
+   substep), mean and busiest world. The solver's loop runs until the slowest world
+   converges, so the busiest world's iterations set a batch step's cost.
 """
 
 from __future__ import annotations
@@ -189,6 +194,57 @@ def eval_phases(scene, n: int, device: str, sim_s: float, backend: str = "mujoco
     return out
 
 
+def _load(ph) -> tuple[np.ndarray, np.ndarray]:
+    """Constraint rows and solver iterations of every world after the last step."""
+    return (np.asarray(ph.data.nefc.numpy(), float).ravel(),
+            np.asarray(ph.data.solver_niter.numpy(), float).ravel())
+
+
+def _load_summary(rows: list) -> dict:
+    rows_, iters = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+    return {"ticks": len(rows), "rows_mean": float(rows_.mean()),
+            "rows_busiest": float(rows_.max(axis=1).mean()),
+            "iterations_mean": float(iters.mean()),
+            "iterations_slowest": float(iters.max(axis=1).mean())}
+
+
+def solver_load(scene, n: int, targets: np.ndarray, device: str, ticks: int,
+                sim_s: float) -> dict:
+    """Constraint rows and solver iterations per tick: part 1's replay vs part 3's eval loop."""
+    from realissim.policy.cfm import load_checkpoint_policy
+    from realissim.twind import evaluate as ev
+    from realissim.twind.core import build
+    from realissim.twind.eval_cli import load_starts
+    from realissim.twind.physics.warp_backend import WarpPhysics
+
+    ph = WarpPhysics(scene, n, device)
+    q = targets[np.arange(len(targets))[:, None], np.arange(n)[None] % targets.shape[1]]
+    replayed = []
+    for t in range(ticks + 3):  # the ticks part 1 times
+        ph.step(q[t % len(q)])
+        replayed.append(_load(ph))
+    model = build(scene, "mujoco-warp", device)
+    ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
+    pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
+                                 scene_hash=scene.hash, body_names=model.body_names,
+                                 tick_dt=model.dt)
+    starts = load_starts("pusht")
+    eps = ev.episodes_for(starts, -(-n // len(starts)))[:n]
+    looped = []
+    orig = WarpPhysics.step
+
+    def step(self, *a, **k):
+        orig(self, *a, **k)
+        looped.append(_load(self))
+
+    WarpPhysics.step = step
+    try:
+        ev.evaluate_sweep(model, [pol], eps, n, ev.EvalConfig(max_sim_s=sim_s))
+    finally:
+        WarpPhysics.step = orig
+    return {"replay": _load_summary(replayed), "eval": _load_summary(looped)}
+
+
 def physics_gpu_time(model, pol, eps, n: int, cfg, physics) -> dict:
     """The device time of each physics step inside the eval loop, between CUDA events on the
     stream (no host sync added): against the replay's step it says whether the loop's physics
@@ -230,7 +286,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--ticks", type=int, default=20)
     p.add_argument("--sim-s", type=float, default=3.0)
     p.add_argument("--top", type=int, default=25)
-    p.add_argument("--parts", default="123")
+    p.add_argument("--parts", default="1234")
     p.add_argument("--eval-backend", default="mujoco-warp", choices=("mujoco-warp", "mujoco"),
                    help="part 3's engine (mujoco: the C engine, for the host phases on a CPU)")
     p.add_argument("--out", default="bench/out/profile.json")
@@ -257,7 +313,8 @@ def main(argv: list[str] | None = None) -> dict:
         row = doc["worlds"][str(n)] = {}
         parts = {"1": (replay, (scene, n, targets, a.device, a.ticks)),
                  "2": (kernels, (scene, n, targets, a.device, a.ticks, a.top)),
-                 "3": (eval_phases, (scene, n, a.device, a.sim_s, a.eval_backend))}
+                 "3": (eval_phases, (scene, n, a.device, a.sim_s, a.eval_backend)),
+                 "4": (solver_load, (scene, n, targets, a.device, a.ticks, a.sim_s))}
         for part, (fn, args) in parts.items():
             if part not in a.parts:
                 continue
