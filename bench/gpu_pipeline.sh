@@ -9,13 +9,14 @@ f() { grep -v "^Module\|^Warp\|^   "; }
 s=${SECONDS_EACH:-30}
 lat() {  # name rate seconds twind-args
   timeout $(($3 + 90)) python bench/bench_latency.py --device cuda --rate "$2" --width 480 \
-    --height 270 --seconds "$3" --lab-fps 60 --lab-renderer warp --configs shm-corr \
+    --height 270 --seconds "$3" --lab-fps "${LAB_FPS:-60}" --lab-renderer warp --configs shm-corr \
     --twind-args="$4" --out "$OUT/lat-$1.json" 2>&1 | f | tail -5
 }
 declare -A args=([sync1]="--correction-iterations 1" [pipe1]="--correction-iterations 1 --correction-pipelined"
   [sync3]="--correction-iterations 3" [pipe3]="--correction-iterations 3 --correction-pipelined")
 # ROWS: which runs at 240 Hz, in order (the first also compiles the kernels); a run's name
-# may repeat (alternation): "sync1 pipe1 sync3 pipe3 pipe1 sync1" by default
+# may repeat (alternation): "sync1 pipe1 sync3 pipe3 pipe1 sync1" by default; LAB_FPS: the
+# lab cameras' rate (default 60: fewer frames say whether the overruns follow the lab's load)
 i=0
 for r in ${ROWS:-sync1 pipe1 sync3 pipe3 pipe1 sync1}; do
   i=$((i + 1)); echo "== $i $r"; lat "$i-$r" 240 "$s" "${args[$r]}"

@@ -3,6 +3,7 @@
     python bench/profile_tick.py --device cuda --worlds 20,4096 --out $OUT/profile.json
     python bench/profile_tick.py --device cpu --worlds 4 --ticks 3        # a smoke run
     python bench/profile_tick.py --device cpu --worlds 20 --parts 4       # the solver's load
+    python bench/profile_tick.py --device cuda --worlds 4096 --parts 5    # the host share, named
 
 For each N, most important first:
 
@@ -21,7 +22,11 @@ For each N, most important first:
 4. the solver's load per tick in part 1's replay and in part 3's eval loop: constraint rows
    per world (``data.nefc``) and solver iterations (``data.solver_niter``, the tick's last
    substep), mean and busiest world. The solver's loop runs until the slowest world
-   converges, so the busiest world's iterations set a batch step's cost.
+   converges, so the busiest world's iterations set a batch step's cost;
+5. part 3's eval loop under cProfile (untimed, no syncs added): the functions with the most
+   own time, so the host share at many worlds can be named (on the GPU a device wait shows
+   as the read-back or copy that blocks). The sweep's setup (worlds built, graph captured) is
+   in it once: warp's capture functions (``build_launch_info``) belong to it.
 """
 
 from __future__ import annotations
@@ -245,6 +250,36 @@ def solver_load(scene, n: int, targets: np.ndarray, device: str, ticks: int,
     return {"replay": _load_summary(replayed), "eval": _load_summary(looped)}
 
 
+def eval_cprofile(scene, n: int, device: str, sim_s: float, top: int) -> dict:
+    """Part 3's eval loop under cProfile: the ``top`` functions by own time, ms per tick."""
+    import cProfile
+    import pstats
+
+    from realissim.policy.cfm import load_checkpoint_policy
+    from realissim.twind import evaluate as ev
+    from realissim.twind.core import build
+    from realissim.twind.eval_cli import load_starts
+
+    model = build(scene, "mujoco-warp", device)
+    ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
+    pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
+                                 scene_hash=scene.hash, body_names=model.body_names,
+                                 tick_dt=model.dt)
+    eps = ev.episodes_for(load_starts("pusht"), -(-n // 20))[:n]
+    ev.evaluate_sweep(model, [pol], eps[: min(n, 4)], min(n, 4), ev.EvalConfig(max_sim_s=0.6))
+    prof = cProfile.Profile()
+    prof.enable()
+    res = ev.evaluate_sweep(model, [pol], eps, n, ev.EvalConfig(max_sim_s=sim_s))
+    prof.disable()
+    ticks = sum(r.world_ticks for r in res) / n
+    stats = pstats.Stats(prof).stats
+    rows = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
+    return {"ticks": ticks, "top_own_time": [
+        {"function": f"{Path(f).name}:{line}({name})", "calls": nc,
+         "own_ms_per_tick": tt * 1e3 / ticks, "cum_ms_per_tick": ct * 1e3 / ticks}
+        for (f, line, name), (_, nc, tt, ct, _) in rows]}
+
+
 def physics_gpu_time(model, pol, eps, n: int, cfg, physics) -> dict:
     """The device time of each physics step inside the eval loop, between CUDA events on the
     stream (no host sync added): against the replay's step it says whether the loop's physics
@@ -286,7 +321,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--ticks", type=int, default=20)
     p.add_argument("--sim-s", type=float, default=3.0)
     p.add_argument("--top", type=int, default=25)
-    p.add_argument("--parts", default="1234")
+    p.add_argument("--parts", default="12345")
     p.add_argument("--eval-backend", default="mujoco-warp", choices=("mujoco-warp", "mujoco"),
                    help="part 3's engine (mujoco: the C engine, for the host phases on a CPU)")
     p.add_argument("--out", default="bench/out/profile.json")
@@ -314,7 +349,8 @@ def main(argv: list[str] | None = None) -> dict:
         parts = {"1": (replay, (scene, n, targets, a.device, a.ticks)),
                  "2": (kernels, (scene, n, targets, a.device, a.ticks, a.top)),
                  "3": (eval_phases, (scene, n, a.device, a.sim_s, a.eval_backend)),
-                 "4": (solver_load, (scene, n, targets, a.device, a.ticks, a.sim_s))}
+                 "4": (solver_load, (scene, n, targets, a.device, a.ticks, a.sim_s)),
+                 "5": (eval_cprofile, (scene, n, a.device, a.sim_s, a.top))}
         for part, (fn, args) in parts.items():
             if part not in a.parts:
                 continue
