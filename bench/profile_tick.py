@@ -130,26 +130,37 @@ def kernels(scene, n: int, targets: np.ndarray, device: str, ticks: int, top: in
             "top_by_count": counts.most_common(top) if not timed else None}
 
 
-def eval_phases(scene, n: int, device: str, sim_s: float, backend: str = "mujoco-warp") -> dict:
-    """The eval loop's phases (synced timers) and its untimed wall for the same batch
-    (``backend`` mujoco: the C engine, whose host phases are the GPU loop's too)."""
+def _eval_setup(scene, n: int, device: str, backend: str = "mujoco-warp", warm: bool = True):
+    """The eval loop's model, the small state policy and N episodes of the shipped starts
+    (``warm``: one short sweep first, so kernels are compiled before anything is timed)."""
     from realissim.policy.cfm import load_checkpoint_policy
     from realissim.twind import evaluate as ev
-    from realissim.twind import trajectory
     from realissim.twind.core import build
     from realissim.twind.eval_cli import load_starts
-    from realissim.twind.physics import mujoco_backend, warp_backend
 
     model = build(scene, backend, device)
-    physics = warp_backend.WarpPhysics if backend == "mujoco-warp" else mujoco_backend.MujocoPhysics
     ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
     pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
                                  scene_hash=scene.hash, body_names=model.body_names,
                                  tick_dt=model.dt)
     starts = load_starts("pusht")
     eps = ev.episodes_for(starts, -(-n // len(starts)))[:n]
+    if warm:
+        ev.evaluate_sweep(model, [pol], eps[: min(n, 4)], min(n, 4),
+                          ev.EvalConfig(max_sim_s=0.6))
+    return model, pol, eps
+
+
+def eval_phases(scene, n: int, device: str, sim_s: float, backend: str = "mujoco-warp") -> dict:
+    """The eval loop's phases (synced timers) and its untimed wall for the same batch
+    (``backend`` mujoco: the C engine, whose host phases are the GPU loop's too)."""
+    from realissim.twind import evaluate as ev
+    from realissim.twind import trajectory
+    from realissim.twind.physics import mujoco_backend, warp_backend
+
+    physics = warp_backend.WarpPhysics if backend == "mujoco-warp" else mujoco_backend.MujocoPhysics
+    model, pol, eps = _eval_setup(scene, n, device, backend)
     cfg = ev.EvalConfig(max_sim_s=sim_s)
-    ev.evaluate_sweep(model, [pol], eps[: min(n, 4)], min(n, 4), ev.EvalConfig(max_sim_s=0.6))
     t0 = time.perf_counter()
     res = ev.evaluate_sweep(model, [pol], eps, n, cfg)
     untimed = time.perf_counter() - t0
@@ -216,10 +227,7 @@ def _load_summary(rows: list) -> dict:
 def solver_load(scene, n: int, targets: np.ndarray, device: str, ticks: int,
                 sim_s: float) -> dict:
     """Constraint rows and solver iterations per tick: part 1's replay vs part 3's eval loop."""
-    from realissim.policy.cfm import load_checkpoint_policy
     from realissim.twind import evaluate as ev
-    from realissim.twind.core import build
-    from realissim.twind.eval_cli import load_starts
     from realissim.twind.physics.warp_backend import WarpPhysics
 
     ph = WarpPhysics(scene, n, device)
@@ -228,13 +236,7 @@ def solver_load(scene, n: int, targets: np.ndarray, device: str, ticks: int,
     for t in range(ticks + 3):  # the ticks part 1 times
         ph.step(q[t % len(q)])
         replayed.append(_load(ph))
-    model = build(scene, "mujoco-warp", device)
-    ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
-    pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
-                                 scene_hash=scene.hash, body_names=model.body_names,
-                                 tick_dt=model.dt)
-    starts = load_starts("pusht")
-    eps = ev.episodes_for(starts, -(-n // len(starts)))[:n]
+    model, pol, eps = _eval_setup(scene, n, device, warm=False)
     looped = []
     orig = WarpPhysics.step
 
@@ -255,18 +257,9 @@ def eval_cprofile(scene, n: int, device: str, sim_s: float, top: int) -> dict:
     import cProfile
     import pstats
 
-    from realissim.policy.cfm import load_checkpoint_policy
     from realissim.twind import evaluate as ev
-    from realissim.twind.core import build
-    from realissim.twind.eval_cli import load_starts
 
-    model = build(scene, "mujoco-warp", device)
-    ckpt = sorted((ROOT / "bench" / "data" / "eval-ckpt").glob("ckpt-*.pt"))[-1]
-    pol = load_checkpoint_policy(ckpt, device="cuda" if device.startswith("cuda") else "cpu",
-                                 scene_hash=scene.hash, body_names=model.body_names,
-                                 tick_dt=model.dt)
-    eps = ev.episodes_for(load_starts("pusht"), -(-n // 20))[:n]
-    ev.evaluate_sweep(model, [pol], eps[: min(n, 4)], min(n, 4), ev.EvalConfig(max_sim_s=0.6))
+    model, pol, eps = _eval_setup(scene, n, device)
     prof = cProfile.Profile()
     prof.enable()
     res = ev.evaluate_sweep(model, [pol], eps, n, ev.EvalConfig(max_sim_s=sim_s))
