@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from realissim.policy.cfm import Policy
+from realissim.policy.pushing import wrap
 from realissim.protocol.limits import DOF
 from realissim.protocol.poses import yaw_from_quat
 from realissim.twind.scene import load_scene
@@ -68,8 +69,7 @@ def main() -> None:
             b = d.body_index(cfg.body)
             pos, quat = d.body_pos[i, b], d.body_quat[i, b]
             acc["dist"].append(np.linalg.norm(pos[:2] - goal_xy))
-            dy = (yaw_from_quat(quat) - goal_yaw + math.pi) % (2 * math.pi) - math.pi
-            acc["yaw"].append(abs(dy))
+            acc["yaw"].append(abs(float(wrap(yaw_from_quat(quat) - goal_yaw))))
             span = (d.t[-1] - d.t[0]) * (1 + cfg.goal_hold)
             acc["label"].append((d.t[i] - d.t[0]) / span)
             noise = rng.standard_normal((a.draws, cfg.chunk, cfg.action_dim))
