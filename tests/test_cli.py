@@ -373,3 +373,18 @@ def test_serve_takes_fewer_correction_iterations_and_refuses_absurd_ones():
                         "--correction-iterations", "99", "--listen", "tcp/127.0.0.1:1"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--correction-iterations must lie in 0..50" in r.stderr
+
+
+def test_serve_sets_the_gil_switch_interval_and_refuses_absurd_ones():
+    d = Daemon("--switch-interval-ms", "0.25")
+    s = d.client()
+    try:
+        d.wait_ready(s)
+    finally:
+        s.close()
+        assert d.stop() == 0
+    assert "GIL switch 0.25 ms" in d.output(), d.output()[-2000:]
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "serve",
+                        "--switch-interval-ms", "0", "--listen", "tcp/127.0.0.1:1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--switch-interval-ms must lie in [0.01, 100]" in r.stderr

@@ -175,3 +175,42 @@ def test_start_many_equals_starting_each_world():
         pa, pb = a.at(np.full(5, t)), b.at(np.full(5, t))
         assert np.array_equal(pa.q_des, pb.q_des) and np.array_equal(pa.done, pb.done)
     assert a.ids == b.ids
+
+
+def test_asking_twice_at_one_time_changes_nothing_and_commands_are_not_lost():
+    # the eval loop asks for the next tick's points while the device steps: a second `at`
+    # at the same times must give the same points, and a command in between must count
+    rng = np.random.default_rng(2)
+    wp = np.concatenate([rng.normal(0, 0.2, (4, 8, 7)), np.tile(np.linspace(0, 1, 8),
+                                                               (4, 1))[..., None]], axis=2)
+    once, twice = TrajectoryBatch(np.zeros(7), 4), TrajectoryBatch(np.zeros(7), 4)
+    for b in (once, twice):
+        b.start_many(np.arange(4), wp, 0.5, np.zeros(4), "p")
+    for t in np.linspace(0.0, 0.8, 30):  # runs past the horizon: trajectories end
+        p1 = once.at(np.full(4, t))
+        twice.at(np.full(4, t))
+        p2 = twice.at(np.full(4, t))
+        assert np.array_equal(p1.q_des, p2.q_des) and np.array_equal(p1.index, p2.index)
+        assert np.array_equal(p1.progress, p2.progress) and np.array_equal(p1.done, p2.done)
+    twice.at(np.full(4, 1.1))
+    twice.start(1, wp[0] + 0.1, 0.5, 1.0)
+    after = twice.at(np.full(4, 1.1))  # the new chunk moves world 1: the memo is gone
+    assert not np.allclose(after.q_des[1], wp[1, -1, :7]) and not after.done[1]
+    twice.hold(np.array([0, 1]), np.full(7, 0.3))
+    held = twice.at(np.full(4, 1.1))
+    assert np.array_equal(held.q_des[:2], np.full((2, 7), 0.3)) and twice.ids[:2] == ["", ""]
+    assert np.array_equal(held.q_des[2:], p1.q_des[2:])
+
+
+def test_writing_exact_rows_of_many_worlds_at_once_keeps_the_last_row_of_each():
+    from realissim.twind.physics.warp_backend import WarpPhysics
+
+    ph = WarpPhysics(SCENE, 4, "cpu", graph=False)
+    ph.step(np.tile(SCENE.robot.q_init, (4, 1)) + 0.05)
+    rows = ph.get_exact()
+    new = rows + np.random.default_rng(0).normal(0, 1e-3, rows.shape)
+    ph.set_exact([2, 0, 2], new[[1, 3, 0]])
+    got = ph.get_exact()
+    f32 = lambda r: np.concatenate([r[:1], r[1:].astype(np.float32).astype(np.float64)])  # noqa: E731
+    assert np.array_equal(got[2], f32(new[0])) and np.array_equal(got[0], f32(new[3]))
+    assert np.array_equal(got[[1, 3]], rows[[1, 3]])  # untouched worlds keep their state

@@ -82,6 +82,10 @@ def cmd_serve(args) -> int:
     from .server import TwinConflict, TwinServer
     from .twin import Twin
 
+    if not 0.01 <= args.switch_interval_ms <= 100:
+        print(f"twind: --switch-interval-ms must lie in [0.01, 100], got "
+              f"{args.switch_interval_ms}", file=sys.stderr)
+        return 2
     try:
         scene = load_scene(args.scene)
         if args.real_camera_size:  # the same lenses delivering smaller images (the demo's lab)
@@ -157,12 +161,15 @@ def cmd_serve(args) -> int:
         session.close()
         return 3
     _install_signals(server.stop)
+    # every thread that wants the GIL waits up to this long while another holds it: at
+    # 240 Hz a tick has 4.2 ms, Python's default 5 ms would stall whole ticks
+    sys.setswitchinterval(args.switch_interval_ms / 1e3)
     try:
         if args.record:
             server.start_recording(with_frames=args.record_frames)
         # the server's "twind started" event names scene, rate and backend: only the rest here
-        log.info("rs/%s on %s, scene file %s, device %s%s", args.twin, listen or "config",
-                 scene.path, args.device,
+        log.info("rs/%s on %s, scene file %s, device %s, GIL switch %g ms%s", args.twin,
+                 listen or "config", scene.path, args.device, sys.getswitchinterval() * 1e3,
                  f", lockstep (lag {args.lockstep:g} s)" if lockstep else "")
         server.run(args.duration)
     finally:
@@ -273,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "initial state")
     s.add_argument("--start-index", type=int, default=0, metavar="K",
                    help="which world of a multi-state --start-from file (default 0)")
+    s.add_argument("--switch-interval-ms", type=float, default=0.5, metavar="MS",
+                   help="the GIL's switch interval while serving (default 0.5; Python's own "
+                   "is 5): how long a Zenoh callback or the render worker may keep the tick "
+                   "thread waiting each time the tick releases the GIL")
     add_session_args(s, default_mode="router")
     s.set_defaults(fn=cmd_serve)
 

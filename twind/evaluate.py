@@ -245,14 +245,14 @@ class _Init:
         rows[:, 0] = 0.0
         rows[:, self.qvel] = rows[:, self.act] = rows[:, self.warm] = 0.0
         rows[:, self.ctrl] = self.q0
-        for w, (x, y, yaw) in enumerate(poses):
-            rows[w, self.qpos:self.qpos + 3] = (x, y, self.z)
-            q = quat_from_yaw(yaw)
-            rows[w, self.qpos + 3:self.qpos + 7] = q / np.linalg.norm(q)  # as set_state
-        st.physics.set_exact(np.arange(len(poses)), rows)
-        for w in range(len(poses)):
-            st.traj.hold(w, self.q0)
-        st.traj.ids = [""] * len(poses)
+        xyyaw = np.asarray(poses, np.float64).reshape(len(poses), 3)
+        rows[:, self.qpos:self.qpos + 2] = xyyaw[:, :2]
+        rows[:, self.qpos + 2] = self.z
+        unit = [(q := quat_from_yaw(float(yaw))) / np.linalg.norm(q) for yaw in xyyaw[:, 2]]
+        rows[:, self.qpos + 3:self.qpos + 7] = unit  # normalised as set_state does
+        worlds = np.arange(len(poses))
+        st.physics.set_exact(worlds, rows)
+        st.traj.hold(worlds, self.q0)
         st.seq[:] = 0
 
 
@@ -373,6 +373,10 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                 _ask(model, policies[p], st, obs, pts, asking, sl,
                      None if images is None else images[sl])
         pts = step(model, st, Control())
+        if n > 1 and all((tick + 1) % per for per in periods):
+            # no policy call before the next tick: its q' is known now, so work it out
+            # while a GPU backend computes this one (the trajectory keeps the result)
+            st.traj.at(st.times())
         wticks += active
     return _BatchResult(ended, wticks, failures)
 

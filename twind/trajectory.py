@@ -64,6 +64,9 @@ class TrajectoryBatch:
         self.last_index = np.full(nworld, -1, np.int64)
         self.last_progress = np.zeros(nworld)
         self.last_done = np.ones(nworld, bool)
+        # the last ``at`` of a multi-world batch, (times, points), until a command changes
+        # a trajectory: the eval loop computes the next tick's points while the device steps
+        self._memo: tuple[np.ndarray, TrajectoryPoints] | None = None
 
     # ------------------------------------------------------------ commands
     def start(self, world: int, waypoints: np.ndarray, horizon: float, now: float,
@@ -73,6 +76,7 @@ class TrajectoryBatch:
         if w.ndim != 2 or w.shape[1] != DOF + 1 or len(w) < 1:
             raise ValueError(f"waypoints must be (m >= 1, {DOF + 1}), got {w.shape}")
         self._reserve(len(w))
+        self._memo = None
         self.q_hold[world] = self.last_q[world]
         self.waypoints[world, : len(w)] = w
         self.m[world] = len(w)
@@ -89,13 +93,14 @@ class TrajectoryBatch:
             raise ValueError(f"waypoints must be ({len(worlds)}, m, {DOF + 1}), got {w.shape}")
         m = w.shape[1]
         self._reserve(m)
+        self._memo = None
         self.q_hold[worlds] = self.last_q[worlds]
         self.waypoints[worlds, :m] = w
         self.m[worlds] = m
         self.horizon[worlds] = float(horizon)
         self.t0[worlds] = np.broadcast_to(np.asarray(now, np.float64), (len(worlds),))
-        for k in worlds:
-            self.ids[int(k)] = ident
+        for k in worlds.tolist():
+            self.ids[k] = ident
 
     def _reserve(self, m: int) -> None:
         """Room for ``m`` waypoints in every world (capacity only grows)."""
@@ -104,12 +109,14 @@ class TrajectoryBatch:
             grown[:, : self.waypoints.shape[1]] = self.waypoints
             self.waypoints = grown
 
-    def hold(self, world: int, q: np.ndarray) -> None:
-        """Cancel ``world``'s trajectory and hold ``q`` (after a reset): no trajectory, so
-        its id is cleared too."""
+    def hold(self, world: int | np.ndarray, q: np.ndarray) -> None:
+        """Cancel the trajectory of ``world`` (an index or an array of them) and hold ``q``
+        (after a reset): no trajectory, so its id is cleared too."""
+        self._memo = None
         self.q_hold[world] = q
         self.m[world] = 0
-        self.ids[world] = ""
+        for k in np.atleast_1d(world).tolist():
+            self.ids[k] = ""
         self.last_q[world] = q
         self.last_index[world] = -1
         self.last_progress[world] = 0.0
@@ -121,6 +128,12 @@ class TrajectoryBatch:
         now = np.broadcast_to(np.asarray(now, np.float64), (self.nworld,))
         if self.nworld == 1:
             return self._at_one(float(now[0]))
+        if self._memo is not None and np.array_equal(self._memo[0], now):
+            # asked again at the same times with no command between: the same points (the
+            # first call already ended what finished)
+            p = self._memo[1]
+            return TrajectoryPoints(p.q_des.copy(), p.index.copy(), p.progress.copy(),
+                                    p.done.copy())
         q = self.q_hold.copy()
         index, progress = self.last_index.copy(), self.last_progress.copy()
         done = np.ones(self.nworld, bool)
@@ -148,6 +161,8 @@ class TrajectoryBatch:
             self.m[ended] = 0
         self.last_q, self.last_index, self.last_progress, self.last_done = (
             q.copy(), index, progress, done)
+        self._memo = (now.copy(), TrajectoryPoints(q.copy(), index.copy(), progress.copy(),
+                                                   done.copy()))
         return TrajectoryPoints(q, index.copy(), progress.copy(), done.copy())
 
     def _at_one(self, now: float) -> TrajectoryPoints:
@@ -190,12 +205,14 @@ class TrajectoryBatch:
         n = len(arrays["m"])
         if n != self.nworld:
             raise ValueError(f"trajectory state holds {n} worlds, this batch {self.nworld}")
+        self._memo = None
         for f in FIELDS:
             setattr(self, f, np.array(arrays[f]))
         self.ids = [str(s) for s in arrays["ids"]]
 
     def copy_world(self, src: TrajectoryBatch, i: int, worlds: np.ndarray) -> None:
         """Copy world ``i`` of ``src`` into ``worlds`` of this batch."""
+        self._memo = None
         self._reserve(src.waypoints.shape[1])
         for f in FIELDS:
             mine, theirs = getattr(self, f), getattr(src, f)

@@ -395,15 +395,29 @@ class WarpPhysics:
             raise ValueError(f"exact state rows must be ({len(worlds)}, {1 + sum(sizes)}), "
                              f"got {rows.shape}")
         self._host_fresh = False
+        # one copy per array for all the worlds (a copy per world and array cost ~0.1 s
+        # per 1000 worlds: the eval resets every world of a batch); a world named twice
+        # takes its last row, as row-by-row writes would
+        ids = np.asarray(worlds, np.int64)
+        _, first_of_reversed = np.unique(ids[::-1], return_index=True)
+        keep = len(ids) - 1 - first_of_reversed
+        ids, rows = ids[keep], rows[keep]
+        every = len(ids) == self.nworld
+        self._time[ids] = rows[:, 0]
         with wp.ScopedDevice(self.device):
-            for w, row in zip(worlds, rows):
-                self._time[w] = row[0]
-                o = 1
-                for arr, n in zip(self._exact_parts(), sizes):
-                    if n:
-                        arr[w].assign(row[o:o + n].astype(np.float32))
-                    o += n
-                self.data.xfrc_applied[w].zero_()
+            o = 1
+            for arr, n in zip(self._exact_parts(), sizes):
+                if n:
+                    host = np.empty(arr.shape, np.float32) if every else arr.numpy().copy()
+                    host[ids] = rows[:, o:o + n]
+                    arr.assign(host)
+                o += n
+            if every:
+                self.data.xfrc_applied.zero_()
+            else:
+                forces = self.data.xfrc_applied.numpy().copy()
+                forces[ids] = 0.0
+                self.data.xfrc_applied.assign(forces)
             mjw.kinematics(self.mjw_model, self.data)
 
     def unstable(self) -> np.ndarray:
