@@ -200,6 +200,35 @@ def test_shipped_starts_and_cli_report(tmp_path):
     r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--save-short"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--save-short needs --save-failures FILE" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "eval", "--latency-ms",
+                        "500"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--latency-ms 500.0 must lie in [0, the period 500 ms)" \
+        in r.stderr
+
+
+def test_a_late_chunk_starts_late_without_the_waypoints_due_on_the_way(model):
+    from realissim.twind.core import make_state
+    from realissim.twind.evaluate import _Delay
+
+    st = make_state(model, 2)
+    delay = _Delay(2.5 * model.dt, model.dt)  # seen on the 3rd tick, sent after 2
+    m, h = 32, 1.0
+    w = np.column_stack([np.tile(SCENE.robot.q_init, (m, 1)) + np.linspace(0, 0.1, m)[:, None],
+                         np.linspace(0, 1, m)])
+    delay.send(5, np.array([1]), w[None], h)
+    for tick in (5, 6, 7):
+        delay.arrive(st, tick)
+        assert st.traj.m[1] == 0 and delay.due(8) and not delay.due(tick)
+    delay.arrive(st, 8)
+    skip = round(2 * model.dt / (h / m))  # the runner's: ticks gone by x tick / waypoint
+    assert skip == 1 and st.traj.m[1] == m - skip and not delay.pending
+    assert np.array_equal(st.traj.waypoints[1, : m - skip], w[skip:])
+    assert st.traj.horizon[1] == pytest.approx(h * (m - skip) / m) and st.traj.m[0] == 0
+    now = _Delay(0.0, model.dt)
+    now.send(3, np.array([0]), w[None], h)
+    assert now.due(3)
+    now.arrive(st, 3)
+    assert st.traj.m[0] == m  # no latency: the whole chunk, at once
 
 
 def test_twind_serves_failure_states_and_resets_to_them_by_index(model, tmp_path):

@@ -105,6 +105,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--flow-steps", type=int, default=None,
                    help="Euler steps per chunk (the runner's --flow-steps; default: the "
                    "checkpoint's)")
+    e.add_argument("--latency-ms", type=float, default=0.0,
+                   help="start each chunk this long after the state it was computed from, "
+                   "without the waypoints that fell due meanwhile, as the runner's chunks "
+                   "reach the twin (its log says 'latency median'; default 0: at once)")
     e.add_argument("--progress-noise", action="store_true",
                    help="draw the progress channel's flow start from noise, as in training "
                    "(the runner's --progress-noise; default: from 0, so the stop does not "
@@ -149,6 +153,10 @@ def cmd_eval(args) -> int:
     if args.period <= 0 or (args.flow_steps is not None and args.flow_steps < 1):
         print("twind eval: --period must be > 0 and --flow-steps >= 1", file=sys.stderr)
         return 2
+    if not 0 <= args.latency_ms < 1e3 * args.period:
+        print(f"twind eval: --latency-ms {args.latency_ms} must lie in [0, the period "
+              f"{1e3 * args.period:g} ms)", file=sys.stderr)
+        return 2
     try:
         scene = load_scene(args.scene)
         starts = load_starts(args.starts)
@@ -157,7 +165,7 @@ def cmd_eval(args) -> int:
         return 2
     episodes = episodes_for(starts, args.repeats, args.seed)
     cfg = EvalConfig(max_sim_s=args.max_sim_s, stop_progress=args.stop_progress,
-                     save_short=args.save_short)
+                     save_short=args.save_short, latency_s=args.latency_ms / 1e3)
     specs = args.policies or ["hold"]
     if args.ray or args.ray_address:
         from .eval_ray import INSTALL_HINT, available, evaluate_on_ray

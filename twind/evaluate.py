@@ -79,6 +79,9 @@ class EvalConfig:
     # also keep the end state of every episode that stopped on its progress off the goal
     # ("short": the last centimetres a demonstration from there teaches)
     save_short: bool = False
+    # a chunk starts this long (sim s) after the state it was computed from, with the
+    # waypoints already due dropped, as a runner's chunks reach the twin (0: at once)
+    latency_s: float = 0.0
 
 
 @dataclass
@@ -305,6 +308,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
     ended: list[Outcome | None] = [None] * n
     failures = []
     pts = st.traj.at(st.times())  # the q' in force before the first tick
+    delay = _Delay(cfg.latency_s, model.dt)
 
     def failure_info(w: int, kind: str) -> dict:
         e = eps[w]
@@ -366,14 +370,15 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                 images = _images(model, policies[asked[0][0]], obs, n, renderers, views)
                 for worlds, waypoints, horizon in joint.act_groups(obs, pts, asking, asked,
                                                                    images):
-                    _start(st, worlds, waypoints, horizon)
+                    delay.send(tick, worlds, waypoints, horizon)
                 asked = []
             for p, sl in asked:
                 images = _images(model, policies[p], obs, n, renderers, views)
                 _ask(model, policies[p], st, obs, pts, asking, sl,
-                     None if images is None else images[sl])
+                     None if images is None else images[sl], delay.sender(tick))
+        delay.arrive(st, tick)
         pts = step(model, st, Control())
-        if n > 1 and all((tick + 1) % per for per in periods):
+        if n > 1 and all((tick + 1) % per for per in periods) and not delay.due(tick + 1):
             # no policy call before the next tick: its q' is known now, so work it out
             # while a GPU backend computes this one (the trajectory keeps the result)
             st.traj.at(st.times())
@@ -399,8 +404,9 @@ def _images(model: TwinModel, policy: Policy, obs, n: int, renderers: dict,
 
 
 def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.ndarray,
-         sl: slice, images: np.ndarray | None = None) -> None:
-    """One policy call for the active worlds of slice ``sl``; its chunks start now."""
+         sl: slice, images: np.ndarray | None, send: Callable) -> None:
+    """One policy call for the active worlds of slice ``sl``; its chunks go to ``send``
+    (worlds, waypoints (k, m, 8), horizon, id)."""
     batched = getattr(policy, "act_batch", None)
     if batched is not None:
         # array policies (e.g. a network over all worlds) skip the per-world messages
@@ -409,21 +415,64 @@ def _ask(model: TwinModel, policy: Policy, st: TwinState, obs, pts, active: np.n
                                                  images=images)
         else:
             worlds, waypoints, horizon = batched(_slice(obs, sl), _slice(pts, sl), active[sl])
-        _start(st, np.asarray(worlds) + sl.start, waypoints, horizon)
+        send(np.asarray(worlds) + sl.start, waypoints, horizon)
         return
     states = [world_state(model, st, obs, pts, w) if active[w] else None
               for w in range(sl.start, sl.stop)]
     for k, c in enumerate(policy.act(states)):
         w = sl.start + k
         if c is not None and active[w]:
-            st.start_trajectory(w, c.waypoints, c.horizon, c.ident)
+            send(np.array([w]), np.asarray(c.waypoints)[None], c.horizon, c.ident)
 
 
-def _start(st: TwinState, worlds: np.ndarray, waypoints, horizon: float) -> None:
+def _start(st: TwinState, worlds: np.ndarray, waypoints, horizon: float,
+           ident: str = "policy") -> None:
     """Chunks for ``worlds`` that start now."""
     if len(worlds):
         st.traj.start_many(worlds, np.asarray(waypoints), float(horizon), st.times()[worlds],
-                           "policy")
+                           ident)
+
+
+class _Delay:
+    """Chunks on their way to the twin: each starts ``latency_s`` after the state it came
+    from (at the first tick after it would arrive), without the waypoints that fell due on
+    the way (the runner drops them: ``realissim-policy``'s ``skip``)."""
+
+    def __init__(self, latency_s: float, dt: float):
+        if latency_s < 0:
+            raise ValueError(f"latency_s must be >= 0, got {latency_s}")
+        self.ticks = int(math.ceil(latency_s / dt - 1e-9))  # the tick that first sees it
+        self.elapsed = int(math.floor(latency_s / dt + 1e-9)) * dt  # when the runner sends
+        self.pending: list[tuple[int, np.ndarray, np.ndarray, float, str]] = []
+
+    def send(self, tick: int, worlds, waypoints, horizon: float, ident: str = "policy"
+             ) -> None:
+        """A chunk computed from the state of ``tick``."""
+        w = np.asarray(waypoints)
+        if self.ticks and w.shape[1] > 1:
+            m = w.shape[1]
+            skip = min(int(round(self.elapsed / (horizon / m))), m - 1)
+            w, horizon = w[:, skip:], horizon * (m - skip) / m
+        self.pending.append((tick + self.ticks, np.asarray(worlds), w, float(horizon), ident))
+
+    def sender(self, tick: int) -> Callable:
+        return lambda worlds, waypoints, horizon, ident="policy": self.send(
+            tick, worlds, waypoints, horizon, ident)
+
+    def due(self, tick: int) -> bool:
+        return any(t <= tick for t, *_ in self.pending)
+
+    def arrive(self, st: TwinState, tick: int) -> None:
+        """Start every chunk that has reached the twin by ``tick``, in the order sent."""
+        if not self.pending:
+            return
+        keep = []
+        for entry in self.pending:
+            if entry[0] <= tick:
+                _start(st, *entry[1:])
+            else:
+                keep.append(entry)
+        self.pending = keep
 
 
 def _slice(arrays, sl: slice):
