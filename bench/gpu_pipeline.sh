@@ -13,10 +13,12 @@ lat() {  # name rate seconds twind-args
     --twind-args="$4" --out "$OUT/lat-$1.json" 2>&1 | f | tail -5
 }
 declare -A args=([sync1]="--correction-iterations 1" [pipe1]="--correction-iterations 1 --correction-pipelined"
-  [sync3]="--correction-iterations 3" [pipe3]="--correction-iterations 3 --correction-pipelined")
+  [sync3]="--correction-iterations 3" [pipe3]="--correction-iterations 3 --correction-pipelined"
+  [gil5]="--correction-iterations 1 --switch-interval-ms 5")
 # ROWS: which runs at 240 Hz, in order (the first also compiles the kernels); a run's name
 # may repeat (alternation): "sync1 pipe1 sync3 pipe3 pipe1 sync1" by default; LAB_FPS: the
-# lab cameras' rate (default 60: fewer frames say whether the overruns follow the lab's load)
+# lab cameras' rate (default 60: fewer frames say whether the overruns follow the lab's load);
+# gil5 is sync1 with Python's own GIL switch interval (twind's default is 0.5 ms)
 i=0
 for r in ${ROWS:-sync1 pipe1 sync3 pipe3 pipe1 sync1}; do
   i=$((i + 1)); echo "== $i $r"; lat "$i-$r" 240 "$s" "${args[$r]}"
