@@ -101,8 +101,12 @@ class Bench:
         pols = [self.policy(model, c) for c in ckpts]
         mem0 = gpu_mem_mib()
         t0 = time.perf_counter()
-        res = evaluate_sweep(model, pols, episodes, nworld, EvalConfig(max_sim_s=max_sim_s),
-                             stack=stack)
+        # only when asked: a baseline tree's EvalConfig may predate these fields
+        late = {"latency_s": self.args.latency_ms / 1e3} if self.args.latency_ms else {}
+        if self.args.no_overlap:
+            late["overlap"] = False
+        cfg = EvalConfig(max_sim_s=max_sim_s, **late)
+        res = evaluate_sweep(model, pols, episodes, nworld, cfg, stack=stack)
         wall = time.perf_counter() - t0
         ticks = sum(r.world_ticks for r in res)
         sim = sum(r.sim_s for r in res)
@@ -259,6 +263,11 @@ def main() -> int:
                    help="which engines run (mujoco-warp needs a CUDA --device)")
     p.add_argument("--no-cuda-graphs", action="store_true",
                    help="sample the policy's flow eagerly (the baseline of its CUDA graphs)")
+    p.add_argument("--latency-ms", type=float, default=0.0,
+                   help="chunks start this long after their state (twind eval --latency-ms); "
+                   "from one tick on, the policy decides while the device steps")
+    p.add_argument("--no-overlap", action="store_true",
+                   help="with --latency-ms: decide before stepping (the baseline)")
     p.add_argument("--out", default="bench/out/eval.json")
     a = p.parse_args()
     a.worlds = [int(w) for w in a.worlds.split(",")]

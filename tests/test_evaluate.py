@@ -331,3 +331,48 @@ def test_the_expert_as_a_policy_reaches_its_known_rate(model):
     assert s["n"] == 20
     assert s["wilson95"][1] >= 0.9 and s["rate"] >= 0.8, res.summary()
     assert all(o.sim_time < 60.0 for o in res.outcomes if o.success)
+
+
+def test_deciding_while_the_device_steps_changes_no_outcome(model, monkeypatch):
+    # with chunks a tick late (the runner's latency) an array policy decides after the tick's
+    # step is launched; the outcomes must be those of deciding first
+    from pathlib import Path
+
+    from realissim.policy.cfm import load_checkpoint_policy
+
+    ckpt = sorted((Path(__file__).parents[1] / "bench/data/eval-ckpt").glob("ckpt-*.pt"))[-1]
+    from realissim.twind.core import make_state
+
+    physics = type(make_state(model, 1).physics)
+    steps = []
+    orig = physics.step
+    monkeypatch.setattr(physics, "step", lambda self, *a, **k: (steps.append(1),
+                                                                 orig(self, *a, **k))[1])
+
+    class Spy:
+        """The checkpoint's policy, noting how many ticks were stepped when it decides."""
+
+        def __init__(self):
+            self.inner = load_checkpoint_policy(ckpt, scene_hash=model.scene.hash,
+                                                body_names=model.body_names)
+            self.period, self.seen = self.inner.period, []
+
+        def reset(self, nworld, seeds):
+            self.inner.reset(nworld, seeds)
+
+        def act_batch(self, obs, pts, active):
+            self.seen.append(len(steps))
+            return self.inner.act_batch(obs, pts, active)
+
+    eps = episodes_for(STARTS, 1, seed=3)
+    out = {}
+    for overlap in (False, True):
+        steps.clear()
+        spy = Spy()
+        cfg = EvalConfig(max_sim_s=2.0, latency_s=1.5 * model.dt, overlap=overlap)
+        out[overlap] = (evaluate(model, spy, eps, nworld=3, config=cfg), spy.seen)
+    (first, seen_first), (during, seen_during) = out[False], out[True]
+    assert [o.__dict__ for o in first.outcomes] == [o.__dict__ for o in during.outcomes]
+    assert first.world_ticks == during.world_ticks
+    assert seen_first[0] == 0 and seen_during[0] == 1  # tick 0: before / after its step
+    assert len(seen_first) == len(seen_during) > 2

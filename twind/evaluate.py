@@ -82,6 +82,9 @@ class EvalConfig:
     # a chunk starts this long (sim s) after the state it was computed from, with the
     # waypoints already due dropped, as a runner's chunks reach the twin (0: at once)
     latency_s: float = 0.0
+    # with latency_s of a tick or more, array policies decide while the device steps the
+    # tick (the same outcomes as deciding first; False: decide first, the baseline)
+    overlap: bool = True
 
 
 @dataclass
@@ -360,24 +363,36 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             if not active.any():
                 break
         due = [k for k, per in enumerate(periods) if tick % per == 0]
+        asked = []
         if due:
             asking = active & ~passed  # past its progress a world only runs its chunk out
-            obs = st.observe()
-            views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
             asked = [groups[k] for k in due if asking[groups[k][1]].any()]
+        stepped = False
+        if asked:
+            obs = st.observe()
+            seen = pts
+            if cfg.overlap and delay.ticks and all(hasattr(policies[p], "act_batch")
+                                                   for p, _ in asked):
+                # its chunks start a tick later at the earliest: the device steps this
+                # tick while the policy decides (array policies: they read only obs, pts)
+                delay.arrive(st, tick)
+                pts = step(model, st, Control())
+                stepped = True
+            views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
             if joint is not None and len(asked) > 1:
                 # stacked members share one camera (if any) and one call
                 images = _images(model, policies[asked[0][0]], obs, n, renderers, views)
-                for worlds, waypoints, horizon in joint.act_groups(obs, pts, asking, asked,
+                for worlds, waypoints, horizon in joint.act_groups(obs, seen, asking, asked,
                                                                    images):
                     delay.send(tick, worlds, waypoints, horizon)
                 asked = []
             for p, sl in asked:
                 images = _images(model, policies[p], obs, n, renderers, views)
-                _ask(model, policies[p], st, obs, pts, asking, sl,
+                _ask(model, policies[p], st, obs, seen, asking, sl,
                      None if images is None else images[sl], delay.sender(tick))
-        delay.arrive(st, tick)
-        pts = step(model, st, Control())
+        if not stepped:
+            delay.arrive(st, tick)
+            pts = step(model, st, Control())
         if n > 1 and all((tick + 1) % per for per in periods) and not delay.due(tick + 1):
             # no policy call before the next tick: its q' is known now, so work it out
             # while a GPU backend computes this one (the trajectory keeps the result)
