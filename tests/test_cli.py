@@ -359,32 +359,36 @@ def test_twind_logs_each_event_once_and_a_client_leaving_is_no_warning():
         "[follower/pkgtest] follower/pkgtest joined", "[follower/pkgtest] follower/pkgtest left"]
 
 
-def test_serve_takes_fewer_correction_iterations_and_refuses_absurd_ones():
-    d = Daemon("--correction-iterations", "1", "--correction-pipelined")
+def _serve_once(*args: str) -> str:
+    """What a daemon started with ``args`` logs by the time it is ready and stopped."""
+    d = Daemon(*args)
     s = d.client()
     try:
         d.wait_ready(s)
     finally:
         s.close()
         assert d.stop() == 0
-    assert "visual correction 1 iterations per frame, pipelined" in d.output(), \
-        d.output()[-2000:]
-    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "serve",
-                        "--correction-iterations", "99", "--listen", "tcp/127.0.0.1:1"],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "--correction-iterations must lie in 0..50" in r.stderr
+    return d.output()
+
+
+def _serve_refused(*args: str) -> str:
+    """stderr of ``twind serve args`` that must exit 2 before it starts anything."""
+    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "serve", *args,
+                        "--listen", "tcp/127.0.0.1:1"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    return r.stderr
+
+
+def test_serve_takes_fewer_correction_iterations_and_refuses_absurd_ones():
+    out = _serve_once("--correction-iterations", "1", "--correction-pipelined")
+    assert "visual correction 1 iterations per frame, pipelined" in out, out[-2000:]
+    assert "--correction-iterations must lie in 0..50" in _serve_refused(
+        "--correction-iterations", "99")
 
 
 def test_serve_sets_the_gil_switch_interval_and_refuses_absurd_ones():
-    d = Daemon("--switch-interval-ms", "0.25")
-    s = d.client()
-    try:
-        d.wait_ready(s)
-    finally:
-        s.close()
-        assert d.stop() == 0
-    assert "GIL switch 0.25 ms" in d.output(), d.output()[-2000:]
-    r = subprocess.run([sys.executable, "-m", "realissim.twind.cli", "serve",
-                        "--switch-interval-ms", "0", "--listen", "tcp/127.0.0.1:1"],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "--switch-interval-ms must lie in [0.01, 100]" in r.stderr
+    out = _serve_once("--switch-interval-ms", "0.25")
+    assert "GIL switch 0.25 ms" in out, out[-2000:]
+    assert "--switch-interval-ms must lie in [0.01, 100]" in _serve_refused(
+        "--switch-interval-ms", "0")
