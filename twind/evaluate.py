@@ -6,7 +6,9 @@ given block poses, a policy is asked for a chunk every ``period`` ticks per worl
 policy's own progress passes ``stop_progress``, or at ``max_sim_s``. As on the robot,
 where the runner stops asking but the twin runs the chunk it was sent to its end, a
 world whose progress passed is no longer asked and is scored once that chunk is done
-and ``settle_s`` has passed (``EvalConfig.finish_chunk``). Outcomes are
+and ``settle_s`` has passed (``EvalConfig.finish_chunk``). With ``latency_s`` a chunk
+starts that long after its state, as a runner's chunks reach the twin (``EvalConfig``
+says how; from one tick on an array policy decides while the device steps). Outcomes are
 scored two ways (the paper's): the policy's progress and the ground truth (block
 within ``pos_tol``/``yaw_tol`` of its goal). States where an episode got stuck are
 kept as exact world states, to be saved as start states of later runs.
