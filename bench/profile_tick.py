@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import platform
 import sys
@@ -43,6 +44,17 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
+
+
+@contextlib.contextmanager
+def _patched(cls, name: str, wrap):
+    """``cls.name`` replaced by ``wrap(original)`` inside the block, restored after it."""
+    orig = getattr(cls, name)
+    setattr(cls, name, wrap(orig))
+    try:
+        yield orig
+    finally:
+        setattr(cls, name, orig)
 
 
 def _sync(device: str) -> None:
@@ -175,29 +187,26 @@ def eval_phases(scene, n: int, device: str, sim_s: float, backend: str = "mujoco
                (trajectory.TrajectoryBatch, "at", "trajectory"),
                (trajectory.TrajectoryBatch, "start_many", "trajectory"),
                (type(pol), "act_batch", "policy")]
-    saved = []
-    for cls, name, phase in patches:
-        orig = getattr(cls, name, None)
-        if orig is None:
-            continue
-        saved.append((cls, name, orig))
+    def timer(phase: str):
+        def wrap(orig):
+            def timed(*a, **k):
+                _sync(device)
+                t = time.perf_counter()
+                out = orig(*a, **k)
+                _sync(device)
+                spent[phase] += time.perf_counter() - t
+                calls[phase] += 1
+                return out
+            return timed
+        return wrap
 
-        def timed(*a, _orig=orig, _phase=phase, **k):
-            _sync(device)
-            t = time.perf_counter()
-            out = _orig(*a, **k)
-            _sync(device)
-            spent[_phase] += time.perf_counter() - t
-            calls[_phase] += 1
-            return out
-        setattr(cls, name, timed)
-    try:
+    with contextlib.ExitStack() as stack:
+        for cls, name, phase in patches:
+            if getattr(cls, name, None) is not None:
+                stack.enter_context(_patched(cls, name, timer(phase)))
         t0 = time.perf_counter()
         ev.evaluate_sweep(model, [pol], eps, n, cfg)
         wall = time.perf_counter() - t0
-    finally:
-        for cls, name, orig in saved:
-            setattr(cls, name, orig)
     phases = {k: {"ms_per_tick": v * 1e3 / ticks, "calls": calls[k]} for k, v in spent.items()}
     rest = wall - sum(spent.values())
     phases["rest (the eval loop's own host work)"] = {"ms_per_tick": rest * 1e3 / ticks,
@@ -238,17 +247,15 @@ def solver_load(scene, n: int, targets: np.ndarray, device: str, ticks: int,
         replayed.append(_load(ph))
     model, pol, eps = _eval_setup(scene, n, device, warm=False)
     looped = []
-    orig = WarpPhysics.step
 
-    def step(self, *a, **k):
-        orig(self, *a, **k)
-        looped.append(_load(self))
+    def loading(orig):
+        def step(self, *a, **k):
+            orig(self, *a, **k)
+            looped.append(_load(self))
+        return step
 
-    WarpPhysics.step = step
-    try:
+    with _patched(WarpPhysics, "step", loading):
         ev.evaluate_sweep(model, [pol], eps, n, ev.EvalConfig(max_sim_s=sim_s))
-    finally:
-        WarpPhysics.step = orig
     return {"replay": _load_summary(replayed), "eval": _load_summary(looped)}
 
 
@@ -282,24 +289,22 @@ def physics_gpu_time(model, pol, eps, n: int, cfg, physics) -> dict:
     from realissim.twind import evaluate as ev
 
     pairs: list[tuple] = []
-    orig = physics.step
 
-    def step(self, *a, **k):
-        stream = wp.get_stream(self.device)
-        e0, e1 = wp.Event(self.device, enable_timing=True), wp.Event(self.device,
-                                                                      enable_timing=True)
-        stream.record_event(e0)
-        orig(self, *a, **k)
-        stream.record_event(e1)
-        pairs.append((e0, e1))
+    def timing(orig):
+        def step(self, *a, **k):
+            stream = wp.get_stream(self.device)
+            e0, e1 = wp.Event(self.device, enable_timing=True), wp.Event(self.device,
+                                                                          enable_timing=True)
+            stream.record_event(e0)
+            orig(self, *a, **k)
+            stream.record_event(e1)
+            pairs.append((e0, e1))
+        return step
 
-    physics.step = step
-    try:
+    with _patched(physics, "step", timing):
         t0 = time.perf_counter()
         ev.evaluate_sweep(model, [pol], eps, n, cfg)
         wall = time.perf_counter() - t0
-    finally:
-        physics.step = orig
     wp.synchronize()
     ms = np.array([wp.get_event_elapsed_time(a, b) for a, b in pairs])
     return {"steps": len(ms), "gpu_ms_per_step_p50": float(np.median(ms)),
