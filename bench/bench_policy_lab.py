@@ -14,10 +14,12 @@
    and the policy runner of ``realissim-policy`` (the same ``PolicyRunner``, in this process)
    acts until its progress passes ``--stop-progress`` (0.9) or ``--max-s``. Success is the
    LAB's ground truth: block within 1 cm / 5 deg of the goal after the runner stopped and
-   the twin ran its last chunk out, 0.3 s later (as ``twind eval`` scores); whether the
+   the twin ran its last chunk out, 0.3 s later (as ``twind eval --score-at-stop``
+   scores); whether the
    policy's own progress passed is reported beside it.
-   ``--deploy offline`` instead runs ``twind eval --checkpoint`` (no Zenoh, the twin's own
-   physics, ground-truth success): the quick check of the policy itself.
+   ``--deploy offline`` instead runs ``twind eval --checkpoint --score-at-stop`` (no Zenoh,
+   the twin's own physics, ground-truth success scored as in the lab): the quick check of
+   the policy itself.
 
 Writes OUT/report.json and prints a table (per start: successes / repeats).
 
@@ -322,6 +324,7 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                 runner = PolicyRunner(st.session, keys, policy,
                                       RunnerConfig(period_s=args.period, max_s=args.max_s,
                                                    stop_progress=args.stop_progress,
+                                                   stop_hold_s=args.stop_hold,
                                                    twin_timeout_s=30.0, seed=1000 * rep + i,
                                                    flow_steps=args.flow_steps))
                 res = runner.run()
@@ -372,7 +375,8 @@ def stage_deploy_offline(args, ckpt: Path, out: Path) -> dict:
     ev = out / "eval-offline"
     cmd = [PY, "-m", "realissim.twind.cli", "eval", "--checkpoint", str(ckpt), "--starts",
            "pusht", "--repeats", str(args.repeats), "--envs", "20", "--max-sim-s",
-           str(args.max_s), "--stop-progress", str(args.stop_progress), "--out", str(ev),
+           str(args.max_s), "--stop-progress", str(args.stop_progress), "--stop-hold",
+           str(args.stop_hold), "--score-at-stop", "--out", str(ev),
            "--no-progress"]
     t0 = time.monotonic()
     print("deploy offline:", " ".join(cmd[2:]), flush=True)
@@ -424,6 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=0.5, help="replanning period (sim s)")
     p.add_argument("--stop-progress", type=float, default=STOP_PROGRESS,
                    help="the runner stops once the policy's progress passes this (1: never)")
+    p.add_argument("--stop-hold", type=float, default=0.0, metavar="S",
+                   help="... once it has stayed above it for S s (the runner's --stop-hold)")
     p.add_argument("--flow-steps", type=int, default=None)
     p.add_argument("--device", default="cpu", help="training and inference device")
     p.add_argument("--width", type=int, default=192, help="lab camera width")

@@ -7,7 +7,8 @@ its virtual camera, or to the real ``camera/<cam>/rgb`` for ``real``); a worker 
 samples a chunk (1 s of q') from the newest state (and the newest image) and
 publishes it on ``cmd/trajectory`` every replanning period (default 0.5 s of sim
 time), so the next chunk is ready while the current one still runs and the robot
-never waits. Stops when the twin's progress passes the threshold (0.9), on SIGINT,
+never waits. Stops when the twin's progress passes the threshold (0.9; with
+``--stop-hold S`` once it has stayed above it for S s of sim time), on SIGINT,
 or when the twin goes away (no state for ``--twin-timeout`` s); reports on ``events``.
 Exit status: 0 progress reached or SIGINT, 1 twin gone / timeout / error, 2 bad
 arguments or checkpoint, 3 a checkpoint of another scene than the twin's (or of a
@@ -52,12 +53,17 @@ class RunnerConfig:
     seed: int = 0
     tick_dt: float = 1.0 / 60.0  # the twin's period, to skip waypoints already due
     image_timeout_s: float = 10.0  # image policies: wall time to wait for the first image
+    # the progress must stay above stop_progress this long (sim s) before the runner stops
+    # (0: the first state above it, the paper's)
+    stop_hold_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 < self.period_s:
             raise ValueError(f"period {self.period_s} s must be > 0")
         if not 0 < self.stop_progress <= 1:
             raise ValueError(f"stop progress {self.stop_progress} must lie in (0, 1]")
+        if not 0 <= self.stop_hold_s <= 60:
+            raise ValueError(f"stop hold {self.stop_hold_s} s must lie in [0, 60]")
 
 
 @dataclass
@@ -90,6 +96,10 @@ class PolicyRunner:
         # the highest progress of any state running one of our chunks: checked on every state,
         # since the worker only looks at the newest one and a peak can fall between two looks
         self._peak = 0.0
+        # sim time since which every state of our chunks has reported progress above the
+        # stop (None: the last one did not), for stop_hold_s; and whether it held long enough
+        self._above_since: float | None = None
+        self._held = False
         self._image: np.ndarray | None = None
         self.image_key = image_key(keys, policy.cfg.repr, policy.cfg.camera) \
             if policy.cfg.images else None
@@ -116,6 +126,13 @@ class PolicyRunner:
                 self._state_wall = time.monotonic()
             if s.traj_id in self._sent_ids:
                 self._peak = max(self._peak, s.traj_progress)
+                if s.traj_progress > self.cfg.stop_progress:
+                    if self._above_since is None:
+                        self._above_since = s.sim_time
+                    if s.sim_time - self._above_since >= self.cfg.stop_hold_s - 1e-9:
+                        self._held = True
+                else:
+                    self._above_since = None
             self._cond.notify_all()
 
     def stop(self) -> None:
@@ -198,8 +215,8 @@ class PolicyRunner:
                     return
                 last_seq = s.seq
                 with self._cond:
-                    res.progress = self._peak
-                if res.progress > cfg.stop_progress:
+                    res.progress, held = self._peak, self._held
+                if held:
                     res.reason = "progress"
                     return
                 if t_first is not None and cfg.max_s is not None and \
@@ -285,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replanning period in s of sim time (below the chunk's horizon)")
     p.add_argument("--stop-progress", type=float, default=d.stop_progress,
                    help="stop once the twin's progress passes this")
+    p.add_argument("--stop-hold", type=float, default=d.stop_hold_s, metavar="S",
+                   help="stop only once the progress has stayed above --stop-progress for S s "
+                   "of sim time (default 0: the first state above it, the paper's)")
     p.add_argument("--twin-timeout", type=float, default=d.twin_timeout_s,
                    help="stop when no state came for this many seconds")
     p.add_argument("--max-s", type=float, default=None, help="give up after this much sim time")
@@ -317,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     try:
         cfg = RunnerConfig(args.period, args.stop_progress, args.twin_timeout, args.max_s,
-                           args.flow_steps, args.seed)
+                           args.flow_steps, args.seed, stop_hold_s=args.stop_hold)
         size = None
         if args.image_size:
             from realissim.policy.cfm.images import parse_size

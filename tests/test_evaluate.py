@@ -12,6 +12,7 @@ import pytest
 
 from realissim.policy.kinematics import PandaKinematics, polyline
 from realissim.protocol.limits import Q_MAX, Q_MIN
+from realissim.protocol.poses import yaw_from_quat
 from realissim.twind.core import build, load_state
 from realissim.twind.eval_cli import load_starts
 from realissim.twind.evaluate import (
@@ -376,3 +377,45 @@ def test_deciding_while_the_device_steps_changes_no_outcome(model, monkeypatch):
     assert first.world_ticks == during.world_ticks
     assert seen_first[0] == 0 and seen_during[0] == 1  # tick 0: before / after its step
     assert len(seen_first) == len(seen_during) > 2
+
+
+class Confident:
+    """Holds the arm still but claims progress 1 from its first chunk on (every period)."""
+
+    period = 30
+
+    def reset(self, nworld, seeds):
+        pass
+
+    def act(self, states):
+        return [None if s is None else
+                Chunk(np.column_stack([np.tile(s.q_des, (32, 1)), np.ones(32)]), 1.0, "sure")
+                for s in states]
+
+
+def test_the_stop_waits_for_the_progress_to_hold(model):
+    eps = episodes_for(STARTS[:1], 1)
+    at_once = evaluate(model, Confident(), eps, 1, EvalConfig(max_sim_s=5.0)).outcomes[0]
+    held = evaluate(model, Confident(), eps, 1,
+                    EvalConfig(max_sim_s=5.0, stop_hold_s=0.7)).outcomes[0]
+    assert at_once.progress_success and held.progress_success
+    assert not at_once.success and not held.success  # it never moved the block
+    # at once: the first chunk (1 s) runs out, then settles; held 0.7 s: the decision at
+    # 0.5 s still went out, so its chunk runs to 1.5 s first
+    assert at_once.sim_time == pytest.approx(1.0 + 0.3, abs=0.05)
+    assert held.sim_time == pytest.approx(1.5 + 0.3, abs=0.05)
+
+
+def test_scored_at_the_stop_an_episode_runs_until_the_policy_stops(model):
+    goal = SCENE.body("tblock").goal
+    at_goal = [(float(goal.pos[0]), float(goal.pos[1]), yaw_from_quat(goal.quat))]
+    eps = episodes_for(at_goal, 1)
+    early = evaluate(model, Confident(), eps, 1, EvalConfig(max_sim_s=5.0)).outcomes[0]
+    late = evaluate(model, Confident(), eps, 1,
+                    EvalConfig(max_sim_s=5.0, score_at_stop=True)).outcomes[0]
+    # held at the goal: a success after settle_s; scored at the stop, once the chunk ran out
+    assert early.success and early.sim_time == pytest.approx(0.3, abs=0.05)
+    assert late.success and late.sim_time == pytest.approx(1.0 + 0.3, abs=0.05)
+    never = evaluate(model, HoldStill(), eps, 1,
+                     EvalConfig(max_sim_s=2.0, score_at_stop=True)).outcomes[0]
+    assert never.success and never.sim_time == pytest.approx(2.0, abs=0.05)  # to the end

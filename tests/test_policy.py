@@ -305,6 +305,38 @@ def test_runner_drives_the_twin_without_gaps_and_stops_on_progress(run, scene, o
     assert np.linalg.norm(ours[-1].q - scene.robot.q_init) > 0.05  # the arm moved
 
 
+def test_the_runner_stops_only_once_the_progress_held(run):
+    from types import SimpleNamespace
+
+    from realissim.protocol.keys import Keys
+    from realissim.protocol.messages import BodyState
+
+    policy = Policy.from_checkpoint(last_checkpoint(run))
+    runner = PolicyRunner(None, Keys("t"), policy,
+                          RunnerConfig(stop_progress=0.5, stop_hold_s=0.2))
+    runner._sent_ids = {"ours"}
+    q = np.zeros(DOF)
+    bodies = BodyState(["tblock"], np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]),
+                       np.zeros((1, 3)), np.zeros((1, 3)))
+
+    def feed(seq, t, progress, traj="ours"):
+        enc = State(seq, t, 0.0, "online", q, q, q, bodies, traj_id=traj, traj_index=3,
+                    traj_progress=progress, traj_done=False).encode()
+        runner._on_state(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: enc)))
+        return runner._held
+
+    # above, dips below (the hold starts over), above again: held only 0.2 s after 0.3 s
+    assert [feed(k, 0.1 * k, p) for k, p in enumerate([0.6, 0.4, 0.6, 0.6, 0.6])] == \
+        [False, False, False, False, True]
+    assert runner._peak == 0.6
+    other = PolicyRunner(None, Keys("t"), policy, RunnerConfig(stop_progress=0.5))
+    other._sent_ids = {"ours"}
+    runner = other  # no hold: the first state above stops it, another runner's chunk never
+    assert not feed(0, 0.0, 0.9, traj="theirs") and feed(1, 0.1, 0.6)
+    with pytest.raises(ValueError, match="stop hold -1"):
+        RunnerConfig(stop_hold_s=-1)
+
+
 def test_policy_package_imports_only_the_protocol():
     """policy/ imports realissim.protocol, itself, numpy, torch, the Panda model and the stdlib."""
     import ast

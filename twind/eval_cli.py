@@ -99,6 +99,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--stop-progress", type=float, default=STOP_PROGRESS,
                    help="a world stops asking its policy once the policy's own progress "
                    "passes this (the runner's --stop-progress; default 0.9, the paper's)")
+    e.add_argument("--stop-hold", type=float, default=0.0, metavar="S",
+                   help="stop asking only once the progress has stayed above --stop-progress "
+                   "for S s of sim time (the runner's --stop-hold; default 0: the first tick "
+                   "above, the paper's)")
+    e.add_argument("--score-at-stop", action="store_true",
+                   help="end an episode only when the policy stops (or at --max-sim-s) and "
+                   "score the pose then, as a deployed runner is scored (default: it also "
+                   "ends, a success, once the block is held at the goal)")
     e.add_argument("--period", type=float, default=0.5,
                    help="a checkpoint's replanning period in s of sim time (the runner's "
                    "--period; default 0.5)")
@@ -153,6 +161,10 @@ def cmd_eval(args) -> int:
     if args.period <= 0 or (args.flow_steps is not None and args.flow_steps < 1):
         print("twind eval: --period must be > 0 and --flow-steps >= 1", file=sys.stderr)
         return 2
+    if not 0 <= args.stop_hold <= args.max_sim_s:
+        print(f"twind eval: --stop-hold {args.stop_hold} must lie in [0, --max-sim-s]",
+              file=sys.stderr)
+        return 2
     if not 0 <= args.latency_ms < 1e3 * args.period:
         print(f"twind eval: --latency-ms {args.latency_ms} must lie in [0, the period "
               f"{1e3 * args.period:g} ms)", file=sys.stderr)
@@ -165,6 +177,7 @@ def cmd_eval(args) -> int:
         return 2
     episodes = episodes_for(starts, args.repeats, args.seed)
     cfg = EvalConfig(max_sim_s=args.max_sim_s, stop_progress=args.stop_progress,
+                     stop_hold_s=args.stop_hold, score_at_stop=args.score_at_stop,
                      save_short=args.save_short, latency_s=args.latency_ms / 1e3)
     specs = args.policies or ["hold"]
     if args.ray or args.ray_address:

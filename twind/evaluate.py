@@ -54,8 +54,9 @@ class Outcome:
     start: int
     repeat: int
     seed: int
-    success: bool  # ground truth: within tolerance of the goal (held for settle_s)
-    progress_success: bool  # the policy's own progress passed stop_progress
+    success: bool  # ground truth: within tolerance of the goal (held for settle_s; at the
+    # policy's stop with score_at_stop)
+    progress_success: bool  # the policy's own progress passed stop_progress (and held)
     sim_time: float
     pos_err: float  # m, at the end
     yaw_err_deg: float
@@ -73,6 +74,14 @@ class EvalConfig:
     yaw_tol_deg: float = 5.0
     settle_s: float = 0.3
     stop_progress: float = STOP_PROGRESS
+    # the policy's progress must stay above stop_progress this long (sim s) before a world
+    # stops asking (0: the paper's, the first tick above); one chunk's progress is a noisy
+    # guess, a second decision that agrees is not
+    stop_hold_s: float = 0.0
+    # True: an episode ends once the policy has stopped (its last chunk run out, settled) or
+    # at max_sim_s, and success is the pose then, as the deployed runner is scored against
+    # the lab; False: it also ends, a success, as soon as the block has been held at the goal
+    score_at_stop: bool = False
     stuck_s: float = 8.0  # no improvement of the pose error for this long = stuck
     stuck_far: float = 0.02  # ... while farther than this (m, pose cost) from the goal
     # after progress passed: run the last chunk out and settle before scoring (the robot
@@ -307,6 +316,9 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
     best = np.full(n, np.inf)
     best_tick = np.zeros(n, np.int64)
     max_prog = np.zeros(n)
+    hold_ticks = int(round(cfg.stop_hold_s / model.dt))
+    above = np.zeros(n, np.int64)  # ticks in a row the progress in force passed the stop
+    passed = np.zeros(n, bool)  # the world's progress passed (and held): it stops asking
     finished = np.full(n, -1, np.int64)  # tick the last chunk ended after progress passed
     stuck = np.zeros(n, bool)
     wticks = np.zeros(n, np.int64)
@@ -341,22 +353,28 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             for w in np.nonzero(newly)[0]:
                 stuck[w] = True
                 failures.append((int(w), exact[w].copy(), failure_info(w, "stuck")))
-        passed = max_prog > cfg.stop_progress
+        if hold_ticks:
+            now_above = (pts.index >= 0) & (pts.progress > cfg.stop_progress)
+            above = np.where(now_above, above + 1, 0)
+            passed |= above >= hold_ticks
+        else:
+            passed = max_prog > cfg.stop_progress
         if cfg.finish_chunk:
             finished = np.where(active & passed & pts.done & (finished < 0), tick, finished)
             scored = (finished >= 0) & (tick - finished >= settle)
         else:
             scored = passed
-        done = active & ((held > settle) | scored | (tick >= ticks_max))
+        ends = scored | (tick >= ticks_max)
+        done = active & (ends if cfg.score_at_stop else ends | (held > settle))
         if done.any():
-            success = (held > settle) | within
+            success = within if cfg.score_at_stop else (held > settle) | within
             short = done & passed & ~success if cfg.save_short else None
             exact = st.physics.get_exact() if short is not None and short.any() else None
             for w in np.nonzero(done)[0]:
                 active[w] = False
                 e = eps[w]
                 ended[w] = Outcome(e.start, e.repeat, e.seed, bool(success[w]),
-                                   bool(max_prog[w] > cfg.stop_progress), float(ps.time[w]),
+                                   bool(passed[w]), float(ps.time[w]),
                                    float(dp[w]), float(math.degrees(dy[w])),
                                    float(max_prog[w]), bool(stuck[w]))
                 if exact is not None and short[w]:
