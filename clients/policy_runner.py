@@ -34,7 +34,14 @@ from realissim.policy.cfm import CheckpointMismatch, Policy
 from realissim.protocol.cli import add_common, entry
 from realissim.protocol.codec import decode
 from realissim.protocol.keys import Keys
-from realissim.protocol.messages import CameraFrame, Event, ProtocolError, State, Trajectory
+from realissim.protocol.messages import (
+    CameraFrame,
+    Event,
+    ProtocolError,
+    State,
+    Trajectory,
+    skip_due,
+)
 from realissim.protocol.session import add_session_args, session_from_args
 
 log = logging.getLogger("realissim.policy")
@@ -205,7 +212,6 @@ class PolicyRunner:
     def _loop(self, pub, ev) -> None:
         cfg, res = self.cfg, self.result
         m, horizon = self.policy.cfg.chunk, self.policy.cfg.horizon
-        dt_wp = horizon / m
         last_seq, next_sim, t_first = -1, -np.inf, None
         try:
             while True:
@@ -235,10 +241,9 @@ class PolicyRunner:
                 # the twin went on while we sampled: drop the waypoints already due
                 with self._cond:
                     now_seq = self._state.seq if self._state is not None else s.seq
-                skip = min(int(round((now_seq - s.seq) * cfg.tick_dt / dt_wp)), m - 1)
-                w = w[skip:]
-                traj = Trajectory(w, horizon * len(w) / m, state_seq=s.seq,
-                                  id=f"{self.id_prefix}-{res.chunks}")
+                w, span = skip_due(w, horizon, (now_seq - s.seq) * cfg.tick_dt)
+                skip = m - len(w)
+                traj = Trajectory(w, span, state_seq=s.seq, id=f"{self.id_prefix}-{res.chunks}")
                 self._sent_ids.add(traj.id)
                 pub.put(traj.encode())
                 lat = (time.perf_counter() - t0) * 1e3

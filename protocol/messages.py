@@ -151,6 +151,17 @@ class Trajectory(Message):
         return cls(w, horizon, f.int("state_seq", -1), f.str("id", ""))
 
 
+def skip_due(waypoints: np.ndarray, horizon: float, elapsed_s: float
+             ) -> tuple[np.ndarray, float]:
+    """A chunk (..., m, 8) over ``horizon`` s that reaches the twin ``elapsed_s`` after the
+    state it was planned from: the waypoints not yet due (at least the last) and the
+    horizon they span, so the twin, which starts a chunk when it arrives, keeps its timing."""
+    w = np.asarray(waypoints)
+    m = w.shape[-2]
+    skip = min(int(round(elapsed_s / (horizon / m))), m - 1)
+    return w[..., skip:, :], horizon * (m - skip) / m
+
+
 @dataclass
 class BodyState:
     """Pose and twist of every free body, in scene order (world frame, quat w x y z)."""

@@ -19,6 +19,7 @@ from realissim.protocol.messages import (
     RobotQ,
     State,
     Trajectory,
+    skip_due,
 )
 
 
@@ -301,3 +302,13 @@ def test_an_array_shape_must_be_a_list_of_integers(shape):
     raw = msgpack.packb({"__nd__": True, "dtype": "<f8", "shape": shape, "data": b"\0" * 56})
     with pytest.raises(DecodeError, match="array shape must be a list of integers"):
         decode(raw)
+
+
+def test_a_late_chunk_keeps_only_the_waypoints_still_ahead():
+    w = np.column_stack([np.zeros((32, 7)), np.linspace(0, 1, 32)])
+    late, span = skip_due(w, 1.0, 0.04)  # 1.3 waypoints of 31.25 ms gone by: one dropped
+    assert np.array_equal(late, w[1:]) and span == pytest.approx(31 / 32)
+    same, span = skip_due(w, 1.0, 0.0)
+    assert np.array_equal(same, w) and span == 1.0
+    last, span = skip_due(w[None], 1.0, 5.0)  # a batch, and never fewer than the last one
+    assert last.shape == (1, 1, 8) and np.array_equal(last[0, 0], w[-1]) and span == 1 / 32

@@ -27,11 +27,12 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 
 import numpy as np
 
 from realissim.policy.base import STOP_PROGRESS, ArrayPolicy, Chunk, GroupPolicy, Policy
-from realissim.protocol.messages import BodyState, State
+from realissim.protocol.messages import BodyState, State, skip_due
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
 from .core import Control, TwinModel, TwinState, make_state, step
@@ -409,7 +410,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             for p, sl in asked:
                 images = _images(model, policies[p], obs, n, renderers, views)
                 _ask(model, policies[p], st, obs, seen, asking, sl,
-                     None if images is None else images[sl], delay.sender(tick))
+                     None if images is None else images[sl], partial(delay.send, tick))
         if not stepped:
             delay.arrive(st, tick)
             pts = step(model, st, Control())
@@ -471,7 +472,7 @@ def _start(st: TwinState, worlds: np.ndarray, waypoints, horizon: float,
 class _Delay:
     """Chunks on their way to the twin: each starts ``latency_s`` after the state it came
     from (at the first tick after it would arrive), without the waypoints that fell due on
-    the way (the runner drops them: ``realissim-policy``'s ``skip``)."""
+    the way (``skip_due``, as ``realissim-policy`` drops them)."""
 
     def __init__(self, latency_s: float, dt: float):
         if latency_s < 0:
@@ -483,16 +484,8 @@ class _Delay:
     def send(self, tick: int, worlds, waypoints, horizon: float, ident: str = "policy"
              ) -> None:
         """A chunk computed from the state of ``tick``."""
-        w = np.asarray(waypoints)
-        if self.ticks and w.shape[1] > 1:
-            m = w.shape[1]
-            skip = min(int(round(self.elapsed / (horizon / m))), m - 1)
-            w, horizon = w[:, skip:], horizon * (m - skip) / m
+        w, horizon = skip_due(waypoints, horizon, self.elapsed)
         self.pending.append((tick + self.ticks, np.asarray(worlds), w, float(horizon), ident))
-
-    def sender(self, tick: int) -> Callable:
-        return lambda worlds, waypoints, horizon, ident="policy": self.send(
-            tick, worlds, waypoints, horizon, ident)
 
     def due(self, tick: int) -> bool:
         return any(t <= tick for t, *_ in self.pending)
