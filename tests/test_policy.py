@@ -319,20 +319,20 @@ def test_the_runner_stops_only_once_the_progress_held(run):
     bodies = BodyState(["tblock"], np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]),
                        np.zeros((1, 3)), np.zeros((1, 3)))
 
-    def feed(seq, t, progress, traj="ours"):
+    def feed(runner, seq, t, progress, traj="ours"):
         enc = State(seq, t, 0.0, "online", q, q, q, bodies, traj_id=traj, traj_index=3,
                     traj_progress=progress, traj_done=False).encode()
         runner._on_state(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: enc)))
         return runner._held
 
     # above, dips below (the hold starts over), above again: held only 0.2 s after 0.3 s
-    assert [feed(k, 0.1 * k, p) for k, p in enumerate([0.6, 0.4, 0.6, 0.6, 0.6])] == \
-        [False, False, False, False, True]
+    assert [feed(runner, k, 0.1 * k, p) for k, p in enumerate([0.6, 0.4, 0.6, 0.6, 0.6])] \
+        == [False, False, False, False, True]
     assert runner._peak == 0.6
-    other = PolicyRunner(None, Keys("t"), policy, RunnerConfig(stop_progress=0.5))
-    other._sent_ids = {"ours"}
-    runner = other  # no hold: the first state above stops it, another runner's chunk never
-    assert not feed(0, 0.0, 0.9, traj="theirs") and feed(1, 0.1, 0.6)
+    # no hold: the first state of ours above stops it, another runner's chunk never does
+    at_once = PolicyRunner(None, Keys("t"), policy, RunnerConfig(stop_progress=0.5))
+    at_once._sent_ids = {"ours"}
+    assert not feed(at_once, 0, 0.0, 0.9, traj="theirs") and feed(at_once, 1, 0.1, 0.6)
     with pytest.raises(ValueError, match="stop hold -1"):
         RunnerConfig(stop_hold_s=-1)
 

@@ -64,9 +64,10 @@ class TrajectoryBatch:
         self.last_index = np.full(nworld, -1, np.int64)
         self.last_progress = np.zeros(nworld)
         self.last_done = np.ones(nworld, bool)
-        # the last ``at`` of a multi-world batch, (times, points), until a command changes
-        # a trajectory: the eval loop computes the next tick's points while the device steps
-        self._memo: tuple[np.ndarray, TrajectoryPoints] | None = None
+        # the times of the last ``at`` of a multi-world batch, until a command changes a
+        # trajectory: its points are the last_* fields, so asking again at those times is a
+        # lookup (the eval loop computes the next tick's points while the device steps)
+        self._memo: np.ndarray | None = None
 
     # ------------------------------------------------------------ commands
     def start(self, world: int, waypoints: np.ndarray, horizon: float, now: float,
@@ -128,12 +129,10 @@ class TrajectoryBatch:
         now = np.broadcast_to(np.asarray(now, np.float64), (self.nworld,))
         if self.nworld == 1:
             return self._at_one(float(now[0]))
-        if self._memo is not None and np.array_equal(self._memo[0], now):
+        if self._memo is not None and np.array_equal(self._memo, now):
             # asked again at the same times with no command between: the same points (the
             # first call already ended what finished)
-            p = self._memo[1]
-            return TrajectoryPoints(p.q_des.copy(), p.index.copy(), p.progress.copy(),
-                                    p.done.copy())
+            return self._last_points()
         q = self.q_hold.copy()
         index, progress = self.last_index.copy(), self.last_progress.copy()
         done = np.ones(self.nworld, bool)
@@ -160,10 +159,14 @@ class TrajectoryBatch:
             self.q_hold[ended] = q[ended]
             self.m[ended] = 0
         self.last_q, self.last_index, self.last_progress, self.last_done = (
-            q.copy(), index, progress, done)
-        self._memo = (now.copy(), TrajectoryPoints(q.copy(), index.copy(), progress.copy(),
-                                                   done.copy()))
-        return TrajectoryPoints(q, index.copy(), progress.copy(), done.copy())
+            q, index, progress, done)
+        self._memo = now.copy()
+        return self._last_points()
+
+    def _last_points(self) -> TrajectoryPoints:
+        """The points of the last ``at`` (copies: callers may keep or change them)."""
+        return TrajectoryPoints(self.last_q.copy(), self.last_index.copy(),
+                                self.last_progress.copy(), self.last_done.copy())
 
     def _at_one(self, now: float) -> TrajectoryPoints:
         """``at`` for a batch of one world in scalars (the online twin: ~5x less overhead);
