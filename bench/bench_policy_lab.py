@@ -191,9 +191,11 @@ def train_exported(args, path: Path, out: Path) -> None:
     print(f"dataset: {len(ds)} chunks of {int(ds.demo.max()) + 1} demos", flush=True)
     t0 = time.monotonic()
     res = train(cfg, ds, out, args.steps, max(1, args.steps // 10), args.device,
-                progress=sys.stderr)
+                progress=sys.stderr, graph=False if args.eager else None)
+    wall = time.monotonic() - t0
     print(json.dumps({"step": res.step, "loss": res.losses[-1] if res.losses else None,
-                      "wall_s": time.monotonic() - t0, "device": args.device}))
+                      "wall_s": wall, "steps_per_s": len(res.losses) / wall,
+                      "device": args.device, "graph": not args.eager}))
 
 
 def stage_train(args, demos: Path, out: Path) -> Path:
@@ -449,6 +451,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="--train-demos: a batch's share of virtual pairs (default: by count)")
     p.add_argument("--train-demos", default=None, metavar="PKL",
                    help="train on an --export-demos file, then stop")
+    p.add_argument("--eager", action="store_true",
+                   help="--train-demos on CUDA: no CUDA graph per step (the A/B baseline)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -5,8 +5,18 @@
 # weights, no optimiser: they load for eval and the runner, and a run resumes from one with a
 # fresh optimiser) with its loss.csv, in one tar split into 15 MB parts
 # (`cat ckpts.tar.part-* | tar x`).
+# SPEED=1 first runs the graphed-training tests and bench/bench_train.py (eager against
+# CUDA-graph steps, ~2 min). EVAL_SEEDS="0 500" (needs the wheels staged: twind eval on
+# mujoco-warp) sweeps every checkpoint of each run on the GPU after training (20 starts x 3
+# per seed) and brings back the KEEP (default 2) best by pooled success instead of the last.
 nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
+if [ -n "$SPEED" ]; then
+  timeout 120 python -m pytest -q -p no:cacheprovider --noconftest tests/test_train_graphs.py \
+    2>&1 | tail -3
+  (cd bench && timeout 240 python bench_train.py --device cuda --steps ${SPEED_STEPS:-400} \
+    --out "$OUT/train-speed.json" 2>&1 | tail -6)
+fi
 demos=${DEMOS:-.gputrain/demos_mixed.pkl}
 steps=${STEPS:-60000}
 # a time cap per run (TRAIN_S) keeps the call inside the session's device budget: the
@@ -27,16 +37,36 @@ IFS=';' read -ra specs <<< "$runs"
 for spec in "${specs[@]}"; do run "${spec%%=*}" "${spec#*=}" & done
 wait
 tail -c 400 "$OUT"/train-*.log
-# the last two checkpoints of each run as deploy copies: whole ones are 20 MB each and a
-# call brings back ~64 MB (the tenth session lost a tar part); deploy copies resume too
-python - <<'PY'
-import pathlib, shutil
+for seed in $EVAL_SEEDS; do
+  for run in "$HOME"/run-*; do
+    n=$(ls "$run"/ckpt-*.pt | wc -l)
+    timeout 200 python -m realissim.twind.cli eval --backend mujoco-warp --device cuda \
+      --envs $((60 * n)) --no-progress --repeats 3 --stop-progress 0.9 --seed "$seed" \
+      $(for c in "$run"/ckpt-*.pt; do echo --checkpoint "$c"; done) \
+      --out "$OUT/eval-$(basename "$run")-s$seed" 2>&1 | grep -v "^Warp\|^Module" | tail -3
+  done
+done
+# deploy copies (whole checkpoints are 4x larger and a call brings back ~64 MB: the tenth
+# session lost a tar part; deploy copies resume too) of the KEEP best by the sweep, or the last
+KEEP=${KEEP:-2} python - <<'PY'
+import json, os, pathlib, shutil
 from realissim.policy.cfm import deploy_copy
-home = pathlib.Path.home()
+home, out = pathlib.Path.home(), pathlib.Path(os.environ["OUT"])
+keep = int(os.environ["KEEP"])
 for run in sorted(home.glob("run-*")):
     (home / "last" / run.name).mkdir(parents=True, exist_ok=True)
-    for p in sorted(run.glob("ckpt-*.pt"))[-2:]:
-        deploy_copy(p, home / "last" / run.name / p.name)
+    wins: dict[str, list[int]] = {}
+    for rep in out.glob(f"eval-{run.name}-s*/report.json"):
+        for pol in json.loads(rep.read_text())["policies"]:
+            s = pol["summary"]["success"]
+            w = wins.setdefault(pathlib.Path(pol["label"]).name, [0, 0])
+            w[0], w[1] = w[0] + s["k"], w[1] + s["n"]
+    for name, (k, n) in sorted(wins.items()):
+        print(f"{run.name} {name}: {k}/{n} = {k / n:.1%}")
+    ranked = sorted(wins, key=lambda c: -wins[c][0] / wins[c][1])
+    pick = ranked[:keep] if ranked else [p.name for p in sorted(run.glob("ckpt-*.pt"))[-keep:]]
+    for name in pick:
+        deploy_copy(run / name, home / "last" / run.name / name)
     if (run / "loss.csv").exists():
         shutil.copy(run / "loss.csv", home / "last" / run.name / "loss.csv")
 PY

@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default {default_cache_dir()})")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
+    p.add_argument("--eager", action="store_true",
+                   help="on CUDA, launch every kernel of a step (default for the state "
+                   "representation: each step replays one captured CUDA graph)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's, one per core; on a small shared "
                    "machine 1 is often several times faster)")
@@ -216,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         log.info("%d demos (%d virtual), %d chunks, scene %s", len(demos) + len(virtual),
                  len(virtual), len(data), data.scene_hash)
         res = train(cfg, data, out, args.steps, args.ckpt_every, args.device,
-                    progress=None if args.quiet else sys.stderr)
+                    progress=None if args.quiet else sys.stderr,
+                    graph=False if args.eager else None)
     except CheckpointMismatch as e:
         print(f"realissim-train: cannot resume: {e}", file=sys.stderr)
         return 3

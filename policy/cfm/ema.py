@@ -21,8 +21,9 @@ class EMA:
         self.updates += 1
         # (1 + n) / (10 + n): the average is not dragged towards the random init
         d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        for e, p in zip(self.model.parameters(), model.parameters()):
-            e.lerp_(p.detach(), 1 - d)
+        # one multi-tensor launch on a GPU (a launch per weight made it a share of each step)
+        torch._foreach_lerp_(list(self.model.parameters()),
+                             [p.detach() for p in model.parameters()], 1 - d)
         for e, b in zip(self.model.buffers(), model.buffers()):
             e.copy_(b)
 

@@ -16,10 +16,9 @@ from .checkpoint import CheckpointMismatch, load_checkpoint, save_checkpoint
 from .config import PolicyConfig
 from .dataset import ChunkDataset, batch_indices
 from .ema import EMA
-from .flow import cfm_loss
 from .normalize import Normalizer
 from .policy import make_net
-from .vision import random_shift
+from .train_step import EagerStep, GraphedStep
 
 CKPT_GLOB = "ckpt-*.pt"
 
@@ -61,8 +60,10 @@ def _progress(stream: TextIO | None, step: int, total: int, loss: float, rate: f
 
 def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
           ckpt_every: int = 100, device: str = "cpu", resume: bool = True,
-          progress: TextIO | None = sys.stderr) -> TrainResult:
-    """Train up to ``steps`` total steps, resuming from the last checkpoint in ``out``."""
+          progress: TextIO | None = sys.stderr, graph: bool | None = None) -> TrainResult:
+    """Train up to ``steps`` total steps, resuming from the last checkpoint in ``out``;
+    ``graph`` replays each step as one CUDA graph (None: on CUDA for the state representation).
+    """
     if steps < 1 or ckpt_every < 1:
         raise ValueError("steps and ckpt_every must be >= 1")
     if len(data) == 0:
@@ -74,9 +75,19 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     dev = torch.device(device)
+    if graph is None:
+        graph = dev.type == "cuda" and not cfg.images
+    if graph and (dev.type != "cuda" or cfg.images):
+        raise ValueError("a graphed training step needs a CUDA device and the state "
+                         f"representation (device {device}, repr {cfg.repr!r})")
+    if dev.type == "cuda":
+        # shapes never change: cuDNN's timed choice made the default net's step 1.8-3.3x
+        # faster on an H100 (bench/bench_train.py)
+        torch.backends.cudnn.benchmark = True
     net = make_net(cfg).to(dev)
     ema = EMA(net, cfg.ema_decay)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+                            capturable=graph)
     gen = torch.Generator(device="cpu")
     gen.manual_seed(cfg.seed)
     step = 0
@@ -89,6 +100,8 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
         if blob["optimizer"]:  # a deploy_copy has none: a fresh optimiser
             opt.load_state_dict(blob["optimizer"])
         gen.set_state(blob["rng"]["batch"])
+        if dev.type == "cuda" and "cuda" in blob["rng"]:
+            torch.cuda.set_rng_state(blob["rng"]["cuda"], dev)
         obs_norm = Normalizer.from_dict(blob["normalizer"]["obs"])
         act_norm = Normalizer.from_dict(blob["normalizer"]["act"])
         step = blob["step"]
@@ -114,35 +127,48 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     if step == 0:
         writer.writerow(["step", "loss"])
     window: list[float] = []
+    if graph:
+        weights = None if data.weights is None else torch.as_tensor(data.weights)
+        one_step = GraphedStep(net, opt, obs, act, cfg.batch, weights)
+    else:
+        one_step = EagerStep(net, opt, obs, act, lambda: batch_indices(data, cfg.batch, gen),
+                             gen, images, image_index, cfg.aug_shift)
+    pending: list[torch.Tensor] = []  # losses on the device, read back in blocks
+
+    def flush() -> float:
+        # one read per block keeps the host from waiting on the device every step
+        if not pending:
+            return float("nan")
+        lvs = torch.stack(pending).cpu().tolist()
+        for k, lv in enumerate(lvs):
+            writer.writerow([step - len(lvs) + 1 + k, f"{lv:.6g}"])
+        window.extend(lvs)
+        res.losses.extend(lvs)
+        pending.clear()
+        return lvs[-1]
+
     t0, s0 = time.perf_counter(), step
     net.train()
     try:
         while step < steps:
-            idx = batch_indices(data, cfg.batch, gen).to(dev)
-            img = None
-            if images is not None:
-                img = random_shift(images[image_index[idx]], cfg.aug_shift, gen)
-            cond = net.condition(obs[idx], img)
-            loss = cfm_loss(net, act[idx], cond, generator=gen if dev.type == "cpu" else None)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            pending.append(one_step())
             ema.update(net)
             step += 1
-            lv = float(loss.detach())
-            window.append(lv)
-            res.losses.append(lv)
-            writer.writerow([step, f"{lv:.6g}"])
             if step % ckpt_every == 0 or step == steps:
+                flush()
+                rng = {"batch": gen.get_state()}
+                if dev.type == "cuda":
+                    rng["cuda"] = torch.cuda.get_rng_state(dev)
                 p = save_checkpoint(out / f"ckpt-{step:07d}.pt", config=cfg,
                                     model=net.state_dict(), ema=ema.state_dict(),
                                     optimizer=opt.state_dict(), normalizer=norm, step=step,
                                     loss=float(np.mean(window)), scene_hash=data.scene_hash,
-                                    rng={"batch": gen.get_state()})
+                                    rng=rng)
                 res.checkpoints.append(p)
-                window = []
+                window.clear()
                 log.flush()
             if step % 10 == 0 or step == steps:
+                lv = flush() if pending else res.losses[-1]
                 _progress(progress, step, steps, lv,
                           (step - s0) / max(time.perf_counter() - t0, 1e-9))
     finally:
