@@ -7,8 +7,9 @@
 # (`cat ckpts.tar.part-* | tar x`).
 # SPEED=1 first runs the graphed-training tests and bench/bench_train.py (eager against
 # CUDA-graph steps, ~2 min). EVAL_SEEDS="0 500" (needs the wheels staged: twind eval on
-# mujoco-warp) sweeps every checkpoint of each run on the GPU after training (20 starts x 3
-# per seed) and brings back the KEEP (default 2) best by pooled success instead of the last.
+# mujoco-warp) sweeps each run's last EVAL_LAST (default 4) checkpoints on the GPU after
+# training (20 starts x 3 per seed, EVAL_S s in all) and brings back the KEEP (default 2) best
+# by pooled success instead of the last, with sweep-<run>.json.
 nvidia-smi --query-gpu=name --format=csv,noheader
 . bench/gpu_env.sh
 if [ -n "$SPEED" ]; then
@@ -37,17 +38,21 @@ IFS=';' read -ra specs <<< "$runs"
 for spec in "${specs[@]}"; do run "${spec%%=*}" "${spec#*=}" & done
 wait
 tail -c 400 "$OUT"/train-*.log
+# EVAL_S (default 150) caps the whole sweep: the tarball must still be made inside the
+# call's 600 s (the eighteenth session's first sweep ran past it and brought nothing back)
+timeout "${EVAL_S:-150}" bash -c '
 for seed in $EVAL_SEEDS; do
   for run in "$HOME"/run-*; do
-    n=$(ls "$run"/ckpt-*.pt | wc -l)
-    timeout 200 python -m realissim.twind.cli eval --backend mujoco-warp --device cuda \
-      --envs $((60 * n)) --no-progress --repeats 3 --stop-progress 0.9 --seed "$seed" \
-      $(for c in "$run"/ckpt-*.pt; do echo --checkpoint "$c"; done) \
-      --out "$OUT/eval-$(basename "$run")-s$seed" 2>&1 | grep -v "^Warp\|^Module" | tail -3
+    cks=$(ls "$run"/ckpt-*.pt | tail -n "${EVAL_LAST:-4}")
+    python -m realissim.twind.cli eval --backend mujoco-warp --device cuda \
+      --envs $((60 * $(echo "$cks" | wc -l))) --no-progress --repeats 3 --stop-progress 0.9 \
+      --seed "$seed" $(for c in $cks; do echo --checkpoint "$c"; done) \
+      --out "$HOME/evals/$(basename "$run")-s$seed" 2>&1 | grep -v "^Warp\|^Module" | tail -2
   done
-done
+done'
 # deploy copies (whole checkpoints are 4x larger and a call brings back ~64 MB: the tenth
-# session lost a tar part; deploy copies resume too) of the KEEP best by the sweep, or the last
+# session lost a tar part; deploy copies resume too) of the KEEP best by the sweep, or the last;
+# one file per run's sweep (a call brings back a limited number of files)
 KEEP=${KEEP:-2} python - <<'PY'
 import json, os, pathlib, shutil
 from realissim.policy.cfm import deploy_copy
@@ -56,13 +61,14 @@ keep = int(os.environ["KEEP"])
 for run in sorted(home.glob("run-*")):
     (home / "last" / run.name).mkdir(parents=True, exist_ok=True)
     wins: dict[str, list[int]] = {}
-    for rep in out.glob(f"eval-{run.name}-s*/report.json"):
+    for rep in (home / "evals").glob(f"{run.name}-s*/report.json"):
         for pol in json.loads(rep.read_text())["policies"]:
             s = pol["summary"]["success"]
             w = wins.setdefault(pathlib.Path(pol["label"]).name, [0, 0])
             w[0], w[1] = w[0] + s["k"], w[1] + s["n"]
     for name, (k, n) in sorted(wins.items()):
         print(f"{run.name} {name}: {k}/{n} = {k / n:.1%}")
+    (out / f"sweep-{run.name}.json").write_text(json.dumps(wins, indent=1))
     ranked = sorted(wins, key=lambda c: -wins[c][0] / wins[c][1])
     pick = ranked[:keep] if ranked else [p.name for p in sorted(run.glob("ckpt-*.pt"))[-keep:]]
     for name in pick:

@@ -129,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt-every", type=int, default=1000, help="checkpoint every K steps")
     p.add_argument("--batch", type=int, default=d.batch)
     p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--lr-decay-steps", type=int, default=d.lr_decay_steps,
+                   help="cosine decay of --lr to 0 at this step (default 0: constant)")
     p.add_argument("--channels", default=",".join(map(str, d.channels)),
                    help="U-Net widths per level, e.g. 64,128")
     p.add_argument("--cond-dim", type=int, default=d.cond_dim)
@@ -141,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
                    default=d.virtual_progress,
                    help="progress labels of --virtual-demos: from 0 at their start, or "
                    "against the real demos' median length (saved with the policy)")
+    p.add_argument("--rotation", choices=("quat", "matrix6"), default=d.rotation,
+                   help="the state representation's orientation: the quaternion (w >= 0) or "
+                   "the rotation matrix's first two columns (continuous through 180 deg)")
     p.add_argument("--body", default=d.body, help="the object the state representation sees")
     p.add_argument("--camera", default="", help="the image representations' camera "
                    "(default: top for static, wrist for wrist, front for real)")
@@ -193,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         img = dict(camera=args.camera, image_size=parse_size(args.image_size),
                    vision_width=args.vision_width) if args.repr != "state" else {}
         cfg = PolicyConfig(repr=args.repr, body=args.body, batch=args.batch, lr=args.lr,
+                           lr_decay_steps=args.lr_decay_steps, rotation=args.rotation,
                            channels=tuple(int(c) for c in args.channels.split(",")),
                            cond_dim=args.cond_dim, flow_steps=args.flow_steps, seed=args.seed,
                            goal_hold=args.goal_hold,

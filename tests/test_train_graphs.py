@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,8 @@ import torch
 from realissim.policy.cfm.checkpoint import load_checkpoint
 from realissim.policy.cfm.config import PolicyConfig
 from realissim.policy.cfm.dataset import ChunkDataset
-from realissim.policy.cfm.train import train
+from realissim.policy.cfm.policy import make_net
+from realissim.policy.cfm.train import lr_at, train
 from realissim.policy.cfm.train_step import draw_rows
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -73,3 +76,21 @@ def test_graphed_and_eager_training_reach_the_same_loss_level(tmp_path):
     e = train(CFG, data, tmp_path / "e", 300, 300, "cuda", progress=None, graph=False)
     lg, le = np.mean(g.losses[-50:]), np.mean(e.losses[-50:])
     assert 0.5 < lg / le < 2.0, (lg, le)
+
+
+def test_the_cosine_schedule_runs_the_rate_down_to_zero():
+    cfg = PolicyConfig(lr=2e-3, lr_decay_steps=100)
+    assert [lr_at(cfg, s) for s in (0, 50, 100, 500)] == pytest.approx([2e-3, 1e-3, 0, 0])
+    assert lr_at(PolicyConfig(lr=2e-3), 10**6) == 2e-3  # 0: constant
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=needs_cuda)])
+def test_weights_stop_moving_once_the_rate_has_decayed(tmp_path, device):
+    cfg = dataclasses.replace(CFG, lr_decay_steps=10)
+    train(cfg, _learnable(), tmp_path, 20, 10, device, progress=None)
+    a, b = (load_checkpoint(tmp_path / f"ckpt-{s:07d}.pt")["model"] for s in (10, 20))
+    torch.manual_seed(cfg.seed)  # the init train() starts from
+    init = make_net(cfg).state_dict()
+    assert any(not torch.equal(a[k].cpu(), init[k]) for k in a)  # the first ten moved them
+    for k in a:  # the ten after them ran at rate 0
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)

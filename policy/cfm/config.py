@@ -14,7 +14,10 @@ IMAGE_REPRS = ("static", "wrist", "real")
 DEFAULT_CAMERA = {"static": "top", "wrist": "wrist", "real": "front"}
 # fields that fix the checkpoint's tensor shapes or meaning: a resume or load must match them
 SHAPE_FIELDS = ("repr", "chunk", "horizon", "obs_dim", "channels", "cond_dim", "body",
-                "camera", "image_size", "vision_width", "vision_dim")
+                "rotation", "camera", "image_size", "vision_width", "vision_dim")
+# how the state representation writes the object's orientation (see dataset.observation)
+ROTATIONS = ("quat", "matrix6")
+ROTATION_DIM = {"quat": 4, "matrix6": 6}
 
 
 @dataclass(frozen=True)
@@ -23,11 +26,17 @@ class PolicyConfig:
 
     repr: str = "state"
     body: str = "tblock"  # the object the state representation observes
+    # "quat" (w >= 0: jumps where the yaw wraps through 180 deg) or "matrix6" (the rotation
+    # matrix's first two columns: continuous everywhere, as Zhou et al. 2019 recommend)
+    rotation: str = "quat"
     chunk: int = 32  # waypoints per chunk (m)
     horizon: float = 1.0  # seconds the chunk spans (H)
     channels: tuple[int, ...] = (64, 128)  # U-Net widths, one per level
     cond_dim: int = 128  # width of the observation + time embedding
     lr: float = 1e-3
+    # cosine decay of the learning rate from ``lr`` to 0 at this step, held at 0 after (0: a
+    # constant rate, as every run before the eighteenth session)
+    lr_decay_steps: int = 0
     weight_decay: float = 1e-6
     batch: int = 128
     ema_decay: float = 0.995
@@ -77,6 +86,10 @@ class PolicyConfig:
         if self.virtual_progress not in VIRTUAL_PROGRESS:
             raise ValueError(f"virtual_progress {self.virtual_progress!r} is not one of "
                              f"{VIRTUAL_PROGRESS}")
+        if self.rotation not in ROTATIONS:
+            raise ValueError(f"rotation {self.rotation!r} is not one of {ROTATIONS}")
+        if self.lr_decay_steps < 0:
+            raise ValueError(f"lr_decay_steps {self.lr_decay_steps} must be >= 0 (0: constant)")
         if self.flow_steps < 1 or self.batch < 1 or not 0 <= self.ema_decay < 1:
             raise ValueError("flow_steps and batch must be >= 1, ema_decay in [0, 1)")
 
@@ -93,7 +106,7 @@ class PolicyConfig:
     @property
     def lowdim(self) -> int:
         """Width of the non-image observation: joints, q' (and the object pose for state)."""
-        return 2 * DOF if self.images else 2 * DOF + 3 + 4
+        return 2 * DOF if self.images else 2 * DOF + 3 + ROTATION_DIM[self.rotation]
 
     @property
     def obs_dim(self) -> int:

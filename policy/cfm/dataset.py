@@ -86,14 +86,28 @@ class ChunkDataset:
         return len(self.obs)
 
 
-def observation(q: np.ndarray, q_des: np.ndarray, pos: np.ndarray, quat: np.ndarray
-                ) -> np.ndarray:
-    """(…, 21): joints, q' in force, object position, quaternion with w >= 0 (±q: one turn)."""
+def observation(q: np.ndarray, q_des: np.ndarray, pos: np.ndarray, quat: np.ndarray,
+                rotation: str = "quat") -> np.ndarray:
+    """(…, 21 | 23): joints, q' in force, object position, then the orientation: the
+    quaternion (w, x, y, z) with w >= 0 (±q: one turn), or ``matrix6``, its rotation matrix's
+    first two columns."""
     quat = np.asarray(quat, np.float64)
     quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
-    quat = np.where(quat[..., :1] < 0, -quat, quat)
+    if rotation == "matrix6":
+        rot = _matrix6(quat)
+    elif rotation == "quat":
+        rot = np.where(quat[..., :1] < 0, -quat, quat)
+    else:
+        raise ValueError(f"unknown rotation {rotation!r}")
     return np.concatenate([np.asarray(q, np.float64), np.asarray(q_des, np.float64),
-                           np.asarray(pos, np.float64), quat], -1)
+                           np.asarray(pos, np.float64), rot], -1)
+
+
+def _matrix6(quat: np.ndarray) -> np.ndarray:
+    """(…, 6): columns 0 and 1 of the rotation matrix of unit quaternions (w, x, y, z)."""
+    w, x, y, z = np.moveaxis(quat, -1, 0)
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y),
+                     2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], -1)
 
 
 def lowdim_observation(q: np.ndarray, q_des: np.ndarray) -> np.ndarray:
@@ -140,7 +154,8 @@ def demo_chunks(demo: DemoArrays, cfg: PolicyConfig,
         obs = lowdim_observation(demo.q, demo.q_des)
     else:
         i = demo.body_index(cfg.body)
-        obs = observation(demo.q, demo.q_des, demo.body_pos[:, i], demo.body_quat[:, i])
+        obs = observation(demo.q, demo.q_des, demo.body_pos[:, i], demo.body_quat[:, i],
+                          cfg.rotation)
     t0, t1 = float(demo.t[0]), float(demo.t[-1])
     ts = demo.t[:, None] + (np.arange(cfg.chunk) + 1) * (cfg.horizon / cfg.chunk)
     q_future = _interp(demo.t, ts, demo.q_des)  # (T, m, 7)

@@ -103,7 +103,7 @@ class Policy:
         else:
             if pos is None or quat is None:
                 raise ValueError("a 'state' policy needs the object's pos and quat")
-            obs = observation(q, q_des, pos, quat)
+            obs = observation(q, q_des, pos, quat, self.cfg.rotation)
         lead = obs.shape[:-1]
         o = torch.as_tensor(self.obs_norm.encode(obs.reshape(-1, obs.shape[-1])),
                             dtype=torch.float32, device=self.device)

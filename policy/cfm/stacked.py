@@ -128,7 +128,8 @@ class CFMStack:
             o = lowdim_observation(q, q_des)
         else:
             b = self.members[0].body_index
-            o = observation(q, q_des, obs.body_pos[rows, b], obs.body_quat[rows, b])
+            o = observation(q, q_des, obs.body_pos[rows, b], obs.body_quat[rows, b],
+                            cfg.rotation)
         o = (o - self.obs_mean[member, None]) / self.obs_std[member, None]
         z = self._run(member, torch.as_tensor(o, dtype=torch.float32, device=self.device),
                       torch.as_tensor(noise, dtype=torch.float32, device=self.device), img)

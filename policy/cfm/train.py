@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -86,7 +87,9 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
         torch.backends.cudnn.benchmark = True
     net = make_net(cfg).to(dev)
     ema = EMA(net, cfg.ema_decay)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+    # a graph bakes a float rate into its kernels: a decaying one lives in a device tensor
+    lr0 = torch.tensor(cfg.lr, device=dev) if graph and cfg.lr_decay_steps else cfg.lr
+    opt = torch.optim.AdamW(net.parameters(), lr=lr0, weight_decay=cfg.weight_decay,
                             capturable=graph)
     gen = torch.Generator(device="cpu")
     gen.manual_seed(cfg.seed)
@@ -99,6 +102,10 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
         ema.load_state_dict(blob["ema"])
         if blob["optimizer"]:  # a deploy_copy has none: a fresh optimiser
             opt.load_state_dict(blob["optimizer"])
+            # the rate is this run's config's (the saved one would silently win), and a
+            # graph's must stay the device tensor it reads
+            for g in opt.param_groups:
+                g["lr"] = lr0
         gen.set_state(blob["rng"]["batch"])
         if dev.type == "cuda" and "cuda" in blob["rng"]:
             torch.cuda.set_rng_state(blob["rng"]["cuda"], dev)
@@ -151,6 +158,8 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     net.train()
     try:
         while step < steps:
+            if cfg.lr_decay_steps:
+                _set_lr(opt, lr_at(cfg, step))
             pending.append(one_step())
             ema.update(net)
             step += 1
@@ -178,6 +187,22 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     res.step = step
     _plot(log_path)
     return res
+
+
+def lr_at(cfg: PolicyConfig, step: int) -> float:
+    """The learning rate of step ``step`` (0-based) under ``cfg``'s schedule."""
+    n = cfg.lr_decay_steps
+    if not n:
+        return cfg.lr
+    return 0.5 * cfg.lr * (1.0 + math.cos(math.pi * min(step, n) / n))
+
+
+def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    for g in opt.param_groups:
+        if isinstance(g["lr"], torch.Tensor):
+            g["lr"].fill_(lr)
+        else:
+            g["lr"] = lr
 
 
 def _trim_log(log_path: Path, step: int) -> None:
