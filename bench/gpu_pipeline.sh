@@ -14,11 +14,13 @@ lat() {  # name rate seconds twind-args
 }
 declare -A args=([sync1]="--correction-iterations 1" [pipe1]="--correction-iterations 1 --correction-pipelined"
   [sync3]="--correction-iterations 3" [pipe3]="--correction-iterations 3 --correction-pipelined"
-  [gil5]="--correction-iterations 1 --switch-interval-ms 5")
+  [gil5]="--correction-iterations 1 --switch-interval-ms 5"
+  [rt1]="--correction-iterations 1 --tick-cpus 3 --tick-priority 50")
 # ROWS: which runs at 240 Hz, in order (the first also compiles the kernels); a run's name
 # may repeat (alternation): "sync1 pipe1 sync3 pipe3 pipe1 sync1" by default; LAB_FPS: the
 # lab cameras' rate (default 60: fewer frames say whether the overruns follow the lab's load);
-# gil5 is sync1 with Python's own GIL switch interval (twind's default is 0.5 ms)
+# gil5 is sync1 with Python's own GIL switch interval (twind's default is 0.5 ms); rt1 is
+# sync1 with the tick thread pinned to CPU 3 at SCHED_FIFO 50
 i=0
 for r in ${ROWS:-sync1 pipe1 sync3 pipe3 pipe1 sync1}; do
   i=$((i + 1)); echo "== $i $r"; lat "$i-$r" 240 "$s" "${args[$r]}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -392,3 +393,12 @@ def test_serve_sets_the_gil_switch_interval_and_refuses_absurd_ones():
     assert "GIL switch 0.25 ms" in out, out[-2000:]
     assert "--switch-interval-ms must lie in [0.01, 100]" in _serve_refused(
         "--switch-interval-ms", "0")
+
+
+def test_serve_pins_its_tick_thread_and_refuses_unusable_cpus():
+    cpu = min(os.sched_getaffinity(0))
+    out = _serve_once("--tick-cpus", str(cpu))
+    assert f"tick thread CPUs [{cpu}], normal" in out, out[-2000:]
+    assert "not usable here" in _serve_refused("--tick-cpus", "9999")
+    assert "is not a CPU id" in _serve_refused("--tick-cpus", "two")
+    assert "1..99" in _serve_refused("--tick-priority", "100")

@@ -19,6 +19,7 @@ from realissim.protocol.session import (
     open_session,
 )
 
+from . import realtime
 from .scene import SceneError, load_scene, shipped_scenes, with_real_camera_size
 
 log = logging.getLogger("twind")
@@ -85,6 +86,13 @@ def cmd_serve(args) -> int:
     if not 0.01 <= args.switch_interval_ms <= 100:
         print(f"twind: --switch-interval-ms must lie in [0.01, 100], got "
               f"{args.switch_interval_ms}", file=sys.stderr)
+        return 2
+    try:
+        tick_cpus = realtime.parse_cpus(args.tick_cpus) if args.tick_cpus else None
+        if args.tick_priority and not 1 <= args.tick_priority <= 99:
+            raise ValueError(f"a real-time priority lies in 1..99, got {args.tick_priority}")
+    except ValueError as e:
+        print(f"twind: --tick-cpus/--tick-priority: {e}", file=sys.stderr)
         return 2
     try:
         scene = load_scene(args.scene)
@@ -164,12 +172,22 @@ def cmd_serve(args) -> int:
     # every thread that wants the GIL waits up to this long while another holds it: at
     # 240 Hz a tick has 4.2 ms, Python's default 5 ms would stall whole ticks
     sys.setswitchinterval(args.switch_interval_ms / 1e3)
+    # the tick runs on this thread; the session's and workers' threads exist already, so
+    # they keep the process's CPUs and normal policy
+    if tick_cpus is not None:
+        realtime.pin_thread(tick_cpus)
+    if args.tick_priority:
+        why = realtime.set_fifo_priority(args.tick_priority)
+        if why is not None:
+            server.event("warning", f"--tick-priority {args.tick_priority}: {why}", "twind",
+                         "warning")
     try:
         if args.record:
             server.start_recording(with_frames=args.record_frames)
         # the server's "twind started" event names scene, rate and backend: only the rest here
-        log.info("rs/%s on %s, scene file %s, device %s, GIL switch %g ms%s", args.twin,
-                 listen or "config", scene.path, args.device, sys.getswitchinterval() * 1e3,
+        log.info("rs/%s on %s, scene file %s, device %s, GIL switch %g ms, tick thread %s%s",
+                 args.twin, listen or "config", scene.path, args.device,
+                 sys.getswitchinterval() * 1e3, realtime.describe_thread(),
                  f", lockstep (lag {args.lockstep:g} s)" if lockstep else "")
         server.run(args.duration)
     finally:
@@ -284,6 +302,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the GIL's switch interval while serving (default 0.5; Python's own "
                    "is 5): how long a Zenoh callback or the render worker may keep the tick "
                    "thread waiting each time the tick releases the GIL")
+    s.add_argument("--tick-cpus", default=None, metavar="LIST",
+                   help="pin the tick thread to these CPUs, e.g. 2,3 or 2-3 (default: the "
+                   "process's); keep them free of the lab, the grabbers and the follower")
+    s.add_argument("--tick-priority", type=int, default=0, metavar="P",
+                   help="run the tick thread SCHED_FIFO at this priority, 1-99 (default 0: "
+                   "normal); needs CAP_SYS_NICE or an rtprio limit, else a warning on events")
     add_session_args(s, default_mode="router")
     s.set_defaults(fn=cmd_serve)
 
