@@ -81,10 +81,6 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
     if graph and (dev.type != "cuda" or cfg.images):
         raise ValueError("a graphed training step needs a CUDA device and the state "
                          f"representation (device {device}, repr {cfg.repr!r})")
-    if dev.type == "cuda":
-        # shapes never change: cuDNN's timed choice made the default net's step 1.8-3.3x
-        # faster on an H100 (bench/bench_train.py)
-        torch.backends.cudnn.benchmark = True
     net = make_net(cfg).to(dev)
     ema = EMA(net, cfg.ema_decay)
     # a graph bakes a float rate into its kernels: a decaying one lives in a device tensor
@@ -156,6 +152,10 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
 
     t0, s0 = time.perf_counter(), step
     net.train()
+    # shapes never change: cuDNN's timed choice made the default net's step 1.8-3.3x faster
+    # on an H100 (bench/bench_train.py); the process's setting is restored at the end
+    benchmark = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = benchmark or dev.type == "cuda"
     try:
         while step < steps:
             if cfg.lr_decay_steps:
@@ -181,6 +181,7 @@ def train(cfg: PolicyConfig, data: ChunkDataset, out: str | Path, steps: int,
                 _progress(progress, step, steps, lv,
                           (step - s0) / max(time.perf_counter() - t0, 1e-9))
     finally:
+        torch.backends.cudnn.benchmark = benchmark
         log.close()
         if progress is not None:
             progress.write("\n")
