@@ -4,7 +4,8 @@ Each (net, batch) row times ``train`` eagerly and graphed on the same synthetic 
 the same process (a fresh run each, after one warm-up run of each mode), and reports the
 steps per second of both, their ratio, and the mean loss of the last 100 steps of each (the
 two draw different batches, so the losses agree only in level: a graph that trained
-nothing would show a loss that stays at the start's).
+nothing would show a loss that stays at the start's). ``train`` turns cuDNN's timed algorithm
+choice on for CUDA (the eighteenth session measured both: bench/RESULTS.md).
 
     python bench/bench_train.py --device cuda --steps 2000 --out $OUT/train.json
 """
@@ -44,10 +45,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--samples", type=int, default=40000, help="chunks in the synthetic set")
     p.add_argument("--out", default="bench/out/train.json")
-    p.add_argument("--cudnn-benchmark", action="store_true",
-                   help="let cuDNN time its algorithms for each shape first")
     a = p.parse_args()
-    torch.backends.cudnn.benchmark = a.cudnn_benchmark
     rows = []
     for name in a.nets.split(","):
         for b in (int(x) for x in a.batches.split(",")):
