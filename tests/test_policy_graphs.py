@@ -12,7 +12,7 @@ from realissim.policy.cfm.graphed import GraphedSampler, bucket
 from realissim.policy.cfm.normalize import Normalizer
 from realissim.policy.cfm.policy import Policy, make_net
 
-needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+from .markers import needs_cuda
 
 
 def test_batches_pad_to_the_next_power_of_two():

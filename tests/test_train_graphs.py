@@ -15,7 +15,7 @@ from realissim.policy.cfm.policy import make_net
 from realissim.policy.cfm.train import lr_at, train
 from realissim.policy.cfm.train_step import draw_rows
 
-needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+from .markers import needs_cuda
 
 CFG = PolicyConfig(channels=(16, 32), cond_dim=32, batch=64, lr=3e-3)
 

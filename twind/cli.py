@@ -89,8 +89,8 @@ def cmd_serve(args) -> int:
         return 2
     try:
         tick_cpus = realtime.parse_cpus(args.tick_cpus) if args.tick_cpus else None
-        if args.tick_priority and not 1 <= args.tick_priority <= 99:
-            raise ValueError(f"a real-time priority lies in 1..99, got {args.tick_priority}")
+        if args.tick_priority:
+            realtime.check_priority(args.tick_priority)
     except ValueError as e:
         print(f"twind: --tick-cpus/--tick-priority: {e}", file=sys.stderr)
         return 2

@@ -37,11 +37,17 @@ def pin_thread(cpus: set[int]) -> None:
     os.sched_setaffinity(0, cpus)
 
 
+def check_priority(priority: int) -> int:
+    """``priority`` if it is a SCHED_FIFO priority (1-99); ValueError otherwise."""
+    if not 1 <= priority <= 99:
+        raise ValueError(f"a real-time priority lies in 1..99, got {priority}")
+    return priority
+
+
 def set_fifo_priority(priority: int) -> str | None:
     """SCHED_FIFO at ``priority`` (1-99) for the calling thread; None on success, else why
     not (no CAP_SYS_NICE / rtprio limit: the thread keeps its normal policy)."""
-    if not 1 <= priority <= 99:
-        raise ValueError(f"a real-time priority lies in 1..99, got {priority}")
+    check_priority(priority)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except PermissionError:
