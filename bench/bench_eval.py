@@ -105,6 +105,8 @@ class Bench:
         late = {"latency_s": self.args.latency_ms / 1e3} if self.args.latency_ms else {}
         if self.args.no_overlap:
             late["overlap"] = False
+        if self.args.no_pipeline:
+            late["pipeline"] = False
         cfg = EvalConfig(max_sim_s=max_sim_s, **late)
         res = evaluate_sweep(model, pols, episodes, nworld, cfg, stack=stack)
         wall = time.perf_counter() - t0
@@ -268,6 +270,9 @@ def main() -> int:
                    "from one tick on, the policy decides while the device steps")
     p.add_argument("--no-overlap", action="store_true",
                    help="with --latency-ms: decide before stepping (the baseline)")
+    p.add_argument("--no-pipeline", action="store_true",
+                   help="the host reads each tick before launching the next (the baseline of "
+                   "EvalConfig.pipeline)")
     p.add_argument("--out", default="bench/out/eval.json")
     a = p.parse_args()
     a.worlds = [int(w) for w in a.worlds.split(",")]

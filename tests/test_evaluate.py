@@ -379,6 +379,52 @@ def test_deciding_while_the_device_steps_changes_no_outcome(model, monkeypatch):
     assert len(seen_first) == len(seen_during) > 2
 
 
+def test_launching_each_tick_before_its_bookkeeping_changes_no_outcome(kin, monkeypatch):
+    # mujoco-warp (warp's CPU device here, CUDA on the GPU machine): the next tick is launched
+    # before the host reads the last one's snapshot wherever no decision changes it; every
+    # outcome, failure row (stuck and short) and world-tick must equal the serial loop's
+    from pathlib import Path
+
+    from realissim.policy.cfm import load_checkpoint_policy
+    from realissim.twind.physics import warp_backend
+
+    wmodel = build(SCENE, "mujoco-warp", "cpu")
+    ckpt = sorted((Path(__file__).parents[1] / "bench/data/eval-ckpt").glob("ckpt-*.pt"))[-1]
+    steps, reads = [], []
+    step, state = warp_backend.WarpPhysics.step, warp_backend._CopiedSnapshot.state
+    monkeypatch.setattr(warp_backend.WarpPhysics, "step",
+                        lambda self, *a: (steps.append(1), step(self, *a))[1])
+    monkeypatch.setattr(warp_backend._CopiedSnapshot, "state",
+                        lambda self: (reads.append((self._number, len(steps))),
+                                      state(self))[1])
+    eps = episodes_for(STARTS, 1, seed=5)
+    runs = {"pusher": (lambda: Pusher(kin),
+                       EvalConfig(max_sim_s=3.0, stuck_s=1.0, save_short=True)),
+            # chunks a tick late: decision ticks launch ahead too (the overlap)
+            "checkpoint": (lambda: load_checkpoint_policy(ckpt, scene_hash=SCENE.hash,
+                                                          body_names=wmodel.body_names),
+                           EvalConfig(max_sim_s=2.0, stuck_s=0.5, latency_s=1.5 / 60))}
+    for name, (make, cfg) in runs.items():
+        out = {}
+        for pipe in (False, True):
+            steps.clear()
+            reads.clear()
+            cfg.pipeline = pipe
+            res = evaluate(wmodel, make(), eps, nworld=3, config=cfg)
+            first = dict(reversed(reads))  # steps launched when each snapshot was first read
+            out[pipe] = res, [first[k] for k in sorted(first)]
+        (serial, r0), (piped, r1) = out[False], out[True]
+        assert [o.__dict__ for o in serial.outcomes] == [o.__dict__ for o in piped.outcomes]
+        assert serial.world_ticks == piped.world_ticks
+        assert serial.failure_info == piped.failure_info and len(serial.failures) > 0
+        assert all(np.array_equal(a, b) for a, b in zip(serial.failures, piped.failures))
+        assert r0 == list(range(len(r0)))  # serial: tick t is read before tick t + 1 starts
+        ahead = sum(n == t + 1 for t, n in enumerate(r1))
+        # pipelined: ahead at every tick but the decisions (Pusher: every 10th, latency 0);
+        # with the latency, at every tick
+        assert ahead == (len(r1) if name == "checkpoint" else len(r1) - len(r1[::10])), name
+
+
 class Confident:
     """Holds the arm still but claims progress 1 from its first chunk on (every period)."""
 

@@ -273,6 +273,34 @@ def test_warp_set_state_reset_and_device_inputs(scene):
     np.testing.assert_array_equal(a.state().q, twin.state().q)
 
 
+@pytest.mark.parametrize("backend", ["mujoco", "mujoco-warp"])
+def test_a_snapshot_holds_its_tick_or_refuses_to_be_read(scene, backend, push_q):
+    p = new(scene, backend, 2)
+    for q in push_q[:40]:  # into contact: a warm start and velocities worth copying
+        p.step(q)
+    at, exact, links = p.state(), p.get_exact(), p.link_poses()
+    snap = p.snapshot()
+    p.step(push_q[40])
+    if not snap.copies:  # the C engine steps synchronously: its snapshot is its live state
+        with pytest.raises(RuntimeError, match="changed"):
+            snap.state()
+        return
+    # read after the next tick was launched, it is still the tick it was taken at
+    later = p.snapshot()
+    got = snap.state()
+    for f in ("time", "q", "qd", "body_pos", "body_quat", "body_linvel", "body_angvel"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(at, f))
+    np.testing.assert_array_equal(snap.exact(), exact)
+    for a, b in zip(snap.link_poses(), links):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(later.state().q, at.q)  # the tick after really moved
+    np.testing.assert_array_equal(later.exact(), p.get_exact())
+    p.snapshot()  # a third one reuses the first one's buffers
+    with pytest.raises(RuntimeError, match="reused"):
+        snap.state()
+    later.state()  # the one before is still readable
+
+
 def test_warp_rejects_bad_input(scene):
     p = WarpPhysics(scene, 2, device="cpu")
     with pytest.raises(ValueError, match="q_des: expected shape"):

@@ -97,6 +97,10 @@ class EvalConfig:
     # with latency_s of a tick or more, array policies decide while the device steps the
     # tick (the same outcomes as deciding first; False: decide first, the baseline)
     overlap: bool = True
+    # launch each tick before the host's bookkeeping of the last one (it reads a snapshot)
+    # wherever nothing decided now changes the tick: the same outcomes, the device never
+    # waits for the host there. None: where the backend's snapshots are copies (mujoco-warp)
+    pipeline: bool | None = None
 
 
 @dataclass
@@ -327,6 +331,16 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
     failures = []
     pts = st.traj.at(st.times())  # the q' in force before the first tick
     delay = _Delay(cfg.latency_s, model.dt)
+    snap = st.physics.snapshot()  # the worlds at this iteration's tick
+    pipeline = snap.copies if cfg.pipeline is None else cfg.pipeline
+    if pipeline and not snap.copies:
+        raise ValueError(f"pipeline needs a backend whose snapshots are copies (mujoco-warp); "
+                         f"{st.physics.name} steps synchronously")
+    arrays = [hasattr(policies[p], "act_batch") for p, _ in groups]
+
+    def advance(tick: int):
+        delay.arrive(st, tick)
+        return step(model, st, Control()), st.physics.snapshot()
 
     def failure_info(w: int, kind: str) -> dict:
         e = eps[w]
@@ -335,7 +349,14 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                 "pose": [*ps.body_pos[w, b, :2].tolist(), float(yaw[w])], "cost": float(cost[w])}
 
     for tick in range(ticks_max + 1):
-        ps = st.physics.state()  # the full observation only when a policy asks
+        due = [k for k, per in enumerate(periods) if tick % per == 0]
+        # chunks decided now start a tick later at the earliest: the device steps this tick
+        # while the policy decides (array policies: they read only obs, pts)
+        overlap = bool(due and cfg.overlap and delay.ticks and all(arrays[k] for k in due))
+        stepped = pipeline and (overlap or not due)
+        if stepped:  # nothing this iteration decides changes the tick: launch it first
+            pts_next, snap_next = advance(tick)
+        ps = snap.state()  # the full observation only when a policy asks
         bq = ps.body_quat[:, b]
         yaw = np.arctan2(2 * (bq[:, 0] * bq[:, 3] + bq[:, 1] * bq[:, 2]),
                          1 - 2 * (bq[:, 2] ** 2 + bq[:, 3] ** 2))
@@ -350,7 +371,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
         max_prog = np.maximum(max_prog, np.where(pts.index >= 0, pts.progress, 0.0))
         newly = active & ~stuck & (tick - best_tick >= stuck_ticks) & (cost > cfg.stuck_far)
         if newly.any():
-            exact = st.physics.get_exact()
+            exact = snap.exact()
             for w in np.nonzero(newly)[0]:
                 stuck[w] = True
                 failures.append((int(w), exact[w].copy(), failure_info(w, "stuck")))
@@ -370,7 +391,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
         if done.any():
             success = within if cfg.score_at_stop else (held > settle) | within
             short = done & passed & ~success if cfg.save_short else None
-            exact = st.physics.get_exact() if short is not None and short.any() else None
+            exact = snap.exact() if short is not None and short.any() else None
             for w in np.nonzero(done)[0]:
                 active[w] = False
                 e = eps[w]
@@ -383,21 +404,15 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             bar.update(int(done.sum()))
             if not active.any():
                 break
-        due = [k for k, per in enumerate(periods) if tick % per == 0]
         asked = []
         if due:
             asking = active & ~passed  # past its progress a world only runs its chunk out
             asked = [groups[k] for k in due if asking[groups[k][1]].any()]
-        stepped = False
         if asked:
-            obs = st.observe()
+            obs = st.observe(snap)
             seen = pts
-            if cfg.overlap and delay.ticks and all(hasattr(policies[p], "act_batch")
-                                                   for p, _ in asked):
-                # its chunks start a tick later at the earliest: the device steps this
-                # tick while the policy decides (array policies: they read only obs, pts)
-                delay.arrive(st, tick)
-                pts = step(model, st, Control())
+            if overlap and not stepped:
+                pts_next, snap_next = advance(tick)
                 stepped = True
             views: dict[str, np.ndarray] = {}  # this tick's render of each camera asked for
             if joint is not None and len(asked) > 1:
@@ -412,8 +427,8 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                 _ask(model, policies[p], st, obs, seen, asking, sl,
                      None if images is None else images[sl], partial(delay.send, tick))
         if not stepped:
-            delay.arrive(st, tick)
-            pts = step(model, st, Control())
+            pts_next, snap_next = advance(tick)
+        pts, snap = pts_next, snap_next
         if n > 1 and all((tick + 1) % per for per in periods) and not delay.due(tick + 1):
             # no policy call before the next tick: its q' is known now, so work it out
             # while a GPU backend computes this one (the trajectory keeps the result)

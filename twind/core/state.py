@@ -17,7 +17,7 @@ import numpy as np
 
 from realissim.protocol.poses import quat_rotate
 
-from ..physics import Physics, make_physics
+from ..physics import Physics, Snapshot, make_physics
 from ..trajectory import TrajectoryBatch
 from .model import TwinModel
 
@@ -63,10 +63,11 @@ class TwinState:
         """Sim time of every world (N,)."""
         return self.physics.times()
 
-    def observe(self) -> Observation:
-        """The observation of every world now (computed once per change by the backend)."""
-        st = self.physics.state()
-        lpos, lquat = self.physics.link_poses()
+    def observe(self, snapshot: Snapshot | None = None) -> Observation:
+        """The observation of every world now, or at ``snapshot`` (a ``physics.snapshot()``)."""
+        src = snapshot or self.physics
+        st = src.state()
+        lpos, lquat = src.link_poses()
         b = self.model.idx.tool_body
         ee = lpos[:, b] + quat_rotate(lquat[:, b], self.model.tip)
         return Observation(st.time, st.q, st.qd, st.body_pos, st.body_quat, st.body_linvel,

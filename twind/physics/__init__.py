@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from ..scene import Scene
-from .base import Physics, TwinState
+from .base import Physics, Snapshot, TwinState
 
 BACKENDS = ("mujoco", "mujoco-warp")
 
-__all__ = ["BACKENDS", "Physics", "TwinState", "make_physics"]
+__all__ = ["BACKENDS", "Physics", "Snapshot", "TwinState", "make_physics"]
 
 
 def make_physics(scene: Scene, backend: str = "mujoco", nworld: int = 1,

@@ -71,3 +71,54 @@ class Physics(Protocol):
 
     def set_exact(self, worlds, rows: np.ndarray) -> None:
         """Write exact state rows into ``worlds``; stepping continues from there."""
+
+    def snapshot(self) -> Snapshot:
+        """Every world's state now, to be read while later ticks are computed (see Snapshot)."""
+
+
+class Snapshot(Protocol):
+    """The state of every world at one tick, readable after the next tick was launched.
+
+    A backend that steps asynchronously (mujoco-warp on CUDA: ``copies`` is True) copies
+    the state in stream order, so the host can read tick t while the device computes
+    t + 1; one that steps synchronously reads its live state and refuses once it changed.
+    A backend keeps the last two snapshots: reading an older one is refused.
+    """
+
+    copies: bool
+
+    def state(self) -> TwinState:
+        """The state of every world at the snapshot."""
+
+    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of every model body at the snapshot."""
+
+    def exact(self) -> np.ndarray:
+        """(N, S) float64 exact state rows at the snapshot (``EXACT_STATE`` layout)."""
+
+
+class LiveSnapshot:
+    """The snapshot of a synchronous backend: its live state, refused once it changed."""
+
+    copies = False
+
+    def __init__(self, physics, changes: int):
+        self._physics, self._changes = physics, changes
+
+    def _check(self):
+        if self._physics.changes != self._changes:
+            raise RuntimeError("snapshot read after its worlds changed (this backend steps "
+                               "synchronously: read a snapshot before the next step)")
+        return self._physics
+
+    def state(self) -> TwinState:
+        """The state of every world at the snapshot."""
+        return self._check().state()
+
+    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of every model body at the snapshot."""
+        return self._check().link_poses()
+
+    def exact(self) -> np.ndarray:
+        """(N, S) float64 exact state rows at the snapshot."""
+        return self._check().get_exact()

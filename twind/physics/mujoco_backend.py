@@ -11,7 +11,7 @@ import numpy as np
 from realissim.protocol.poses import cross, quat_rotate
 
 from ..scene import Scene
-from .base import EXACT_STATE, TwinState
+from .base import EXACT_STATE, LiveSnapshot, TwinState
 from .model import ModelIndex, build_model
 
 
@@ -42,6 +42,7 @@ class MujocoPhysics:
         # it is computed once per change; step/set_state/reset invalidate it
         self._state: TwinState | None = None
         self._links: tuple[np.ndarray, np.ndarray] | None = None
+        self.changes = 0  # counts writes to the worlds (LiveSnapshot refuses stale reads)
         self._ipos = self.model.body_ipos[self.idx.body_ids].copy()  # COM in the body frame
         for w in range(nworld):
             self.reset(w)
@@ -63,6 +64,7 @@ class MujocoPhysics:
     def reset(self, world: int) -> None:
         """Put world ``world`` back at the scene's initial robot q and body poses."""
         self._state = self._links = None
+        self.changes += 1
         d = self.datas[world]
         mujoco.mj_resetData(self.model, d)
         q0 = self.scene.robot.q_init
@@ -77,6 +79,7 @@ class MujocoPhysics:
         """Advance every world one tick toward ``q_des`` with ``wrench`` on the free bodies."""
         q_des = np.broadcast_to(np.asarray(q_des, np.float64), (self.nworld, 7))
         self._state = self._links = None
+        self.changes += 1
         ids = self.idx.body_ids
         for w, d in enumerate(self.datas):
             d.ctrl[:] = q_des[w]
@@ -142,6 +145,7 @@ class MujocoPhysics:
                   ) -> None:
         """Teleport one world; all velocities are zeroed and q' follows q."""
         self._state = self._links = None
+        self.changes += 1
         d = self.datas[world]
         if q is not None:
             d.qpos[self.idx.arm_qpos] = q
@@ -162,6 +166,10 @@ class MujocoPhysics:
                            np.stack([d.xquat.copy() for d in self.datas]))
         return self._links
 
+    def snapshot(self) -> LiveSnapshot:
+        """The worlds now, readable until the next change (this engine steps synchronously)."""
+        return LiveSnapshot(self, self.changes)
+
     # ------------------------------------------------------------ exact state
     def exact_size(self) -> int:
         """Length of one world's exact state vector (see ``base.EXACT_STATE``)."""
@@ -177,6 +185,7 @@ class MujocoPhysics:
     def set_exact(self, worlds, rows: np.ndarray) -> None:
         """Write exact state rows (len(worlds), S) into ``worlds`` (continues bit for bit)."""
         self._state = self._links = None
+        self.changes += 1
         rows = np.atleast_2d(np.asarray(rows, np.float64))
         for w, row in zip(np.atleast_1d(worlds), rows):
             d = self.datas[int(w)]

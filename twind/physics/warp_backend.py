@@ -193,6 +193,8 @@ class WarpPhysics:
             self._inputs_read = wp.Event(self.device) if self.device.is_cuda else None
             self._inputs_pending = False
             self._host_fresh = False  # _packed_host holds the current state
+            self._snaps: list | None = None  # snapshot() buffers, made on first use
+            self._snap_count = 0
             # One uncaptured tick loads every kernel, so capture records launches only.
             self._tick()
             wp.launch(_pack_state, dim=n, inputs=self._pack_inputs())
@@ -329,11 +331,14 @@ class WarpPhysics:
 
     def state(self) -> TwinState:
         """A copy of the state of every world (one device->host copy, shared with link_poses)."""
+        return self._unpack_state(self._fetch(), self._time.copy())
+
+    def _unpack_state(self, packed: np.ndarray, time: np.ndarray) -> TwinState:
         n, b = self.nworld, self.nbody
-        p = self._fetch()[:, : 14 + 13 * b].astype(np.float64)
+        p = packed[:, : 14 + 13 * b].astype(np.float64)
         bodies = p[:, 14:].reshape(n, b, 13)
         c = np.ascontiguousarray
-        return TwinState(time=self._time.copy(), q=c(p[:, :7]), qd=c(p[:, 7:14]),
+        return TwinState(time=time, q=c(p[:, :7]), qd=c(p[:, 7:14]),
                          body_pos=c(bodies[..., 0:3]), body_quat=c(bodies[..., 3:7]),
                          body_linvel=c(bodies[..., 7:10]), body_angvel=c(bodies[..., 10:13]))
 
@@ -368,7 +373,10 @@ class WarpPhysics:
 
     def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """World positions and quaternions of every model body, per world."""
-        links = self._fetch()[:, 14 + 13 * self.nbody :].reshape(self.nworld, self._nlink, 7)
+        return self._unpack_links(self._fetch())
+
+    def _unpack_links(self, packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        links = packed[:, 14 + 13 * self.nbody :].reshape(self.nworld, self._nlink, 7)
         links = links.astype(np.float64)
         return np.ascontiguousarray(links[..., :3]), np.ascontiguousarray(links[..., 3:])
 
@@ -380,10 +388,35 @@ class WarpPhysics:
     def get_exact(self) -> np.ndarray:
         """(N, S) float64 in MuJoCo's ``EXACT_STATE`` layout: time, qpos, qvel, act,
         qacc_warmstart, ctrl (the device holds float32)."""
-        parts = [self._time[:, None]]
-        parts += [a.numpy().reshape(self.nworld, -1).astype(np.float64)
-                  for a in self._exact_parts()]
-        return np.concatenate(parts, axis=1)
+        return self._exact_rows(self._time, self._exact_parts())
+
+    def _exact_rows(self, time: np.ndarray, parts: list) -> np.ndarray:
+        rows = [time[:, None]] + [a.numpy().reshape(self.nworld, -1).astype(np.float64)
+                                  for a in parts]
+        return np.concatenate(rows, axis=1)
+
+    def snapshot(self) -> _CopiedSnapshot:
+        """Every world now, copied in stream order (pinned host memory; the exact state on
+        the device): readable while the next tick runs. Two are kept, then reused."""
+        if self._snaps is None:
+            with wp.ScopedDevice(self.device):
+                pinned = self.device.is_cuda
+                self._snaps = [
+                    (wp.zeros(self._packed.shape, dtype=wp.float32, device="cpu", pinned=pinned),
+                     [wp.empty_like(a) for a in self._exact_parts()],
+                     wp.Event(self.device) if self.device.is_cuda else None)
+                    for _ in range(2)]
+        host, exact, event = self._snaps[self._snap_count % 2]
+        with wp.ScopedDevice(self.device):
+            wp.launch(_pack_state, dim=self.nworld, inputs=self._pack_inputs())
+            wp.copy(host, self._packed)
+            for dst, src in zip(exact, self._exact_parts()):
+                if src.size:
+                    wp.copy(dst, src)
+            if event is not None:
+                wp.get_stream(self.device).record_event(event)
+        self._snap_count += 1
+        return _CopiedSnapshot(self, self._snap_count, self._time.copy(), host, exact, event)
 
     def set_exact(self, worlds, rows: np.ndarray) -> None:
         """Write exact state rows (len(worlds), S) into ``worlds``."""
@@ -429,6 +462,37 @@ class WarpPhysics:
     def overflow(self) -> np.ndarray:
         """mujoco-warp's per-world overflow bitmask (``mujoco_warp.OverflowType``); 0 = none."""
         return self.data.overflow.numpy().copy()
+
+
+class _CopiedSnapshot:
+    """A ``WarpPhysics.snapshot()``: its buffers hold the worlds of one tick until the
+    backend reuses them two snapshots later (reads then are refused)."""
+
+    copies = True
+
+    def __init__(self, physics: WarpPhysics, number: int, time: np.ndarray, host, exact: list,
+                 event):
+        self._physics, self._number, self._time = physics, number, time
+        self._host, self._exact, self._event = host, exact, event
+
+    def _ready(self) -> WarpPhysics:
+        if self._physics._snap_count - self._number >= 2:
+            raise RuntimeError("snapshot read after two newer ones reused its buffers")
+        if self._event is not None:
+            wp.synchronize_event(self._event)  # this tick's copies, not the ticks after it
+        return self._physics
+
+    def state(self) -> TwinState:
+        """The state of every world at the snapshot."""
+        return self._ready()._unpack_state(self._host.numpy(), self._time.copy())
+
+    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of every model body at the snapshot."""
+        return self._ready()._unpack_links(self._host.numpy())
+
+    def exact(self) -> np.ndarray:
+        """(N, S) float64 exact state rows at the snapshot (waits for the device: rare)."""
+        return self._ready()._exact_rows(self._time, self._exact)
 
 
 # Overflow bits that mean a buffer was too small (the others report solver iteration limits).
