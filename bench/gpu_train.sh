@@ -28,7 +28,9 @@ run() {
   [ -f ".gputrain/init-$1.pt" ] && mkdir -p "$HOME/run-$1" && cp ".gputrain/init-$1.pt" \
     "$HOME/run-$1/$(python -c "import torch; print('ckpt-%07d.pt' % torch.load( \
       '.gputrain/init-$1.pt', map_location='cpu', weights_only=True)['step'])")"
-  timeout "$cap" python bench/bench_policy_lab.py --train-demos "$demos" --out "$HOME/run-$1" \
+  # DEMOS_<name>: this run's demos (default DEMOS)
+  local own="DEMOS_$1"
+  timeout "$cap" python bench/bench_policy_lab.py --train-demos "${!own:-$demos}" --out "$HOME/run-$1" \
     --steps "$steps" --device cuda --config-json "$2" > "$OUT/train-$1.log" 2>&1
 }
 # side by side on the one GPU: RUNS="name=config-json;name=config-json" (default: the

@@ -393,16 +393,17 @@ class PushTExpert:
 
 class GoalHold:
     """The expert's success rule over one episode: the block within tolerance of the goal with
-    the pusher clear of it (2 mm), held for ``cfg.settle_s`` of sim time."""
+    the pusher clear of it (2 mm), held for ``cfg.settle_s`` of sim time (``frac`` < 1: within
+    that fraction of the tolerances)."""
 
-    def __init__(self, expert: PushTExpert):
-        self.expert = expert
+    def __init__(self, expert: PushTExpert, frac: float = 1.0):
+        self.expert, self.frac = expert, float(frac)
         self.since: float | None = None  # sim time the block has been held at the goal since
 
     def update(self, sim_time: float, tip_xy: np.ndarray, pose: np.ndarray) -> bool:
         """Feed one state; True once the rule has held for ``settle_s``."""
         e = self.expert
-        if e.within(pose) and e.tip_clearance(tip_xy, pose) > 0.002:
+        if e.within(pose, self.frac) and e.tip_clearance(tip_xy, pose) > 0.002:
             self.since = sim_time if self.since is None else self.since
             return sim_time - self.since >= e.cfg.settle_s
         self.since = None

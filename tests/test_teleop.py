@@ -443,7 +443,7 @@ def test_cli_expert_episodes_record_one_demo_each(tmp_path):
     random start (robot home), ending where the expert left the block, success as reported."""
     import json
 
-    from realissim.clients.teleop.episodes import random_starts
+    from realissim.policy.starts import random_starts
     from realissim.protocol.poses import yaw_from_quat
     from realissim.protocol.recording import load_recording
 

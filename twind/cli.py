@@ -323,9 +323,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "arguments (see realissim-demo --help)")
     dm.set_defaults(fn=cmd_demo)
 
-    from . import eval_cli, render_demos
+    from . import collect_cli, eval_cli, render_demos
 
     eval_cli.add_parser(sub)
+    collect_cli.add_parser(sub)
     render_demos.add_parser(sub)
     from .scenebuild import cli as scenebuild_cli  # twind scene build
     scenebuild_cli.add_parser(sub)

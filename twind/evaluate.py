@@ -8,7 +8,10 @@ where the runner stops asking but the twin runs the chunk it was sent to its end
 world whose progress passed is no longer asked and is scored once that chunk is done
 and ``settle_s`` has passed (``EvalConfig.finish_chunk``). With ``latency_s`` a chunk
 starts that long after its state, as a runner's chunks reach the twin (``EvalConfig``
-says how; from one tick on an array policy decides while the device steps). Outcomes are
+says how; from one tick on an array policy decides while the device steps). On mujoco-warp
+each tick is launched before the host's bookkeeping of the last one wherever no decision
+made now changes it (``EvalConfig.pipeline``: the host reads a snapshot the device copied
+in stream order), so the GPU does not wait for numpy between ticks. Outcomes are
 scored two ways (the paper's): the policy's progress and the ground truth (block
 within ``pos_tol``/``yaw_tol`` of its goal). States where an episode got stuck are
 kept as exact world states, to be saved as start states of later runs.
@@ -28,6 +31,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from functools import partial
+from typing import Protocol
 
 import numpy as np
 
@@ -36,6 +40,8 @@ from realissim.protocol.messages import BodyState, State, skip_due
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
 from .core import Control, TwinModel, TwinState, make_state, step
+from .core.state import Observation
+from .trajectory import TrajectoryPoints
 
 
 @dataclass(frozen=True)
@@ -46,6 +52,9 @@ class Episode:
     repeat: int
     seed: int
     pose: tuple[float, float, float]  # x, y, yaw (rad)
+    # an exact state row to start from instead (a saved failure state: the arm, block and
+    # velocities exactly as saved, its clock set to 0); ``pose`` is then its block's pose
+    state: np.ndarray | None = None
 
 
 @dataclass
@@ -158,6 +167,18 @@ def episodes_for(starts: Sequence[Sequence[float]], repeats: int, seed: int = 0)
     return eps
 
 
+def episodes_from_states(model: TwinModel, rows: np.ndarray, seed: int = 0,
+                         body: str = "tblock") -> list[Episode]:
+    """One episode from each exact state row (``TwinState.get_exact`` layout), seeded
+    ``seed + index``; each one's ``pose`` is its block's."""
+    qa = 1 + int(model.idx.body_qpos[model.body_index(body)])
+    out = []
+    for i, row in enumerate(np.atleast_2d(np.asarray(rows, np.float64))):
+        pose = (float(row[qa]), float(row[qa + 1]), float(yaw_from_quat(row[qa + 3:qa + 7])))
+        out.append(Episode(i, 0, seed + i, pose, row.copy()))
+    return out
+
+
 def world_state(model: TwinModel, st: TwinState, obs, pts, w: int) -> State:
     """The ``State`` message world ``w`` would publish (what policies see)."""
     return State(int(st.seq[w]), float(obs.time[w]), 0.0, "offline", obs.q[w], obs.qd[w],
@@ -183,22 +204,45 @@ class _Progress:
                   end="" if self.done < self.total else "\n", file=sys.stderr, flush=True)
 
 
+class EpisodeObserver(Protocol):
+    """Sees every tick of every running episode (e.g. ``collect.DemoWriter`` records them)."""
+
+    def begin(self, episodes: Sequence[Episode]) -> None:
+        """A batch starts: world w runs ``episodes[w]``."""
+
+    def tick(self, st: TwinState, obs: Observation, pts: TrajectoryPoints,
+             worlds: np.ndarray) -> None:
+        """The worlds ``worlds`` (running at this tick, ending ones included) now, before
+        the tick's step; ``pts`` is the q' each was driven by in the tick before."""
+
+    def chunk(self, worlds: np.ndarray, waypoints: np.ndarray, horizon: float,
+              ident: str) -> None:
+        """Trajectories that start now in ``worlds`` (waypoints (k, m, 8))."""
+
+    def end(self, world: int, outcome: Outcome) -> None:
+        """World ``world``'s episode ended (after its last ``tick``)."""
+
+
 def evaluate(model: TwinModel, policy: Policy | ArrayPolicy, episodes: Sequence[Episode],
              nworld: int = 8, config: EvalConfig | None = None, progress: bool = False,
-             on_batch: Callable[[int, int], None] | None = None) -> EvalResult:
+             on_batch: Callable[[int, int], None] | None = None,
+             observer: EpisodeObserver | None = None) -> EvalResult:
     """Run ``episodes`` in batches of ``nworld`` worlds with ``policy``; see the module doc."""
-    return evaluate_sweep(model, [policy], episodes, nworld, config, progress, on_batch)[0]
+    return evaluate_sweep(model, [policy], episodes, nworld, config, progress, on_batch,
+                          observer=observer)[0]
 
 
 def evaluate_sweep(model: TwinModel, policies: Sequence[Policy | ArrayPolicy],
                    episodes: Sequence[Episode], nworld: int = 8,
                    config: EvalConfig | None = None, progress: bool = False,
                    on_batch: Callable[[int, int], None] | None = None,
-                   stack: bool = True) -> list[EvalResult]:
+                   stack: bool = True, observer: EpisodeObserver | None = None
+                   ) -> list[EvalResult]:
     """Every policy on the same ``episodes``, all (policy, episode) pairs sharing the worlds.
 
     Batches of ``nworld`` worlds hold the pairs in order, so one batch may hold several
-    policies (each asked only for its own worlds). A world's episode does not depend on
+    policies (each asked only for its own worlds); ``observer`` sees every tick of every
+    episode (``EpisodeObserver``). A world's episode does not depend on
     its neighbours, so results equal one ``evaluate`` per policy. Policies whose class
     offers ``stacked`` (same-shape checkpoints) are asked in one call per tick instead of
     one call each (``stack=False``: one by one). The run's wall time is shared out to the
@@ -228,8 +272,9 @@ def evaluate_sweep(model: TwinModel, policies: Sequence[Policy | ArrayPolicy],
         batch = jobs[j0:j0 + nworld]
         if st is None or st.nworld != len(batch):
             st = make_state(model, len(batch))  # one per batch size: reused, reset exactly
-        init.reset(st, [ep.pose for _, ep in batch])
-        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar, renderers, joint)
+        init.reset(st, [ep for _, ep in batch])
+        r = _run_batch(model, st, policies, batch, cfg, b, goal, bar, renderers, joint,
+                       observer)
         for w, (p, _) in enumerate(batch):
             outs[p].append(r.outcomes[w])
             ticks[p] += r.ticks[w]
@@ -255,14 +300,17 @@ class _Init:
         m = model.mjm
         self.q0 = model.scene.robot.q_init
         self.qpos = 1 + np.asarray(model.idx.body_qpos[body])  # time comes first in the row
+        self.arm_qpos = 1 + np.asarray(model.idx.arm_qpos)
         self.qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
         self.act = slice(1 + m.nq + m.nv, 1 + m.nq + m.nv + m.na)
         self.warm = slice(1 + m.nq + m.nv + m.na, 1 + m.nq + 2 * m.nv + m.na)
         self.ctrl = slice(1 + m.nq + 2 * m.nv + m.na, 1 + m.nq + 2 * m.nv + m.na + m.nu)
         self.z = float(z)
 
-    def reset(self, st: TwinState, poses: Sequence[tuple[float, float, float]]) -> None:
-        """Every world of ``st`` at rest at the scene's initial state, the block at its pose."""
+    def reset(self, st: TwinState, episodes: Sequence[Episode]) -> None:
+        """Every world of ``st`` at rest at the scene's initial state with the block at its
+        episode's pose, or at its episode's exact state."""
+        poses = [ep.pose for ep in episodes]
         rows = np.tile(self.row, (len(poses), 1))
         rows[:, 0] = 0.0
         rows[:, self.qvel] = rows[:, self.act] = rows[:, self.warm] = 0.0
@@ -272,9 +320,15 @@ class _Init:
         rows[:, self.qpos + 2] = self.z
         unit = [(q := quat_from_yaw(float(yaw))) / np.linalg.norm(q) for yaw in xyyaw[:, 2]]
         rows[:, self.qpos + 3:self.qpos + 7] = unit  # normalised as set_state does
+        exact = [k for k, ep in enumerate(episodes) if ep.state is not None]
+        for k in exact:
+            rows[k] = episodes[k].state
+            rows[k, 0] = 0.0
         worlds = np.arange(len(poses))
         st.physics.set_exact(worlds, rows)
         st.traj.hold(worlds, self.q0)
+        for k in exact:  # the arm holds where it was saved (as save_failures leaves it)
+            st.traj.hold(k, rows[k, self.arm_qpos])
         st.seq[:] = 0
 
 
@@ -303,10 +357,13 @@ def _joint(policies: Sequence) -> GroupPolicy | None:
 
 def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batch,
                cfg: EvalConfig, b: int, goal: np.ndarray, bar: _Progress,
-               renderers: dict, joint: GroupPolicy | None = None) -> _BatchResult:
+               renderers: dict, joint: GroupPolicy | None = None,
+               observer: EpisodeObserver | None = None) -> _BatchResult:
     """Step one batch of worlds until every episode has ended."""
     n = len(batch)
     eps = [ep for _, ep in batch]
+    if observer is not None:
+        observer.begin(eps)
     rho = 0.115  # m per rad: the pose cost weighs 1 rad like 11.5 cm (PushT's block size)
     ticks_max = int(math.ceil(cfg.max_sim_s / model.dt))
     settle = int(math.ceil(cfg.settle_s / model.dt))
@@ -330,13 +387,13 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
     ended: list[Outcome | None] = [None] * n
     failures = []
     pts = st.traj.at(st.times())  # the q' in force before the first tick
-    delay = _Delay(cfg.latency_s, model.dt)
+    delay = _Delay(cfg.latency_s, model.dt, observer)
     snap = st.physics.snapshot()  # the worlds at this iteration's tick
     pipeline = snap.copies if cfg.pipeline is None else cfg.pipeline
     if pipeline and not snap.copies:
         raise ValueError(f"pipeline needs a backend whose snapshots are copies (mujoco-warp); "
                          f"{st.physics.name} steps synchronously")
-    arrays = [hasattr(policies[p], "act_batch") for p, _ in groups]
+    array_policy = [hasattr(policies[p], "act_batch") for p, _ in groups]
 
     def advance(tick: int):
         delay.arrive(st, tick)
@@ -352,7 +409,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
         due = [k for k, per in enumerate(periods) if tick % per == 0]
         # chunks decided now start a tick later at the earliest: the device steps this tick
         # while the policy decides (array policies: they read only obs, pts)
-        overlap = bool(due and cfg.overlap and delay.ticks and all(arrays[k] for k in due))
+        overlap = bool(due and cfg.overlap and delay.ticks and all(array_policy[k] for k in due))
         stepped = pipeline and (overlap or not due)
         if stepped:  # nothing this iteration decides changes the tick: launch it first
             pts_next, snap_next = advance(tick)
@@ -388,6 +445,10 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             scored = passed
         ends = scored | (tick >= ticks_max)
         done = active & (ends if cfg.score_at_stop else ends | (held > settle))
+        obs = None  # the full observation, once per tick at most
+        if observer is not None:
+            obs = st.observe(snap)
+            observer.tick(st, obs, pts, np.nonzero(active)[0])
         if done.any():
             success = within if cfg.score_at_stop else (held > settle) | within
             short = done & passed & ~success if cfg.save_short else None
@@ -401,6 +462,8 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
                                    float(max_prog[w]), bool(stuck[w]))
                 if exact is not None and short[w]:
                     failures.append((int(w), exact[w].copy(), failure_info(w, "short")))
+                if observer is not None:
+                    observer.end(int(w), ended[w])
             bar.update(int(done.sum()))
             if not active.any():
                 break
@@ -409,7 +472,7 @@ def _run_batch(model: TwinModel, st: TwinState, policies: Sequence[Policy], batc
             asking = active & ~passed  # past its progress a world only runs its chunk out
             asked = [groups[k] for k in due if asking[groups[k][1]].any()]
         if asked:
-            obs = st.observe(snap)
+            obs = obs or st.observe(snap)
             seen = pts
             if overlap and not stepped:
                 pts_next, snap_next = advance(tick)
@@ -489,7 +552,8 @@ class _Delay:
     from (at the first tick after it would arrive), without the waypoints that fell due on
     the way (``skip_due``, as ``realissim-policy`` drops them)."""
 
-    def __init__(self, latency_s: float, dt: float):
+    def __init__(self, latency_s: float, dt: float, observer: EpisodeObserver | None = None):
+        self.observer = observer
         if latency_s < 0:
             raise ValueError(f"latency_s must be >= 0, got {latency_s}")
         self.ticks = int(math.ceil(latency_s / dt - 1e-9))  # the tick that first sees it
@@ -513,6 +577,8 @@ class _Delay:
         for entry in self.pending:
             if entry[0] <= tick:
                 _start(st, *entry[1:])
+                if self.observer is not None and len(entry[1]):
+                    self.observer.chunk(*entry[1:])
             else:
                 keep.append(entry)
         self.pending = keep

@@ -23,36 +23,18 @@ import numpy as np
 
 from realissim.policy.driver import TipDriver
 from realissim.policy.expert import TICK_DT, ExpertConfig, PushTExpert
-from realissim.policy.pushing import pose_cost
+from realissim.policy.starts import random_starts
 from realissim.protocol import BodyPose, ResetRequest, SceneDescription, Trajectory
 from realissim.protocol.poses import quat_from_yaw, yaw_from_quat
 
 from .client import TwinLink, run_expert
 
-# where random starts are drawn (the range of the shipped evaluation starts)
-START_X, START_Y = (0.42, 0.68), (-0.22, 0.22)
 LIFT_HEIGHT = 0.10  # m above the table: clear of the block (0.025 m) on the way home
 HOME_SPEED = 0.6  # rad/s of the fastest joint on the way home (Franka allows >= 2.1)
 
 
 class EpisodeError(RuntimeError):
     """An episode could not be set up (a refused reset or recording): the run stops."""
-
-
-def random_starts(n: int, seed: int, goal: np.ndarray, x: tuple = START_X, y: tuple = START_Y,
-                  min_cost: float = 0.04, rho: float = ExpertConfig.rho) -> np.ndarray:
-    """(n, 3) block poses (x, y, yaw rad) drawn from ``seed``, none trivially near ``goal``."""
-    rng = np.random.default_rng(seed)
-    out = np.zeros((n, 3))
-    for i in range(n):
-        for _ in range(1000):
-            p = np.array([rng.uniform(*x), rng.uniform(*y), rng.uniform(-math.pi, math.pi)])
-            if float(pose_cost(p, goal, rho)) > min_cost:
-                out[i] = p
-                break
-        else:
-            raise RuntimeError("no start pose far enough from the goal")
-    return out
 
 
 def attached(link: TwinLink, role: str, timeout: float = 1.0) -> bool:
