@@ -11,10 +11,12 @@ With ``start_states`` (the states ``twind eval --save-failures`` keeps) each epi
 from one of them exactly, as ``realissim-teleop --expert --from-starts`` demonstrates from a
 twin started there: the virtual demos of the paper's offline augmentation.
 
-An episode ends when the block has been held within ``pos_tol`` / ``yaw_tol`` of its goal
-for ``settle_s`` (or at ``max_sim_s``: a failed demo, kept only with ``keep_failed``). The
-expert stops pushing at ``aim`` times its own tolerances, so a collection whose ``aim``
-is below the default asks for demos that end nearer the goal.
+An episode ends, a success, when the expert's own rule holds (``GoalHold``: the block within
+``end_within`` x the tolerances, 1 cm / 5 deg, with the pusher clear, for ``settle_s``), as
+``realissim-teleop --expert`` ends one; at ``max_sim_s`` it is a failed demo, written only with
+``keep_failed``. The expert stops pushing at ``aim`` times the tolerances, so ``aim`` and
+``end_within`` below their defaults ask for demos that end nearer the goal (a policy learns
+where to stop from where its demos end).
 """
 
 from __future__ import annotations
@@ -54,8 +56,8 @@ class CollectReport:
 class DemoWriter:
     """An ``EpisodeObserver`` that writes each episode to ``folder`` as one MCAP file.
 
-    Messages are kept per world while its episode runs (encoded at once) and written when
-    it ends, so the tick loop never waits for a disk; files are named by the episode's
+    Messages are kept per world while its episode runs (encoded at once) and written in one
+    go when it ends (the recorder's queue sized to hold them all); files are named by the episode's
     seed (``<prefix>-s<seed>.mcap``), so a collection re-run from the same seeds is the
     same set of files.
     """
