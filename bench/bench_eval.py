@@ -127,20 +127,32 @@ class Bench:
     # ------------------------------------------------------------------ parts
     def part_a(self) -> dict:
         from realissim.twind.evaluate import episodes_for
+        from realissim.twind.physics.mujoco_backend import MujocoPhysics
 
         eps = episodes_for(self.starts, 3, seed=0)
         out, self.outcomes = {}, {}
+        per_thread = MujocoPhysics.WORLDS_PER_THREAD
         for be in self.engines():
-            res, row = self.run(be, CKPTS[-1:], eps, len(eps), self.args.max_sim_s)
-            s = res[0].summary()
-            row.update(success=s["success"], progress_success=s["progress_success"])
-            out[be] = row
-            self.outcomes[be] = res[0].outcomes
-            self.doc["parts"]["a"] = out
-            self.save()
-            print(f"a {be:12s} 60 episodes: {row['wall_s']:.2f} s wall, "
-                  f"{row['x_realtime']:.0f}x real time, success {s['success']['k']}/60, "
-                  f"progress {s['progress_success']['k']}/60", flush=True)
+            # the C engine once per --cpu-threads count (its pool splits the worlds)
+            counts = self.args.cpu_threads if be == "mujoco" and self.args.cpu_threads else [0]
+            for t in counts:
+                if t:
+                    MujocoPhysics.WORLDS_PER_THREAD = max(1, len(eps) // t)
+                try:
+                    res, row = self.run(be, CKPTS[-1:], eps, len(eps), self.args.max_sim_s)
+                finally:
+                    MujocoPhysics.WORLDS_PER_THREAD = per_thread
+                s = res[0].summary()
+                row.update(success=s["success"], progress_success=s["progress_success"])
+                name = f"{be}/{t}threads" if t else be
+                out[name] = row
+                if be not in self.outcomes:
+                    self.outcomes[be] = res[0].outcomes
+                self.doc["parts"]["a"] = out
+                self.save()
+                print(f"a {name:16s} 60 episodes: {row['wall_s']:.2f} s wall, "
+                      f"{row['x_realtime']:.0f}x real time, success {s['success']['k']}/60, "
+                      f"progress {s['progress_success']['k']}/60", flush=True)
         return out
 
     def part_b(self) -> dict:
@@ -273,8 +285,12 @@ def main() -> int:
     p.add_argument("--no-pipeline", action="store_true",
                    help="the host reads each tick before launching the next (the baseline of "
                    "EvalConfig.pipeline)")
+    p.add_argument("--cpu-threads", default="", metavar="T,T",
+                   help="part a: run the C engine once per thread count (default: its own "
+                   "choice, one thread per 4 worlds up to the cores)")
     p.add_argument("--out", default="bench/out/eval.json")
     a = p.parse_args()
+    a.cpu_threads = [int(t) for t in a.cpu_threads.split(",") if t]
     a.worlds = [int(w) for w in a.worlds.split(",")]
     a.wrist_worlds = [int(w) for w in a.wrist_worlds.split(",")]
     if not CKPTS:

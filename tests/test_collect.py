@@ -102,8 +102,13 @@ def test_cli_collects_and_refuses_bad_arguments(tmp_path):
 
 def test_demos_from_saved_states_start_exactly_there(model, tmp_path):
     from realissim.twind.core import load_state
-    from realissim.twind.evaluate import EvalConfig, HoldStill, episodes_for, evaluate, \
-        save_failures
+    from realissim.twind.evaluate import (
+        EvalConfig,
+        HoldStill,
+        episodes_for,
+        evaluate,
+        save_failures,
+    )
 
     # states where holding still got stuck: the arm at home, the block at two starts
     res = evaluate(model, HoldStill(), episodes_for([(0.50, 0.05, 0.1), (0.60, -0.08, 2.6)], 1),

@@ -112,6 +112,34 @@ def test_worlds_step_independently(scene, backend, push_q, pushes):
     assert np.abs(s.q[1] - s.q[0]).max() > 0.05
 
 
+def test_c_engine_tick_is_its_substeps_of_mj_step_threaded_or_not(scene, push_q):
+    """A C-engine tick (substeps in one mj_step call, worlds over a thread pool or not) is
+    bit for bit `substeps` plain mj_step calls and a kinematics pass per world."""
+    import copy
+
+    import mujoco
+
+    threaded, serial = MujocoPhysics(scene, 4, threads=2), MujocoPhysics(scene, 4, threads=1)
+    assert threaded.threads == 2 and serial.threads == 1
+    ref = [copy.copy(d) for d in serial.datas]
+    q0 = scene.robot.q_init
+    for i, q in enumerate(push_q[:40]):
+        qs = np.stack([q, q0, q0 + 0.1 * math.sin(i / 9.0), q])
+        threaded.step(qs)
+        serial.step(qs)
+        for w, d in enumerate(ref):
+            d.ctrl[:] = qs[w]
+            for _ in range(scene.physics.substeps):
+                mujoco.mj_step(serial.model, d)
+            mujoco.mj_kinematics(serial.model, d)
+    for a, b, r in zip(threaded.datas, serial.datas, ref):
+        for f in ("qpos", "qvel", "qacc_warmstart", "xpos", "xquat"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(r, f), err_msg=f)
+            np.testing.assert_array_equal(getattr(b, f), getattr(r, f), err_msg=f)
+    assert not np.array_equal(ref[0].qpos, ref[1].qpos)  # the worlds did move apart
+    threaded.close()
+
+
 # ---------------------------------------------------------------- (b) agreement
 def test_scripted_push_agrees_between_backends(scene, pushes):
     (mj, a), (mw, b) = pushes["mujoco"], pushes["mujoco-warp"]

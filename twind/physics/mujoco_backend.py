@@ -94,8 +94,9 @@ class MujocoPhysics:
             list(self._pool.map(self._advance_range, self._ranges))
 
     def _advance(self, d: mujoco.MjData) -> None:
-        for _ in range(self.substeps):
-            mujoco.mj_step(self.model, d)
+        # one call for the tick's substeps (the same C loop as one call each, bit for bit):
+        # a pool thread takes the GIL back twice a world instead of substeps + 1 times
+        mujoco.mj_step(self.model, d, self.substeps)
         mujoco.mj_kinematics(self.model, d)  # link poses of the state after the step
 
     def _advance_range(self, r: range) -> None:
