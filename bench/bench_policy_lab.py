@@ -21,7 +21,8 @@
    the twin's own physics, ground-truth success scored as in the lab): the quick check of
    the policy itself.
 
-Writes OUT/report.json and prints a table (per start: successes / repeats).
+Writes OUT/report.json and prints a table (per start: successes / repeats); a lab deploy also
+keeps OUT/lab-runs.json, its episodes so far, after each one.
 
 Training on another machine (only torch there): ``--export-demos D.pkl`` writes the demos
 of ``--demos-dir`` (and ``--virtual-demos``); ``--train-demos D.pkl --out RUN`` trains on them
@@ -312,7 +313,8 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
         q_home = np.asarray(scene.robot.q_init)
         link.wait_state(timeout=180)
         k = 0
-        for rep in range(args.repeats):
+        # --first-repeat continues a run stopped early with the same runner seeds
+        for rep in range(args.first_repeat, args.first_repeat + args.repeats):
             for i, start in zip(ids, starts):
                 t_wall = time.monotonic()
                 st.check()
@@ -357,6 +359,8 @@ def stage_deploy_lab(args, ckpt: Path, out: Path) -> dict:
                                                   twin_log.since(s0.sim_time), s0.sim_time),
                              "wall_s": time.monotonic() - t_wall})
                 k += 1
+                # the episodes so far, so a run stopped early keeps them (report.json: at the end)
+                (out / "lab-runs.json").write_text(json.dumps(runs, indent=1, default=float))
                 n_ok = sum(r["success"] for r in runs)
                 print(f"deploy {k}/{len(starts) * args.repeats}: start {i} rep {rep} "
                       f"{'ok  ' if ok else 'FAIL'} {res.reason:8s} progress {res.progress:.2f} "
@@ -426,6 +430,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--start-ids", default=None, metavar="I,J",
                    help="deploy from these shipped starts only (instead of --starts)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--first-repeat", type=int, default=0, metavar="R",
+                   help="--deploy lab: number the repeats from R (runner seed 1000 R + start), "
+                   "to finish a run that was stopped early")
     p.add_argument("--max-s", type=float, default=40.0, help="sim s per deploy episode")
     p.add_argument("--period", type=float, default=0.5, help="replanning period (sim s)")
     p.add_argument("--stop-progress", type=float, default=STOP_PROGRESS,
