@@ -61,10 +61,14 @@ class MujocoPhysics:
         self._warned = counts
         return out
 
-    def reset(self, world: int) -> None:
-        """Put world ``world`` back at the scene's initial robot q and body poses."""
+    def _changed(self) -> None:
+        """Every write to the worlds: drop the cached reads, date live snapshots."""
         self._state = self._links = None
         self.changes += 1
+
+    def reset(self, world: int) -> None:
+        """Put world ``world`` back at the scene's initial robot q and body poses."""
+        self._changed()
         d = self.datas[world]
         mujoco.mj_resetData(self.model, d)
         q0 = self.scene.robot.q_init
@@ -78,8 +82,7 @@ class MujocoPhysics:
     def step(self, q_des: np.ndarray, wrench: np.ndarray | None = None) -> None:
         """Advance every world one tick toward ``q_des`` with ``wrench`` on the free bodies."""
         q_des = np.broadcast_to(np.asarray(q_des, np.float64), (self.nworld, 7))
-        self._state = self._links = None
-        self.changes += 1
+        self._changed()
         ids = self.idx.body_ids
         for w, d in enumerate(self.datas):
             d.ctrl[:] = q_des[w]
@@ -145,8 +148,7 @@ class MujocoPhysics:
                   body_pos: np.ndarray | None = None, body_quat: np.ndarray | None = None
                   ) -> None:
         """Teleport one world; all velocities are zeroed and q' follows q."""
-        self._state = self._links = None
-        self.changes += 1
+        self._changed()
         d = self.datas[world]
         if q is not None:
             d.qpos[self.idx.arm_qpos] = q
@@ -185,8 +187,7 @@ class MujocoPhysics:
 
     def set_exact(self, worlds, rows: np.ndarray) -> None:
         """Write exact state rows (len(worlds), S) into ``worlds`` (continues bit for bit)."""
-        self._state = self._links = None
-        self.changes += 1
+        self._changed()
         rows = np.atleast_2d(np.asarray(rows, np.float64))
         for w, row in zip(np.atleast_1d(worlds), rows):
             d = self.datas[int(w)]
